@@ -1,0 +1,97 @@
+"""`dualtrack`: the command line.
+
+Exit status of every command (DESIGN.md): 0 done, 1 the job ran and failed, 2 bad input (nothing was
+started). Heavy modules are imported inside each command, so that `dualtrack --help` is instant and a
+bad mission file is refused before anything else loads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # argparse's own usage errors are bad input too: status 2
+        self.print_usage(sys.stderr)
+        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+
+
+def _cmd_show(args: argparse.Namespace) -> int:
+    from flight.mission import load_mission
+
+    mission = load_mission(args.mission)
+    out = Path(args.out) if args.out else Path("runs") / "show" / f"{mission.name}.png"
+    if out.suffix.lower() != ".png":
+        print(f"dualtrack show: --out must name a .png file, got {str(out)!r}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    from flight.reference import Reference
+    from sitl.plot import plot_mission
+    from sitl.world import World
+
+    world = World.from_mission(mission)
+    reference = Reference.from_mission(mission)
+    plot_mission(mission, out, world=world, reference=reference)
+    print(_summary(mission, world, reference))
+    print(f"wrote {out}")
+    return EXIT_OK
+
+
+def _cmd_check(args: argparse.Namespace) -> int:
+    from flight.mission import load_mission
+    from flight.reference import Reference
+    from sitl.world import World
+
+    for path in args.missions:
+        mission = load_mission(path)
+        print(_summary(mission, World.from_mission(mission), Reference.from_mission(mission)))
+    return EXIT_OK
+
+
+def _summary(mission, world, reference) -> str:
+    import numpy as np
+
+    moving = sum(1 for o in world.obstacles if o.moving)
+    line = reference.sample(step_m=0.05)
+    clear = world.clearance(line, np.linspace(0.0, reference.duration_s, len(line))) if world.has_obstacles else None
+    blocked = "" if clear is None else f", reference blocked over {np.mean(clear < 0.25) * 100:.0f}% of its length"
+    return (
+        f"{mission.name}: {len(mission.obstacles)} obstacles ({moving} moving), {mission.reference.kind} "
+        f"reference {reference.length_m:.2f} m at {mission.reference.speed_mps} m/s = {reference.duration_s:.1f} s "
+        f"(timeout {mission.timeout_s:g} s){blocked}"
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="dualtrack", description="Dual-agent trajectory tracking through clutter, over PX4.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    show = sub.add_parser("show", help="draw a mission: top and side views of its obstacles and reference")
+    show.add_argument("mission", help="mission file (YAML)")
+    show.add_argument("--out", help="PNG to write (default runs/show/NAME.png)")
+    show.set_defaults(func=_cmd_show)
+
+    check = sub.add_parser("check", help="validate mission files and print a summary of each")
+    check.add_argument("missions", nargs="+", help="mission files (YAML)")
+    check.set_defaults(func=_cmd_check)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from flight.mission import MissionError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except MissionError as exc:
+        print(f"error: invalid mission\n{exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

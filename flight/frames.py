@@ -1,0 +1,52 @@
+"""Frame conversions, used only at the edges (files from other tools, plots).
+
+Inside dualtrack everything is PX4 local NED: x north, y east, z down, metres and radians; yaw turns
+about the down axis, from north towards east. Body frame is FRD. Each conversion here is named for what
+it converts, so that a reader can see where a frame changes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+# ENU (x east, y north, z up) and NED (x north, y east, z down) swap x and y and flip z.
+_ENU_NED_SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def enu_to_ned(vector_enu: np.ndarray | list[float]) -> np.ndarray:
+    """A point or vector (..., 3) from ENU to NED. The same matrix converts NED back to ENU."""
+    return np.asarray(vector_enu, dtype=float) @ _ENU_NED_SWAP.T
+
+
+ned_to_enu = enu_to_ned
+
+
+def heading_enu_to_ned(yaw_enu_rad: float) -> float:
+    """The heading of a body x axis: ENU yaw (counter-clockwise from east) to NED yaw (from north)."""
+    return wrap_pi(math.pi / 2.0 - yaw_enu_rad)
+
+
+def wrap_pi(angle_rad: float) -> float:
+    """An angle wrapped to [-pi, pi)."""
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def yaw_matrix_ned(yaw_rad: float) -> np.ndarray:
+    """Rotation (3, 3) about the NED down axis: body x at yaw 0 points north, at pi/2 east."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def ned_to_plot_top(points_ned: np.ndarray) -> np.ndarray:
+    """NED points (..., 3) to a map view (..., 2): east to the right, north up."""
+    points_ned = np.asarray(points_ned, dtype=float)
+    return np.stack([points_ned[..., 1], points_ned[..., 0]], axis=-1)
+
+
+def ned_to_plot_side(points_ned: np.ndarray, horizontal_axis: int) -> np.ndarray:
+    """NED points (..., 3) to a side view (..., 2): the chosen horizontal NED axis (0 north, 1 east)
+    to the right, altitude (-z) up."""
+    points_ned = np.asarray(points_ned, dtype=float)
+    return np.stack([points_ned[..., horizontal_axis], -points_ned[..., 2]], axis=-1)
