@@ -9,6 +9,7 @@ field, the line and what was expected. Commands exit with status 2 on it.
 
 from __future__ import annotations
 
+import difflib
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -341,7 +342,8 @@ def _parse_yaml(text: str, source: str) -> tuple[Any, dict[tuple, int]]:
         mark = exc.problem_mark or exc.context_mark
         what = exc.problem or exc.context or "invalid YAML"
         line, col = (mark.line + 1, mark.column + 1) if mark else (None, None)
-        raise MissionError(source, [Problem("", f"YAML syntax error: {what}", line, col)]) from None
+        what = what if what.startswith("duplicate key") else f"YAML syntax error: {what}"
+        raise MissionError(source, [Problem("", what, line, col)]) from None
     except yaml.YAMLError as exc:
         raise MissionError(source, [Problem("", f"YAML syntax error: {exc}")]) from None
     finally:
@@ -375,7 +377,9 @@ _OBSTACLE_MODELS = {"box": Box, "cylinder": Cylinder, "sphere": Sphere, "hoop": 
 
 def _problems_from_validation(exc: ValidationError, data: dict, lines: dict[tuple, int]) -> list[Problem]:
     problems = []
-    for err in exc.errors(include_url=False):
+    # Unknown keys first: a misspelt key also shows up as a missing one, and the typo is the cause.
+    errors = sorted(exc.errors(include_url=False), key=lambda e: e["type"] != "extra_forbidden")
+    for err in errors:
         ctx_error = (err.get("ctx") or {}).get("error")
         loc = tuple(err["loc"])
         if isinstance(ctx_error, _FieldError):
@@ -411,7 +415,9 @@ def _describe(err: dict, loc: tuple, data: dict) -> str:
     got = err.get("input")
     if kind == "extra_forbidden":
         allowed = _allowed_keys(loc[:-1], data)
-        return f"unknown key {loc[-1]!r}" + (f"; expected one of: {', '.join(allowed)}" if allowed else "")
+        close = difflib.get_close_matches(str(loc[-1]), allowed, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        return f"unknown key {loc[-1]!r}{hint}" + (f"; expected one of: {', '.join(allowed)}" if allowed else "")
     if kind == "missing":
         return "required but missing"
     if kind == "finite_number":

@@ -122,6 +122,7 @@ class Reference:
             self._spline = NaturalCubicSpline(points)
             self._table_u, self._table_s = self._arc_length_table(self._spline)
             self._table_p = self._spline.evaluate(self._table_u)
+            self._table_duds = 1.0 / np.linalg.norm(self._spline.evaluate(self._table_u, order=1), axis=1)
         else:
             raise ValueError(f"kind must be 'polyline' or 'spline', got {kind!r}")
         if np.any(np.diff(self._table_s) <= 0.0):
@@ -179,8 +180,19 @@ class Reference:
         if self._spline is None:
             out = np.stack([np.interp(flat, self._table_s, self._table_p[:, k]) for k in range(3)], axis=-1)
         else:
-            out = self._spline.evaluate(np.interp(flat, self._table_s, self._table_u))
+            out = self._spline.evaluate(self._u_of_s(flat))
         return out[0] if s.ndim == 0 else out
+
+    def _u_of_s(self, s: np.ndarray) -> np.ndarray:
+        """Spline parameter at arc length s: cubic Hermite between table nodes, with du/ds = 1/|p'(u)|
+        there, so that the speed along the path is even to a few parts per million."""
+        i = np.clip(np.searchsorted(self._table_s, s, side="right") - 1, 0, len(self._table_s) - 2)
+        s0, s1 = self._table_s[i], self._table_s[i + 1]
+        h = s1 - s0
+        x = (s - s0) / h
+        h00, h10, h01, h11 = 2 * x**3 - 3 * x**2 + 1, x**3 - 2 * x**2 + x, -2 * x**3 + 3 * x**2, x**3 - x**2
+        return (h00 * self._table_u[i] + h10 * h * self._table_duds[i]
+                + h01 * self._table_u[i + 1] + h11 * h * self._table_duds[i + 1])
 
     def position(self, t_s: np.ndarray | float) -> np.ndarray:
         """q(t): the reference point at time t, (3,) or (K, 3)."""
@@ -194,7 +206,7 @@ class Reference:
             seg = np.clip(np.searchsorted(self._table_s, flat, side="right") - 1, 0, len(self.points) - 2)
             d = self.points[seg + 1] - self.points[seg]
         else:
-            d = self._spline.evaluate(np.interp(flat, self._table_s, self._table_u), order=1)
+            d = self._spline.evaluate(self._u_of_s(flat), order=1)
         d = d / np.linalg.norm(d, axis=1, keepdims=True)
         return d[0] if s.ndim == 0 else d
 

@@ -4,14 +4,14 @@
 name: warehouse
 description: "Aisles between pallet racks, with pillars and pallet stacks in the way, on an acyclic polyline"
 frame: NED
-start: [2.0, -2.5, -2.0]
+start: [2.0, -1.5, -2.0]
 reference:
   kind: polyline
   points:
-    - [2.0, -2.5, -2.0]
+    - [2.0, -1.5, -2.0]
     - [2.0, 7.5, -2.0]
     - [6.0, 7.5, -2.0]
-    - [6.0, -1.5, -2.0]
+    - [6.0, 0.0, -2.0]
   speed_mps: 1.0
 goal_radius_m: 0.3
 timeout_s: 90

@@ -211,7 +211,7 @@ def warehouse() -> MissionSpec:
         {"kind": "box", "center": [5.8, 2.5, -1.1], "size": [1.0, 1.2, 2.2], "yaw_rad": 0.0},  # pallet stack, aisle 2
         {"kind": "box", "center": [6.6, -0.2, -0.5], "size": [1.2, 1.0, 1.0], "yaw_rad": -0.3},  # seen by the LiDAR, not in the way
     ]
-    points = [_ned(2.0, -2.5), _ned(2.0, 7.5), _ned(6.0, 7.5), _ned(6.0, -1.5)]
+    points = [_ned(2.0, -1.5), _ned(2.0, 7.5), _ned(6.0, 7.5), _ned(6.0, 0.0)]
     return MissionSpec(
         "warehouse",
         "Aisles between pallet racks, with pillars and pallet stacks in the way, on an acyclic polyline",

@@ -1,0 +1,11 @@
+name: broken
+frame: NED
+start: [0.0, 0.0, -2.0]
+reference:
+  kind: polyline
+  points: [[0, 0, -2], [10, 0, -2]]
+  speed_mps: 1.0
+goal_radius_m: 0.3
+timeout_s: 60
+obstacles:
+  - {kind: cylinder, center: [5, 1, -2.5], radius_m: 0, height_m: 5.0}
