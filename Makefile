@@ -19,6 +19,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: install
+	$(BIN)/ruff check flight perception policies sitl tests
 	$(BIN)/python -m pytest -p no:dash -q
 
 demo: install
@@ -26,6 +27,7 @@ demo: install
 
 lint: install
 	$(BIN)/ruff check flight perception policies sitl tests
+	$(BIN)/ruff format --check flight perception policies sitl tests
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache .hypothesis

@@ -267,7 +267,9 @@ def parse_mission(text: str, source: str = "<mission>", base_dir: str | Path | N
     """Validate mission YAML text. `base_dir` resolves relative mesh paths (default: the current folder)."""
     data, lines = _parse_yaml(text, source)
     if not isinstance(data, dict):
-        raise MissionError(source, [Problem("", f"a mission file must be a YAML mapping of keys, got {_kind(data)}", 1)])
+        raise MissionError(
+            source, [Problem("", f"a mission file must be a YAML mapping of keys, got {_kind(data)}", 1)]
+        )
     try:
         mission = Mission.model_validate({**data, "base_dir": Path(base_dir) if base_dir is not None else Path(".")})
     except ValidationError as exc:
@@ -478,6 +480,11 @@ def _dotted(loc: Iterable) -> str:
 def _kind(value: Any) -> str:
     if value is None:
         return "nothing"
-    return {bool: "a boolean", str: "a string", int: "an integer", float: "a number", list: "a list", dict: "a mapping"}.get(
-        type(value), type(value).__name__
-    )
+    return {
+        bool: "a boolean",
+        str: "a string",
+        int: "an integer",
+        float: "a number",
+        list: "a list",
+        dict: "a mapping",
+    }.get(type(value), type(value).__name__)

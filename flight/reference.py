@@ -191,8 +191,12 @@ class Reference:
         h = s1 - s0
         x = (s - s0) / h
         h00, h10, h01, h11 = 2 * x**3 - 3 * x**2 + 1, x**3 - 2 * x**2 + x, -2 * x**3 + 3 * x**2, x**3 - x**2
-        return (h00 * self._table_u[i] + h10 * h * self._table_duds[i]
-                + h01 * self._table_u[i + 1] + h11 * h * self._table_duds[i + 1])
+        return (
+            h00 * self._table_u[i]
+            + h10 * h * self._table_duds[i]
+            + h01 * self._table_u[i + 1]
+            + h11 * h * self._table_duds[i + 1]
+        )
 
     def position(self, t_s: np.ndarray | float) -> np.ndarray:
         """q(t): the reference point at time t, (3,) or (K, 3)."""

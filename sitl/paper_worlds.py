@@ -25,7 +25,14 @@ from flight.frames import enu_to_ned, heading_enu_to_ned
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_WORLDS = REPO / "missions" / "data" / "paper-worlds.yaml"
-PAPER_SCENARIOS = ("five_obstacles", "nine_obstacles", "random_obstacles", "warehouse", "drone_race", "dynamic_obstacle")
+PAPER_SCENARIOS = (
+    "five_obstacles",
+    "nine_obstacles",
+    "random_obstacles",
+    "warehouse",
+    "drone_race",
+    "dynamic_obstacle",
+)
 FLIGHT_ALTITUDE_M = 2.0  # the paper flies at z = 2 m (ENU), NED z = -2.0
 
 
@@ -136,8 +143,9 @@ def _ned(n: float, e: float, alt: float = FLIGHT_ALTITUDE_M) -> list[float]:
 # The paper's scenarios
 
 
-def static_world(data: dict, name: str, points: list[list[float]], kind: str, timeout_s: float, description: str,
-                 comment: str) -> MissionSpec:
+def static_world(
+    data: dict, name: str, points: list[list[float]], kind: str, timeout_s: float, description: str, comment: str
+) -> MissionSpec:
     obstacles = [obstacle_from_gazebo_enu(o) for o in data["worlds"][name]["obstacles"]]
     return MissionSpec(name, description, points[0], kind, points, 1.0, 0.3, timeout_s, obstacles, comment)
 
@@ -154,14 +162,18 @@ def drone_race(data: dict) -> MissionSpec:
     # back north through gate 6; after it swing north-east and come back west through gate 7.
     via_before = {5: [_ned(2.6, 7.0, 1.9), _ned(2.4, 4.6, 2.0)], 6: [_ned(8.6, 5.9, 2.6)]}
     obstacles, points = [], [_ned(0.0, 0.0, 2.0)]
-    for (x_enu, y_enu, yaw_enu), alt, sign in zip(data["worlds"]["drone_race"]["gates_enu_xy_yaw"], heights,
-                                                   travel_sign, strict=True):
+    for (x_enu, y_enu, yaw_enu), alt, sign in zip(
+        data["worlds"]["drone_race"]["gates_enu_xy_yaw"], heights, travel_sign, strict=True
+    ):
         n, e = enu_to_ned([x_enu, y_enu, 0.0])[:2]
         yaw = hoop_yaw_from_gate_enu(yaw_enu)
-        obstacles.append({"kind": "hoop", "center": _ned(n, e, alt), "radius_m": radius, "tube_m": tube, "yaw_rad": yaw})
+        obstacles.append(
+            {"kind": "hoop", "center": _ned(n, e, alt), "radius_m": radius, "tube_m": tube, "yaw_rad": yaw}
+        )
         pole_h = alt - radius - tube - 0.01
-        obstacles.append({"kind": "cylinder", "center": [_r(n), _r(e), _r(-pole_h / 2)], "radius_m": pole_r,
-                          "height_m": _r(pole_h)})
+        obstacles.append(
+            {"kind": "cylinder", "center": [_r(n), _r(e), _r(-pole_h / 2)], "radius_m": pole_r, "height_m": _r(pole_h)}
+        )
         axis = np.array([math.cos(yaw), math.sin(yaw)]) * sign
         points += via_before.get(len(obstacles) // 2 - 1, [])
         for k in (-lead, 0.0, lead):
@@ -171,7 +183,13 @@ def drone_race(data: dict) -> MissionSpec:
         "drone_race",
         "Hoop course at the race world's seven gate positions, at heights from 1.8 to 3.0 m, on a spline "
         "through every hoop",
-        points[0], "spline", points, 1.0, 0.3, 150.0, obstacles,
+        points[0],
+        "spline",
+        points,
+        1.0,
+        0.3,
+        150.0,
+        obstacles,
         "The paper's drone race: seven hoops (0.8 m ring radius, 0.08 m tube: 0.47 m of margin around the\n"
         "vehicle's 0.25 m collision radius) at the gate positions of the authors' race world.",
     )
@@ -183,7 +201,13 @@ def dynamic_obstacle(data: dict) -> MissionSpec:
     return MissionSpec(
         "dynamic_obstacle",
         "A box moving at 0.1 m/s towards the vehicle, on a 5 m line (the paper's dynamic case)",
-        points[0], "polyline", points, 1.0, 0.3, 40.0, obstacles,
+        points[0],
+        "polyline",
+        points,
+        1.0,
+        0.3,
+        40.0,
+        obstacles,
         "The paper's dynamic obstacle: a 0.8 x 0.8 x 2.5 m box moving towards the vehicle at 0.1 m/s; the\n"
         "policies see it only in the point cloud.",
     )
@@ -200,22 +224,45 @@ def warehouse() -> MissionSpec:
     obstacles: list[dict] = []
     for row_n in (0.0, 4.0, 8.0):
         for centre_e in (3.0, 12.0):
-            obstacles.append({"kind": "mesh", "file": "worlds/rack.obj", "center": [row_n, centre_e, 0.0],
-                              "yaw_rad": 0.0, "file_frame": "ENU"})
+            obstacles.append(
+                {
+                    "kind": "mesh",
+                    "file": "worlds/rack.obj",
+                    "center": [row_n, centre_e, 0.0],
+                    "yaw_rad": 0.0,
+                    "file_frame": "ENU",
+                }
+            )
     pillar = {"kind": "cylinder", "radius_m": 0.25, "height_m": 6.0}
     for n, e in ((-1.5, 7.5), (4.0, 7.5), (9.5, 7.5), (4.0, -1.5)):
         obstacles.append({**pillar, "center": [n, e, -3.0]})
     obstacles += [
         {"kind": "box", "center": [2.2, 3.0, -1.2], "size": [1.2, 1.2, 2.4], "yaw_rad": 0.0},  # pallet stack, aisle 1
-        {"kind": "box", "center": [1.3, 5.2, -0.4], "size": [0.8, 1.2, 0.8], "yaw_rad": 0.2},  # low crates: below the flight altitude,
+        {
+            "kind": "box",
+            "center": [1.3, 5.2, -0.4],
+            "size": [0.8, 1.2, 0.8],
+            "yaw_rad": 0.2,
+        },  # low crates: below the flight altitude,
         {"kind": "box", "center": [5.8, 2.5, -1.1], "size": [1.0, 1.2, 2.2], "yaw_rad": 0.0},  # pallet stack, aisle 2
-        {"kind": "box", "center": [6.6, -0.2, -0.5], "size": [1.2, 1.0, 1.0], "yaw_rad": -0.3},  # seen by the LiDAR, not in the way
+        {
+            "kind": "box",
+            "center": [6.6, -0.2, -0.5],
+            "size": [1.2, 1.0, 1.0],
+            "yaw_rad": -0.3,
+        },  # seen by the LiDAR, not in the way
     ]
     points = [_ned(2.0, -1.5), _ned(2.0, 7.5), _ned(6.0, 7.5), _ned(6.0, 0.0)]
     return MissionSpec(
         "warehouse",
         "Aisles between pallet racks, with pillars and pallet stacks in the way, on an acyclic polyline",
-        points[0], "polyline", points, 1.0, 0.3, 90.0, obstacles,
+        points[0],
+        "polyline",
+        points,
+        1.0,
+        0.3,
+        90.0,
+        obstacles,
         "The paper's warehouse, in a layout of our own (the paper's was not published): six 6 x 1 x 4 m\n"
         "pallet racks (an ENU mesh), four round pillars and pallet stacks in both aisles. Aisles are 3 m wide.",
     )
@@ -266,34 +313,66 @@ def curriculum() -> list[MissionSpec]:
     start = _ned(0.0, 0.0)
     return [
         MissionSpec(
-            "curriculum_trt_lines", "pi_trt stage 1: an empty world and a straight line from p_start = (0, 0, 2) m",
-            start, "polyline", [start, _ned(6.0, 3.0, 2.5)], 1.0, 0.3, 30.0, [],
+            "curriculum_trt_lines",
+            "pi_trt stage 1: an empty world and a straight line from p_start = (0, 0, 2) m",
+            start,
+            "polyline",
+            [start, _ned(6.0, 3.0, 2.5)],
+            1.0,
+            0.3,
+            30.0,
+            [],
             "Curriculum for pi_trt: straight lines from a fixed start in an empty world (then random starts).",
         ),
         MissionSpec(
             "curriculum_cva_cylinders_010",
             "pi_cva stage 1: two 0.1 m cylinders, goal box x, y in [-1, 1] m, altitude 1 to 3 m",
-            start, "polyline", [start, _ned(1.0, 0.8, 2.0)], 1.0, 0.2, 15.0,
-            [obstacle_from_gazebo_enu({"kind": "cylinder", "center_enu": c, "radius_m": 0.1, "height_m": 5.0})
-             for c in ([0.4, 0.5, 2.5], [-0.4, -0.5, 2.5])],
+            start,
+            "polyline",
+            [start, _ned(1.0, 0.8, 2.0)],
+            1.0,
+            0.2,
+            15.0,
+            [
+                obstacle_from_gazebo_enu({"kind": "cylinder", "center_enu": c, "radius_m": 0.1, "height_m": 5.0})
+                for c in ([0.4, 0.5, 2.5], [-0.4, -0.5, 2.5])
+            ],
             "Curriculum for pi_cva, stage 1 (the paper's two_cylinders_training world): the goal sits behind a\n"
             "cylinder.",
         ),
         MissionSpec(
             "curriculum_cva_cylinders_025",
             "pi_cva stage 2: two 0.25 m cylinders, goal box x, y in [-2, 2] m, altitude 1 to 3 m",
-            start, "polyline", [start, _ned(1.9, 1.3, 2.0)], 1.0, 0.2, 20.0,
-            [{"kind": "cylinder", "center": c, "radius_m": 0.25, "height_m": 5.0}
-             for c in ([1.0, 0.7, -2.5], [-1.1, -0.6, -2.5])],
+            start,
+            "polyline",
+            [start, _ned(1.9, 1.3, 2.0)],
+            1.0,
+            0.2,
+            20.0,
+            [
+                {"kind": "cylinder", "center": c, "radius_m": 0.25, "height_m": 5.0}
+                for c in ([1.0, 0.7, -2.5], [-1.1, -0.6, -2.5])
+            ],
             "Curriculum for pi_cva, stage 2: two cylinders of radius 0.25 m.",
         ),
         MissionSpec(
             "curriculum_cva_cuboids",
             "pi_cva stage 3: 1.5 x 1 x 5 m cuboids, goal box x, y in [-4, 4] m, altitude 1 to 3 m",
-            start, "polyline", [start, _ned(3.8, 2.0, 2.0)], 1.0, 0.2, 30.0,
-            [{"kind": "box", "center": c, "size": [1.5, 1.0, 5.0], "yaw_rad": y}
-             for c, y in (([2.0, 1.0, -2.5], 0.5), ([-2.0, 2.5, -2.5], -0.3), ([1.0, -2.5, -2.5], 1.2),
-                          ([-2.5, -1.5, -2.5], 0.0))],
+            start,
+            "polyline",
+            [start, _ned(3.8, 2.0, 2.0)],
+            1.0,
+            0.2,
+            30.0,
+            [
+                {"kind": "box", "center": c, "size": [1.5, 1.0, 5.0], "yaw_rad": y}
+                for c, y in (
+                    ([2.0, 1.0, -2.5], 0.5),
+                    ([-2.0, 2.5, -2.5], -0.3),
+                    ([1.0, -2.5, -2.5], 1.2),
+                    ([-2.5, -1.5, -2.5], 0.0),
+                )
+            ],
             "Curriculum for pi_cva, stage 3: cuboids of 1.5 x 1 x 5 m.",
         ),
     ]
@@ -303,20 +382,30 @@ def all_missions(data: dict | None = None) -> list[MissionSpec]:
     data = data or load_paper_worlds()
     return [
         static_world(
-            data, "five_obstacles", [_ned(-0.2, -6.0), _ned(-1.5, 9.0)], "polyline", 60.0,
+            data,
+            "five_obstacles",
+            [_ned(-0.2, -6.0), _ned(-1.5, 9.0)],
+            "polyline",
+            60.0,
             "Straight line through the paper's five-obstacle world; three obstacles stand on it",
             "The paper's 5-obstacle world (authors' Gazebo layout, converted to NED). The line crosses two boxes\n"
             "and the cylinder.",
         ),
         static_world(
-            data, "nine_obstacles", [_ned(-9.5, -1.5), _ned(9.5, 8.5)], "polyline", 80.0,
+            data,
+            "nine_obstacles",
+            [_ned(-9.5, -1.5), _ned(9.5, 8.5)],
+            "polyline",
+            80.0,
             "Straight line through the paper's nine-obstacle world; three obstacles stand on it",
             "The paper's 9-obstacle world (authors' Gazebo layout, converted to NED).",
         ),
         static_world(
-            data, "random_obstacles",
+            data,
+            "random_obstacles",
             [_ned(-12, -8), _ned(-6, -2), _ned(-3, 5), _ned(3, 8), _ned(7, 2), _ned(10, -4), _ned(12, -10)],
-            "spline", 150.0,
+            "spline",
+            150.0,
             "Third-order spline through the paper's 23-obstacle random world; four obstacles stand on it",
             "The paper's random world (23 obstacles in the authors' file; the paper says 22), converted to NED.",
         ),

@@ -48,8 +48,14 @@ def _draw_obstacles(ax, world: World, project, t_s: float, end_t_s: float) -> No
     for obstacle, vertices, triangles in world.meshes_at(t_s):
         colour = _MOVING_COLOUR if obstacle.moving else _STATIC_COLOUR
         ax.add_collection(
-            PolyCollection(_triangles_2d(vertices, triangles, project), facecolors=colour, edgecolors=colour,
-                           linewidths=0.2, alpha=0.85, zorder=1)
+            PolyCollection(
+                _triangles_2d(vertices, triangles, project),
+                facecolors=colour,
+                edgecolors=colour,
+                linewidths=0.2,
+                alpha=0.85,
+                zorder=1,
+            )
         )
         if obstacle.moving:
             ghost = _convex_hull_2d(project(obstacle.vertices_at(end_t_s)))
@@ -134,7 +140,9 @@ def plot_mission(
     for ax, (name, project, xlabel, ylabel) in zip(axes, views, strict=True):
         _draw_obstacles(ax, world, project, 0.0, end_t)
         xy = project(ref_line)
-        ax.plot(xy[:, 0], xy[:, 1], "--", color="#1b2631", lw=1.3, label=f"reference ({mission.reference.kind})", zorder=2)
+        ax.plot(
+            xy[:, 0], xy[:, 1], "--", color="#1b2631", lw=1.3, label=f"reference ({mission.reference.kind})", zorder=2
+        )
         pts = project(mission.reference_points_ned)
         ax.plot(pts[:, 0], pts[:, 1], ".", color="#1b2631", ms=4, zorder=2)
         for path in paths:
@@ -165,8 +173,11 @@ def plot_mission(
             handles.append(plt.Rectangle((0, 0), 1, 1, color=colour))
             labels.append(label)
     axes[1].legend(handles, labels, loc="upper right", fontsize=8, framealpha=0.85)
-    heading = title or f"{mission.name}: {len(mission.obstacles)} obstacles, reference {reference.length_m:.1f} m " \
+    heading = (
+        title
+        or f"{mission.name}: {len(mission.obstacles)} obstacles, reference {reference.length_m:.1f} m "
         f"at {mission.reference.speed_mps} m/s ({reference.duration_s:.0f} s), NED frame"
+    )
     fig.suptitle(heading + (f"\n{mission.description}" if mission.description and not title else ""), fontsize=11)
     fig.tight_layout()
     out = Path(out)

@@ -49,7 +49,9 @@ class PlacedObstacle:
         return np.asarray(self.mesh.triangles)
 
 
-def obstacle_mesh(spec: Box | Cylinder | Sphere | Hoop | Mesh, mission: Mission | None = None) -> o3d.geometry.TriangleMesh:
+def obstacle_mesh(
+    spec: Box | Cylinder | Sphere | Hoop | Mesh, mission: Mission | None = None
+) -> o3d.geometry.TriangleMesh:
     """The closed triangle mesh (NED, at t = 0) of one obstacle of a mission."""
     center = np.asarray(spec.center, dtype=float)
     if isinstance(spec, Box):

@@ -27,8 +27,9 @@ def write_mission(tmp_path):
     return write
 
 
-def mission_text(obstacles: str = "[]", points: str = "[[0, 0, -2], [10, 0, -2]]", kind: str = "polyline",
-                 extra: str = "") -> str:
+def mission_text(
+    obstacles: str = "[]", points: str = "[[0, 0, -2], [10, 0, -2]]", kind: str = "polyline", extra: str = ""
+) -> str:
     """A valid mission (straight line north at 2 m) with the given obstacles block."""
     return (
         "name: test\nframe: NED\nstart: [0, 0, -2]\n"

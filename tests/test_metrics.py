@@ -22,8 +22,9 @@ def flight(points, times):
 
 def test_detour_around_the_cylinder():
     t, p = flight([[0, 0, -2], [5, 1, -2], [10, 0, -2]], [0, 5, 10])
-    m = compute_metrics(MISSION, t, p, policy=["trt", "cva", "cva", "trt"], step_ms=[1, 2, 3, 4, 100],
-                        agent="dual", seed=3)
+    m = compute_metrics(
+        MISSION, t, p, policy=["trt", "cva", "cva", "trt"], step_ms=[1, 2, 3, 4, 100], agent="dual", seed=3
+    )
     assert m.success and not m.collided
     assert m.L_traj_m == pytest.approx(2 * math.sqrt(26))
     assert m.T_exec_s == 10.0
@@ -83,8 +84,9 @@ def test_collision_while_climbing_counts():
 
 
 def test_moving_obstacle_is_checked_at_each_sample_time():
-    mission = parse_mission(mission_text(
-        "[{kind: box, center: [5, 3, -2], size: [1, 1, 1], velocity_mps: [0, -0.5, 0]}]"))
+    mission = parse_mission(
+        mission_text("[{kind: box, center: [5, 3, -2], size: [1, 1, 1], velocity_mps: [0, -0.5, 0]}]")
+    )
     t, p = flight([[0, 0, -2], [5, 0, -2], [10, 0, -2]], [0, 6, 12])  # at t = 6 the box is at (5, 0)
     assert compute_metrics(mission, t, p).collided
     t2, p2 = flight([[0, 0, -2], [5, 0, -2], [10, 0, -2]], [0, 1, 2])  # at t = 1 it is 2.5 m away

@@ -26,8 +26,14 @@ def test_every_shipped_mission_loads(path):
 
 def test_the_paper_scenarios_and_curriculum_are_shipped():
     names = {p.stem for p in SHIPPED_MISSIONS}
-    assert {"five_obstacles", "nine_obstacles", "random_obstacles", "warehouse", "drone_race",
-            "dynamic_obstacle"} <= names
+    assert {
+        "five_obstacles",
+        "nine_obstacles",
+        "random_obstacles",
+        "warehouse",
+        "drone_race",
+        "dynamic_obstacle",
+    } <= names
     assert {"curriculum_cva_cylinders_010", "curriculum_cva_cylinders_025", "curriculum_cva_cuboids"} <= names
 
 

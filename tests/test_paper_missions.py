@@ -68,8 +68,10 @@ def blocking(world, reference):
     return {o.index for o in world.obstacles if World([o]).collides(line, times).any()}
 
 
-@pytest.mark.parametrize(("name", "at_least"), [("five_obstacles", 3), ("nine_obstacles", 3),
-                                                ("random_obstacles", 4), ("warehouse", 3), ("dynamic_obstacle", 1)])
+@pytest.mark.parametrize(
+    ("name", "at_least"),
+    [("five_obstacles", 3), ("nine_obstacles", 3), ("random_obstacles", 4), ("warehouse", 3), ("dynamic_obstacle", 1)],
+)
 def test_the_reference_runs_into_obstacles(name, at_least):
     mission, world, reference = load(name)
     assert len(blocking(world, reference)) >= at_least

@@ -138,8 +138,11 @@ point = st.tuples(coords, coords, st.floats(-6, -0.5)).map(np.array)
 
 
 @settings(max_examples=60, deadline=None)
-@given(st.lists(point, min_size=2, max_size=6, unique_by=lambda p: tuple(np.round(p, 1))), st.lists(point, min_size=1, max_size=8),
-       st.sampled_from(["polyline", "spline"]))
+@given(
+    st.lists(point, min_size=2, max_size=6, unique_by=lambda p: tuple(np.round(p, 1))),
+    st.lists(point, min_size=1, max_size=8),
+    st.sampled_from(["polyline", "spline"]),
+)
 def test_nearest_distance_properties(waypoints, queries, kind):
     pts = np.array(waypoints)
     if np.any(np.linalg.norm(np.diff(pts, axis=0), axis=1) < 0.05):

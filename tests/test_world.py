@@ -80,7 +80,9 @@ def test_sphere_distances_match_analytic():
 @pytest.mark.parametrize("yaw", [0.0, 0.7, -math.pi / 2])
 def test_hoop_distances_match_analytic(yaw):
     center, ring_r, tube_r = np.array([14.0, 0.0, -2.0]), 0.8, 0.08
-    world = world_of(f"[{{kind: hoop, center: {center.tolist()}, radius_m: {ring_r}, tube_m: {tube_r}, yaw_rad: {yaw}}}]")
+    world = world_of(
+        f"[{{kind: hoop, center: {center.tolist()}, radius_m: {ring_r}, tube_m: {tube_r}, yaw_rad: {yaw}}}]"
+    )
     q = random_points(center, 1.5)
     np.testing.assert_allclose(world.clearance(q), analytic_hoop(q, center, ring_r, tube_r, yaw), atol=ROUND_TOL_M)
     # The middle of the hoop is ring - tube from the tube; flying through it is clear of a collision.
@@ -130,8 +132,9 @@ def test_static_and_moving_obstacles_together():
 def test_ground_is_seen_by_rays_but_is_no_obstacle():
     world = world_of("[{kind: cylinder, center: [3, 0, -2.5], radius_m: 0.5, height_m: 5}]")
     origin = np.array([0.0, 0.0, -2.0])
-    down_slant = np.array([[0.0, 0.0, 1.0], [0.0, math.sqrt(0.5), math.sqrt(0.5)], [0.0, 1.0, 0.0], [1.0, 0, 0],
-                           [0.0, 0.0, -1.0]])
+    down_slant = np.array(
+        [[0.0, 0.0, 1.0], [0.0, math.sqrt(0.5), math.sqrt(0.5)], [0.0, 1.0, 0.0], [1.0, 0, 0], [0.0, 0.0, -1.0]]
+    )
     hits = world.cast_rays(origin, down_slant)
     np.testing.assert_allclose(hits[:2], [2.0, 2.0 * math.sqrt(2)], atol=1e-9)
     assert hits[2] == math.inf and hits[4] == math.inf  # level and up: nothing there
