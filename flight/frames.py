@@ -50,3 +50,44 @@ def ned_to_plot_side(points_ned: np.ndarray, horizontal_axis: int) -> np.ndarray
     to the right, altitude (-z) up."""
     points_ned = np.asarray(points_ned, dtype=float)
     return np.stack([points_ned[..., horizontal_axis], -points_ned[..., 2]], axis=-1)
+
+
+# ---- attitude ------------------------------------------------------------------------------------
+# Quaternions are Hamilton, scalar first (w, x, y, z), and rotate body (FRD) vectors into NED, as PX4's
+# ATTITUDE_QUATERNION does: v_ned = R(q) @ v_body.
+
+
+def quat_wxyz_to_matrix(q_wxyz) -> np.ndarray:
+    """Rotation matrix (3, 3) of a unit quaternion (w, x, y, z); normalised first."""
+    w, x, y, z = np.asarray(q_wxyz, dtype=float) / np.linalg.norm(q_wxyz)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def euler_to_quat_wxyz(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """Body-to-NED quaternion (w, x, y, z) from ZYX Euler angles (yaw, then pitch, then roll), as PX4."""
+    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
+    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
+    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
+    return np.array(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ]
+    )
+
+
+def quat_wxyz_to_euler(q_wxyz) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) in radians, ZYX, of a body-to-NED quaternion."""
+    r = quat_wxyz_to_matrix(q_wxyz)
+    roll = math.atan2(r[2, 1], r[2, 2])
+    pitch = -math.asin(max(-1.0, min(1.0, r[2, 0])))
+    yaw = math.atan2(r[1, 0], r[0, 0])
+    return roll, pitch, yaw
