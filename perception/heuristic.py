@@ -1,0 +1,247 @@
+"""The collision heuristic of Algorithm 1: is the vehicle heading into an obstacle, and if not, by how far
+does its heading clear the nearest one. A negative value puts the state in the collision trigger set
+S_col, which hands control to pi_cva (the switch, eq. "collision_criteria"); the value is also a term of
+pi_cva's reward.
+
+What Algorithm 1 says, and what is done here:
+
+- theta_v = atan2(v_y, v_x): in NED that is atan2(v_east, v_north), 0 = north, the same azimuth as the
+  level frame's. Below `min_speed_mps` of horizontal speed the heading is noise, so the vehicle is taken
+  to be heading nowhere: value pi, not in S_col.
+- calculate_regions is not given in the paper. Here a region is a contiguous run of occupied azimuth
+  bins, where a point occupies every bin its *collision cone* touches: the headings within
+  asin(vehicle_radius_m / d) (+ heading_margin_rad) of its azimuth, d its horizontal distance, are the
+  ones that bring the vehicle centre within vehicle_radius_m of it. This is the margin for the vehicle's
+  size, and it grows as an obstacle comes closer, as a fixed angle cannot. Only points that matter now
+  count: within trigger_range_m horizontally and vertical_band_m of the vehicle's altitude. A run that
+  crosses azimuth +-pi is one region (bins are circular).
+- "Ort. of 1st & end point in r": the paper takes the bearings of a region's first and last points,
+  which depend on the order of the points; here the region's edges are its bins' outer edges.
+- Inside a region (edges included): -alpha_10 * |v|, alpha_10 = 9.0 ("Simulation setup"), |v| the
+  full 3D speed as in the paper. The paper's test theta_s <= theta_v <= theta_l is never true for a
+  region that crosses +-pi (there theta_s > theta_l); here the test is on the circle.
+- Otherwise, the angular clearance: the smallest angle, on the circle, from theta_v to any region edge.
+  The paper takes max over regions of per-region distances, which is a bug: a heading 1 deg off one
+  obstacle's edge would score the 170 deg of another obstacle behind it, and adding an obstacle could
+  only raise the score. What makes a heading safe is its distance to the *nearest* obstacle, so min.
+  The paper's |theta_v - theta_s| is not wrapped either (up to 2 pi for headings near +-pi); here every
+  distance is on the circle, so the clearance is in [0, pi].
+- No region: pi, the largest clearance there is. (The paper returns 0 there, which as a reward ranks
+  open space below flying past an obstacle.)
+
+Like Algorithm 1 this is planar: vertical motion is not judged (the vertical band only picks the points
+that count). A 3D variant, with elevation bins and the heading's elevation, is left out until a mission
+needs climbing avoidance.
+
+Pure: no clock, no I/O; the result depends only on the set of points, not their order or count.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+_TWO_PI = 2.0 * math.pi
+# Points closer than this horizontally are above or below the vehicle: no horizontal heading closes on
+# them, and their azimuth is undefined.
+_MIN_HORIZONTAL_M = 1e-3
+# Slack for float rounding in the on-the-edge tests, radians.
+_EDGE_EPS_RAD = 1e-9
+
+
+@dataclass(frozen=True)
+class HeuristicConfig:
+    """Parameters of the collision heuristic (Algorithm 1).
+
+    trigger_range_m: points within this horizontal distance of the vehicle can make a region, metres.
+    1.5 m: braking from the top speed (1.5 m/s at 2 m/s^2) takes 0.56 m; add the 0.25 m collision radius
+    and 0.51 m flown at top speed over the worst latency (a 0.3 s old scan, the staleness limit, plus one
+    0.04 s control period): 1.32 m, rounded up.
+    vertical_band_m: and within this of the vehicle's altitude (|down| <= band), metres. 0.5 m: twice
+    the collision radius, so that the ground, a ceiling or an obstacle the vehicle passes over or under
+    does not block every heading.
+    vehicle_radius_m: the collision cone's radius, metres: a point at horizontal distance d blocks the
+    headings within asin(vehicle_radius_m / d) of its bearing (all of a half-circle when d <= radius).
+    0.25 m, the project's collision distance.
+    heading_margin_rad: an extra angle added to every cone, radians; 0 by default, since the cone
+    already holds the vehicle's size and the bins round every region outwards by up to one bin.
+    n_azimuth_bins: bins around the circle; 180 (2 deg) keeps the outward rounding of region edges small.
+    min_speed_mps: below this horizontal speed the heading is undefined and the value is pi.
+    alpha_10: the penalty factor for heading into a region (the paper's alpha_10 = 9.0).
+    """
+
+    trigger_range_m: float = 1.5
+    vertical_band_m: float = 0.5
+    vehicle_radius_m: float = 0.25
+    heading_margin_rad: float = 0.0
+    n_azimuth_bins: int = 180
+    min_speed_mps: float = 0.05
+    alpha_10: float = 9.0
+
+    def __post_init__(self) -> None:
+        for name in ("trigger_range_m", "vertical_band_m", "alpha_10"):
+            value = getattr(self, name)
+            if not (value > 0.0 and math.isfinite(value)):
+                raise ValueError(f"HeuristicConfig: {name} must be positive and finite, got {value}")
+        for name in ("vehicle_radius_m", "heading_margin_rad", "min_speed_mps"):
+            value = getattr(self, name)
+            if not (value >= 0.0 and math.isfinite(value)):
+                raise ValueError(f"HeuristicConfig: {name} must be non-negative and finite, got {value}")
+        if self.n_azimuth_bins < 2:
+            raise ValueError(f"HeuristicConfig: n_azimuth_bins must be at least 2, got {self.n_azimuth_bins}")
+
+
+@dataclass(frozen=True)
+class Region:
+    """A run of blocked headings, radians, NED azimuth (0 north, +pi/2 east).
+
+    It starts at start_rad, in [-pi, pi), and runs with increasing azimuth (clockwise seen from above,
+    north towards east) for width_rad, in (0, 2 pi], to end_rad, in (-pi, pi]. end_rad < start_rad when
+    the region crosses +-pi (due south). width_rad = 2 pi is the whole circle.
+    """
+
+    start_rad: float
+    end_rad: float
+    width_rad: float
+
+    def contains(self, azimuth_rad: float) -> bool:
+        """Whether a heading (radians, any wrap) is in the region, edges included."""
+        offset_rad = (azimuth_rad - self.start_rad) % _TWO_PI
+        return offset_rad <= self.width_rad + _EDGE_EPS_RAD or offset_rad >= _TWO_PI - _EDGE_EPS_RAD
+
+    def clearance_rad(self, azimuth_rad: float) -> float:
+        """The angle on the circle from a heading outside the region to its nearer edge, in [0, pi]."""
+        past_end = (azimuth_rad - self.end_rad) % _TWO_PI
+        before_start = (self.start_rad - azimuth_rad) % _TWO_PI
+        return min(past_end, before_start, math.pi)
+
+
+@dataclass(frozen=True)
+class HeuristicResult:
+    """The heuristic's verdict on one state.
+
+    value: -alpha_10 * |v| (m/s scaled) when the heading is in a region; otherwise the angular clearance
+    in radians, [0, pi]; pi when there is no region or the vehicle is slower than min_speed_mps.
+    blocked: the heading is in a region (value < 0, the state is in S_col).
+    heading_rad: theta_v = atan2(v_east, v_north), radians; None when the vehicle is too slow for one.
+    regions: the blocked runs of headings, sorted by start_rad.
+    """
+
+    value: float
+    blocked: bool
+    heading_rad: float | None
+    regions: tuple[Region, ...]
+
+
+def obstacle_regions(points_level: np.ndarray, config: HeuristicConfig | None = None) -> tuple[Region, ...]:
+    """The regions of blocked headings (Algorithm 1's calculate_regions) from a level-frame cloud.
+
+    points_level: (M, 3), metres, level frame (NED axes, origin at the vehicle), e.g.
+    `preprocess(...).points`; non-finite rows are ignored. Returns the regions sorted by start_rad;
+    an empty tuple when no point is within the trigger range and the vertical band.
+    """
+    config = config or HeuristicConfig()
+    points = np.asarray(points_level, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"obstacle_regions: points_level must have shape (M, 3), got {points.shape}")
+    points = points[np.all(np.isfinite(points), axis=1)]
+    north, east, down = points[:, 0], points[:, 1], points[:, 2]
+    horizontal_m = np.sqrt(north * north + east * east)
+    near = (
+        (horizontal_m <= config.trigger_range_m)
+        & (np.abs(down) <= config.vertical_band_m)
+        & (horizontal_m >= _MIN_HORIZONTAL_M)
+    )
+    if not np.any(near):
+        return ()
+    bearing_rad = np.arctan2(east[near], north[near])
+    cone_half_rad = np.arcsin(np.minimum(1.0, config.vehicle_radius_m / horizontal_m[near]))
+    cone_half_rad = cone_half_rad + config.heading_margin_rad
+
+    n = config.n_azimuth_bins
+    bin_width_rad = _TWO_PI / n
+    # Bin j (centre -pi + (j + 1/2) w) is occupied when its closed interval meets a point's closed cone,
+    # i.e. when its centre is within (half-angle + w/2) of the bearing on the circle. In units of bins:
+    # j in [ceil(centre_index - reach_bins), floor(centre_index + reach_bins)], modulo n.
+    centre_index = (bearing_rad + math.pi) / bin_width_rad - 0.5
+    # _EDGE_EPS_RAD: a cone whose edge falls on a bin's edge occupies that bin whatever the rounding.
+    reach_bins = (cone_half_rad + 0.5 * bin_width_rad + _EDGE_EPS_RAD) / bin_width_rad
+    first = np.ceil(centre_index - reach_bins).astype(np.int64)
+    last = np.floor(centre_index + reach_bins).astype(np.int64)
+    if np.any(last - first + 1 >= n):
+        return _runs(np.ones(n, dtype=bool), bin_width_rad)
+    # Each cone spans fewer than n bins, and first >= -n, last < 2n: mark the spans on three copies of
+    # the circle with a difference array, then fold the copies together.
+    marks = np.bincount(first + n, minlength=3 * n + 1) - np.bincount(last + n + 1, minlength=3 * n + 1)
+    covered = np.cumsum(marks)[: 3 * n].reshape(3, n).sum(axis=0)
+    occupied = covered > 0
+    return _runs(occupied, bin_width_rad)
+
+
+def heading_heuristic(
+    regions: tuple[Region, ...], velocity_ned: ArrayLike, config: HeuristicConfig | None = None
+) -> HeuristicResult:
+    """Algorithm 1's value for a velocity against given regions (see the module's notes).
+
+    velocity_ned: (3,) m/s. Splitting this from `obstacle_regions` lets the switch's look-ahead try many
+    velocities against one cloud. Raises ValueError on a non-finite velocity.
+    """
+    config = config or HeuristicConfig()
+    velocity = np.asarray(velocity_ned, dtype=np.float64)
+    if velocity.shape != (3,) or not np.all(np.isfinite(velocity)):
+        raise ValueError(f"heading_heuristic: velocity_ned must be 3 finite numbers (m/s), got {velocity_ned}")
+    v_north, v_east = float(velocity[0]), float(velocity[1])
+    if math.hypot(v_north, v_east) < config.min_speed_mps:
+        return HeuristicResult(value=math.pi, blocked=False, heading_rad=None, regions=regions)
+    heading_rad = math.atan2(v_east, v_north)
+    if any(region.contains(heading_rad) for region in regions):
+        speed_mps = float(np.linalg.norm(velocity))
+        return HeuristicResult(
+            value=-config.alpha_10 * speed_mps, blocked=True, heading_rad=heading_rad, regions=regions
+        )
+    # min, not the paper's max: the nearest obstacle edge is what limits the heading (module notes).
+    clearance_rad = min((region.clearance_rad(heading_rad) for region in regions), default=math.pi)
+    return HeuristicResult(value=clearance_rad, blocked=False, heading_rad=heading_rad, regions=regions)
+
+
+def collision_heuristic(
+    points_level: np.ndarray, velocity_ned: ArrayLike, config: HeuristicConfig | None = None
+) -> HeuristicResult:
+    """Algorithm 1 (collision heuristic) on a level-frame cloud and the vehicle's velocity.
+
+    points_level: (M, 3), metres, level frame (origin at the vehicle); velocity_ned: (3,) m/s.
+    Same as `heading_heuristic(obstacle_regions(points_level, config), velocity_ned, config)`.
+    """
+    config = config or HeuristicConfig()
+    return heading_heuristic(obstacle_regions(points_level, config), velocity_ned, config)
+
+
+def in_collision_set(heuristic: HeuristicResult | float) -> bool:
+    """Whether a state is in the collision trigger set S_col: its heuristic value is negative ("Mechanism")."""
+    value = heuristic.value if isinstance(heuristic, HeuristicResult) else float(heuristic)
+    return value < 0.0
+
+
+def _runs(occupied: np.ndarray, bin_width_rad: float) -> tuple[Region, ...]:
+    """Contiguous runs of True in a circular boolean array (n,) of bins, bin 0 starting at -pi."""
+    n = occupied.shape[0]
+    if not np.any(occupied):
+        return ()
+    if np.all(occupied):
+        return (Region(start_rad=-math.pi, end_rad=math.pi, width_rad=_TWO_PI),)
+    # Start the scan at a free bin, so that no run is cut in two at the array's ends (the +-pi seam).
+    first_free = int(np.argmin(occupied))
+    rolled = np.roll(occupied, -first_free).astype(np.int8)
+    step = np.diff(np.concatenate(([0], rolled, [0])))
+    starts, ends = np.flatnonzero(step == 1), np.flatnonzero(step == -1)
+    regions = []
+    for start, end in zip(starts, ends, strict=True):
+        start_rad = -math.pi + ((int(start) + first_free) % n) * bin_width_rad
+        width_rad = (int(end) - int(start)) * bin_width_rad
+        end_rad = start_rad + width_rad
+        end_rad = end_rad - _TWO_PI if end_rad > math.pi + _EDGE_EPS_RAD else end_rad
+        regions.append(Region(start_rad=start_rad, end_rad=end_rad, width_rad=width_rad))
+    return tuple(sorted(regions, key=lambda region: region.start_rad))

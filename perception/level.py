@@ -1,0 +1,236 @@
+"""A LiDAR scan to the level frame: rotated, motion-compensated, cleaned, cropped and voxel-downsampled.
+
+The level frame is world-aligned and centred on the vehicle: its axes are NED (x north, y east, z down)
+and its origin is the vehicle's position *now*. Everything downstream (the policy encoding, the collision
+heuristic of Algorithm 1) reads points in this frame, so that a bearing in it is a bearing in NED.
+
+Pure: no clock, no I/O. The same inputs always give the same bits, whatever the order of the points and
+however many times a point is repeated in the scan.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from flight.frames import quat_wxyz_to_matrix
+from perception.cloud import Cloud
+
+# Points are rounded to this grid (metres) before voxelising. On integers, the voxel of a point is an
+# exact floor division and a voxel's centroid an exact sum, so the result cannot depend on the order in
+# which the points arrive (floating-point sums do: Open3D's centroids change in the last bits when the
+# input is permuted). 0.1 mm is far below a LiDAR's range noise (about 1 cm) and the 8 cm voxel.
+_QUANTUM_M = 1e-4
+# Each axis of a quantised point is packed into 21 bits of one int64 key (3 x 21 = 63 bits), offset to be
+# non-negative: that holds coordinates within +-2^20 quanta, about +-104 m.
+_AXIS_BITS = 21
+_AXIS_OFFSET = 1 << (_AXIS_BITS - 1)
+_MAX_RANGE_LIMIT_M = (_AXIS_OFFSET - 1) * _QUANTUM_M
+
+
+@dataclass(frozen=True)
+class LevelConfig:
+    """How a scan is cleaned. Defaults are the paper's LiDAR ("Simulation setup").
+
+    min_range_m, max_range_m: points are kept when their distance from the vehicle (after motion
+    compensation) is within [min_range_m, max_range_m], metres; the paper's sensor sees 0.12 to 4 m.
+    voxel_size_m: edge of the cubic voxels, metres (the paper's 0.08 m). The voxel grid is anchored at the
+    vehicle (the level frame's origin), so it does not depend on which points happen to be in the scan.
+    """
+
+    min_range_m: float = 0.12
+    max_range_m: float = 4.0
+    voxel_size_m: float = 0.08
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.min_range_m < self.max_range_m <= _MAX_RANGE_LIMIT_M):
+            raise ValueError(
+                f"LevelConfig: need 0 <= min_range_m < max_range_m <= {_MAX_RANGE_LIMIT_M:.1f}, "
+                f"got min_range_m={self.min_range_m}, max_range_m={self.max_range_m}"
+            )
+        if not (self.voxel_size_m >= 10 * _QUANTUM_M and np.isfinite(self.voxel_size_m)):
+            raise ValueError(f"LevelConfig: voxel_size_m must be at least {10 * _QUANTUM_M} m, got {self.voxel_size_m}")
+
+
+@dataclass(frozen=True)
+class LevelCloud:
+    """A scan in the level frame, ready for the encoding and the heuristic.
+
+    points: (M, 3) float32, metres, level frame (NED axes, origin at the vehicle now): one point per
+    occupied voxel, the centroid of the distinct in-range points in it, sorted by voxel index (north,
+    then east, then down). M may be 0.
+    raw_count: rows in the scan as received (N).
+    dropped_nonfinite: rows dropped because a coordinate was NaN or infinite; such values never reach
+    `points`.
+    in_range_count: finite rows within the range bounds, before de-duplication and downsampling.
+    age_s: how old the scan was at now_s, seconds, clamped at 0 (see `preprocess`).
+    """
+
+    points: np.ndarray
+    raw_count: int
+    dropped_nonfinite: int
+    in_range_count: int
+    age_s: float
+
+
+def sensor_to_level_transform(
+    quaternion_wxyz: ArrayLike,
+    velocity_ned: ArrayLike,
+    age_s: float,
+    mount_translation_m: ArrayLike,
+    mount_quaternion_wxyz: ArrayLike,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The affine map from the sensor frame to the level frame: p_level = A @ p_sensor + b.
+
+    A = R_body(q) @ R_mount, b = R_body(q) @ t_mount - velocity_ned * age_s. The last term is the motion
+    compensation: the scan was taken age_s ago and the vehicle has since moved by about velocity * age_s,
+    so an obstacle is that much closer (or further) now. Returns A (3, 3) and b (3,), float64.
+    """
+    rotation_body_to_ned = quat_wxyz_to_matrix(quaternion_wxyz)
+    rotation_sensor_to_body = quat_wxyz_to_matrix(mount_quaternion_wxyz)
+    a = rotation_body_to_ned @ rotation_sensor_to_body
+    b = rotation_body_to_ned @ np.asarray(mount_translation_m, dtype=float) - np.asarray(velocity_ned, float) * age_s
+    return a, b
+
+
+def preprocess(
+    cloud: Cloud,
+    quaternion_wxyz: ArrayLike,
+    velocity_ned: ArrayLike,
+    now_s: float,
+    config: LevelConfig | None = None,
+) -> LevelCloud:
+    """One scan to the level frame, cleaned, cropped and voxel-downsampled.
+
+    cloud: the scan, points (N, 3) in the sensor frame, metres.
+    quaternion_wxyz: body(FRD)-to-NED attitude (w, x, y, z) used to rotate the scan; normalised here.
+    The best value is the attitude at cloud.capture_time_s; the latest attitude is the usual stand-in,
+    wrong by the rotation since capture (at 30 deg/s and a 0.1 s old scan, 3 deg).
+    velocity_ned: (3,) m/s, the vehicle's velocity, taken as constant over the scan's age.
+    now_s: the decision time on the vehicle's clock, seconds (same clock as cloud.capture_time_s).
+    config: range bounds and voxel size; `LevelConfig()` when None.
+
+    The scan's age is now_s - capture_time_s. A negative age (a capture stamped after now: clock jitter
+    between the sensor driver and the autopilot) is clamped to 0, i.e. no compensation, rather than
+    extrapolating the vehicle backwards; the caller's staleness check sees the raw stamps.
+
+    Rows with a NaN or infinite coordinate are dropped and counted. Duplicate rows (equal after rounding
+    to 0.1 mm) count once, so that a repeated point cannot pull a voxel's centroid. The output is a
+    function of the *set* of points: permuting or duplicating rows gives the same bits.
+
+    Raises ValueError on a malformed scan (not (N, 3)), a malformed sensor mount, or non-finite attitude,
+    velocity or times: those are faults the caller must handle, not something to fly on.
+    """
+    config = config or LevelConfig()
+    points_sensor = np.asarray(cloud.points_sensor)
+    if points_sensor.ndim != 2 or points_sensor.shape[1] != 3:
+        raise ValueError(f"preprocess: cloud.points_sensor must have shape (N, 3), got {points_sensor.shape}")
+    quaternion = np.asarray(quaternion_wxyz, dtype=float)
+    velocity = np.asarray(velocity_ned, dtype=float)
+    if quaternion.shape != (4,) or not np.all(np.isfinite(quaternion)) or np.linalg.norm(quaternion) < 1e-9:
+        raise ValueError(f"preprocess: quaternion_wxyz must be 4 finite numbers, not all zero; got {quaternion_wxyz}")
+    if velocity.shape != (3,) or not np.all(np.isfinite(velocity)):
+        raise ValueError(f"preprocess: velocity_ned must be 3 finite numbers (m/s), got {velocity_ned}")
+    mount_translation = np.asarray(cloud.mount.translation_m, dtype=float)
+    mount_quaternion = np.asarray(cloud.mount.quaternion_wxyz, dtype=float)
+    if (
+        mount_translation.shape != (3,)
+        or mount_quaternion.shape != (4,)
+        or not np.all(np.isfinite(mount_translation))
+        or not np.all(np.isfinite(mount_quaternion))
+        or np.linalg.norm(mount_quaternion) < 1e-9
+    ):
+        raise ValueError(f"preprocess: malformed sensor mount {cloud.mount}")
+    if not (np.isfinite(now_s) and np.isfinite(cloud.capture_time_s)):
+        raise ValueError(f"preprocess: non-finite time: now_s={now_s}, capture_time_s={cloud.capture_time_s}")
+    age_s = max(0.0, float(now_s) - float(cloud.capture_time_s))
+
+    raw_count = int(points_sensor.shape[0])
+    finite = np.all(np.isfinite(points_sensor), axis=1)
+    points_sensor = points_sensor[finite].astype(np.float64)
+    dropped_nonfinite = raw_count - int(points_sensor.shape[0])
+
+    a, b = sensor_to_level_transform(quaternion, velocity, age_s, mount_translation, mount_quaternion)
+    points_level = _apply_affine_rowwise(a, b, points_sensor)
+
+    # Elementwise, like the transform: each row's range must not depend on where the row sits.
+    range_m = np.sqrt(points_level[:, 0] ** 2 + points_level[:, 1] ** 2 + points_level[:, 2] ** 2)
+    in_range = (range_m >= config.min_range_m) & (range_m <= config.max_range_m)
+    points_level = points_level[in_range]
+
+    return LevelCloud(
+        points=voxel_downsample(points_level, config.voxel_size_m),
+        raw_count=raw_count,
+        dropped_nonfinite=dropped_nonfinite,
+        in_range_count=int(points_level.shape[0]),
+        age_s=age_s,
+    )
+
+
+def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """Voxel-downsample finite points (N, 3), metres, within about +-104 m of the origin.
+
+    Voxels are cubes of edge voxel_size_m (rounded to 0.1 mm) on a grid anchored at the origin: a point p
+    is in voxel floor(p / voxel_size_m). Each occupied voxel gives the centroid of the distinct points in
+    it, after rounding them to 0.1 mm. Returns (M, 3) float32 sorted by voxel index (x, then y, then z).
+
+    This is the voxel filter of Open3D (`PointCloud.voxel_down_sample`, the paper's), done on integers.
+    Open3D's result depends on the input: its grid is anchored at the cloud's minimum corner, so one
+    far point moves every voxel; its centroids are floating-point sums whose last bits change when the
+    points are permuted; a duplicated point weighs twice. Replay needs the same bits from the same scan
+    however the driver ordered it, so this one has none of the three.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if points.shape[0] == 0:
+        return np.zeros((0, 3), dtype=np.float32)
+    if not np.all(np.isfinite(points)) or np.abs(points).max() > _MAX_RANGE_LIMIT_M:
+        raise ValueError(
+            f"voxel_downsample: points must be finite and within +-{_MAX_RANGE_LIMIT_M:.1f} m of the origin"
+        )
+    # On integers, -0.0 and 0.0 are the same point.
+    quantised = np.rint(points * (1.0 / _QUANTUM_M)).astype(np.int64)
+    # Sort and compare neighbours rather than np.unique: the same result, several times faster here.
+    point_keys = np.sort(_pack(quantised))
+    quantised = _unpack(point_keys[_first_of_runs(point_keys)])
+
+    voxel_quanta = round(voxel_size_m / _QUANTUM_M)
+    voxel_keys = _pack(np.floor_divide(quantised, voxel_quanta))
+    order = np.argsort(voxel_keys, kind="stable")
+    voxel_keys, quantised = voxel_keys[order], quantised[order]
+    starts = np.flatnonzero(_first_of_runs(voxel_keys))
+    count = np.diff(np.append(starts, voxel_keys.shape[0]))
+    # Integer sums: exact, so they cannot depend on the order the points are added in.
+    centroid = np.add.reduceat(quantised, starts, axis=0) / count[:, None] * _QUANTUM_M
+    return centroid.astype(np.float32)
+
+
+def _apply_affine_rowwise(a: np.ndarray, b: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """A @ p + b for each row p of points (N, 3), with elementwise arithmetic.
+
+    Not `points @ a.T`: a BLAS kernel may round a row differently depending on where it sits in the
+    array (blocked rows vs the tail), and then a permuted scan would not give the same bits.
+    """
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    return np.stack([a[i, 0] * x + a[i, 1] * y + a[i, 2] * z + b[i] for i in range(3)], axis=1)
+
+
+def _first_of_runs(sorted_keys: np.ndarray) -> np.ndarray:
+    """A mask (N,) of the entries of a sorted array (N >= 1) that differ from their predecessor."""
+    return np.concatenate(([True], sorted_keys[1:] != sorted_keys[:-1]))
+
+
+def _pack(index: np.ndarray) -> np.ndarray:
+    """Integer triples (N, 3), each within +-2^20, to one int64 key each; the keys sort like the triples
+    do lexicographically."""
+    shifted = index + _AXIS_OFFSET
+    return (shifted[:, 0] << (2 * _AXIS_BITS)) | (shifted[:, 1] << _AXIS_BITS) | shifted[:, 2]
+
+
+def _unpack(keys: np.ndarray) -> np.ndarray:
+    """The inverse of `_pack`: int64 keys (N,) to integer triples (N, 3)."""
+    mask = (1 << _AXIS_BITS) - 1
+    return (
+        np.stack([(keys >> (2 * _AXIS_BITS)) & mask, (keys >> _AXIS_BITS) & mask, keys & mask], axis=1) - _AXIS_OFFSET
+    )

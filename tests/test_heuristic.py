@@ -1,0 +1,211 @@
+"""The collision heuristic (Algorithm 1) on hand-built level-frame clouds: heading into an obstacle,
+away from it, across the +-pi seam, between two obstacles, and too slow to have a heading."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from flight.frames import euler_to_quat_wxyz
+from perception.cloud import Cloud
+from perception.heuristic import (
+    HeuristicConfig,
+    HeuristicResult,
+    Region,
+    collision_heuristic,
+    heading_heuristic,
+    in_collision_set,
+    obstacle_regions,
+)
+from perception.level import preprocess
+
+CONFIG = HeuristicConfig()
+BIN_RAD = 2.0 * math.pi / CONFIG.n_azimuth_bins  # regions are rounded outwards by up to one bin
+
+
+def post(bearing_deg: float, distance_m: float, down_m: float = 0.0) -> np.ndarray:
+    """A thin vertical post seen as one point, at a bearing (deg, from north towards east) and a
+    horizontal distance from the vehicle, in the level frame."""
+    bearing_rad = math.radians(bearing_deg)
+    return np.array([[distance_m * math.cos(bearing_rad), distance_m * math.sin(bearing_rad), down_m]])
+
+
+def cone_deg(distance_m: float) -> float:
+    """Half-angle of the collision cone of a point at distance_m, degrees."""
+    return math.degrees(math.asin(CONFIG.vehicle_radius_m / distance_m))
+
+
+def velocity(heading_deg: float, speed_mps: float, down_mps: float = 0.0) -> list[float]:
+    heading_rad = math.radians(heading_deg)
+    return [speed_mps * math.cos(heading_rad), speed_mps * math.sin(heading_rad), down_mps]
+
+
+def assert_clearance(result: HeuristicResult, expected_deg: float) -> None:
+    """The clearance is the exact one less the outward rounding of region edges (at most one bin)."""
+    assert not result.blocked and not in_collision_set(result)
+    assert math.radians(expected_deg) - BIN_RAD - 1e-9 <= result.value <= math.radians(expected_deg) + 1e-9
+
+
+def test_obstacle_ahead_is_in_the_collision_set_with_minus_alpha10_times_speed():
+    wall = np.array([[1.0, east, down] for east in np.linspace(-0.3, 0.3, 7) for down in (-0.2, 0.0, 0.2)])
+    result = collision_heuristic(wall, velocity(0.0, 1.2))
+    assert result.blocked and in_collision_set(result)
+    assert result.value == pytest.approx(-9.0 * 1.2)
+    assert result.heading_rad == pytest.approx(0.0)
+    # |v| is the full speed, as in the paper; the heading is the horizontal one.
+    assert collision_heuristic(wall, [1.2, 0.0, 0.5]).value == pytest.approx(-9.0 * 1.3)
+    # A heading off the centre but inside the cone is still blocked.
+    assert collision_heuristic(wall, velocity(25.0, 1.0)).blocked
+
+
+def test_obstacle_behind_gives_the_angular_clearance():
+    result = collision_heuristic(post(180.0, 1.0), velocity(0.0, 1.0))
+    assert_clearance(result, 180.0 - cone_deg(1.0))
+    assert len(result.regions) == 1
+
+
+def test_a_region_across_the_seam_is_one_region_and_blocks_south():
+    # Points on both sides of due south: bearings 175 and -175 deg.
+    points = np.concatenate([post(175.0, 1.0), post(-175.0, 1.0), post(180.0, 1.0)])
+    regions = obstacle_regions(points)
+    assert len(regions) == 1
+    (region,) = regions
+    assert region.end_rad < region.start_rad  # it crosses +-pi
+    assert region.contains(math.pi) and region.contains(-math.pi)
+    expected_half_deg = 5.0 + cone_deg(1.0)
+    assert math.radians(2 * expected_half_deg) <= region.width_rad <= math.radians(2 * expected_half_deg) + 2 * BIN_RAD
+    for heading_deg in (180.0, -179.0, 179.0, 170.0, -170.0):
+        result = heading_heuristic(regions, velocity(heading_deg, 1.0))
+        assert result.blocked and result.value == pytest.approx(-9.0), heading_deg
+    # atan2 gives +pi for (-1, +0) and -pi for (-1, -0): both are blocked.
+    assert collision_heuristic(points, [-1.0, 0.0, 0.0]).blocked
+    assert collision_heuristic(points, [-1.0, -0.0, 0.0]).blocked
+    # Heading north: the clearance goes round the shorter way, 180 - 5 - cone.
+    assert_clearance(collision_heuristic(points, velocity(0.0, 1.0)), 180.0 - expected_half_deg)
+
+
+def test_two_regions_clearance_is_the_distance_to_the_nearer():
+    points = np.concatenate([post(60.0, 1.0), post(-100.0, 1.0)])
+    result = collision_heuristic(points, velocity(0.0, 1.0))
+    assert len(result.regions) == 2
+    assert_clearance(result, 60.0 - cone_deg(1.0))
+    # The paper's max over regions would have said the far one (100 - cone): the heading is 45.5 deg
+    # from hitting the near post, whatever lies behind.
+    assert result.value < math.radians(100.0 - cone_deg(1.0)) - BIN_RAD
+    # The other gap runs from 60 deg through south to 260 (= -100) deg; heading 160 is in its middle,
+    # 100 deg from each post.
+    assert_clearance(collision_heuristic(points, velocity(160.0, 1.0)), 100.0 - cone_deg(1.0))
+
+
+def test_a_slow_vehicle_has_no_heading_and_is_not_in_the_collision_set():
+    points = post(0.0, 0.6)
+    result = collision_heuristic(points, [0.01, 0.02, 0.5])  # climbing, horizontally still
+    assert result.value == math.pi and not result.blocked and result.heading_rad is None
+    assert not in_collision_set(result)
+    assert len(result.regions) == 1  # the obstacle is still reported
+    assert collision_heuristic(points, [CONFIG.min_speed_mps, 0.0, 0.0]).blocked
+
+
+def test_no_obstacle_gives_pi():
+    for points in (np.zeros((0, 3)), post(0.0, 1.6), post(0.0, 1.0, down_m=0.6), post(0.0, 1.0, down_m=-0.6)):
+        result = collision_heuristic(points, velocity(0.0, 1.0))
+        assert result.value == math.pi and result.regions == () and not result.blocked
+
+
+def test_the_cone_widens_as_an_obstacle_comes_closer():
+    # 25 deg off the bearing: blocked at 0.5 m (cone 30 deg), clear at 1.4 m (cone 10.3 deg).
+    assert collision_heuristic(post(0.0, 0.5), velocity(25.0, 1.0)).blocked
+    assert_clearance(collision_heuristic(post(0.0, 1.4), velocity(25.0, 1.0)), 25.0 - cone_deg(1.4))
+    # Within the vehicle radius, a half-circle is blocked; heading straight away is not.
+    close = post(90.0, 0.2)
+    assert collision_heuristic(close, velocity(5.0, 1.0)).blocked
+    assert_clearance(collision_heuristic(close, velocity(-90.0, 1.0)), 90.0)
+
+
+def test_heading_margin_widens_every_region():
+    clear = collision_heuristic(post(0.0, 1.0), velocity(20.0, 1.0))
+    assert_clearance(clear, 20.0 - cone_deg(1.0))
+    margin = HeuristicConfig(heading_margin_rad=math.radians(6.0))
+    assert collision_heuristic(post(0.0, 1.0), velocity(20.0, 1.0), margin).blocked
+
+
+def test_surrounded_every_heading_is_blocked():
+    ring = np.concatenate([post(bearing, 0.6) for bearing in range(0, 360, 15)])
+    (region,) = obstacle_regions(ring)
+    assert region.width_rad == pytest.approx(2.0 * math.pi)
+    for heading_deg in range(-180, 180, 7):
+        assert collision_heuristic(ring, velocity(heading_deg, 0.5)).value == pytest.approx(-4.5)
+
+
+def test_region_edges_are_inclusive():
+    region = Region(start_rad=0.2, end_rad=0.5, width_rad=0.3)
+    assert region.contains(0.2) and region.contains(0.5) and region.contains(0.2 + 2.0 * math.pi)
+    assert not region.contains(0.19) and not region.contains(0.51)
+    assert region.clearance_rad(0.6) == pytest.approx(0.1)
+    assert region.clearance_rad(0.1) == pytest.approx(0.1)
+    assert in_collision_set(-0.1) and not in_collision_set(0.0)
+
+
+def test_from_a_sensor_frame_cloud_of_a_vehicle_facing_east():
+    # A post 1 m in front of the sensor, vehicle yawed 90 deg: the post is east. Flying east is blocked;
+    # flying north clears it by 90 deg less the cone.
+    scan = np.array([[1.0, 0.0, dz] for dz in (-0.3, -0.1, 0.1, 0.3)] + [[np.nan] * 3], dtype=np.float32)
+    level = preprocess(Cloud(scan, capture_time_s=1.0), euler_to_quat_wxyz(0.0, 0.0, math.pi / 2), [0, 1, 0], 1.0)
+    assert collision_heuristic(level.points, [0.0, 1.0, 0.0]).blocked
+    assert_clearance(collision_heuristic(level.points, [1.0, 0.0, 0.0]), 90.0 - cone_deg(1.0))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    rows=st.lists(st.tuples(*[st.floats(-2.0, 2.0, width=32) for _ in range(3)]), min_size=1, max_size=60),
+    seed=st.integers(0, 2**32 - 1),
+    heading_rad=st.floats(-math.pi, math.pi),
+)
+def test_heuristic_depends_on_the_set_of_points_only(rows, seed, heading_rad):
+    rng = np.random.default_rng(seed)
+    points = np.array(rows, dtype=np.float32)
+    shuffled = np.concatenate([points, points[rng.integers(0, len(points), size=len(points))]])
+    shuffled = shuffled[rng.permutation(len(shuffled))]
+    v = [math.cos(heading_rad), math.sin(heading_rad), 0.0]
+    first, second = collision_heuristic(points, v), collision_heuristic(shuffled, v)
+    assert first == second
+    # Either blocked at -alpha_10 |v|, or a clearance on the circle.
+    if first.blocked:
+        assert first.value == pytest.approx(-9.0)
+    else:
+        assert 0.0 <= first.value <= math.pi
+    for region in first.regions:
+        assert -math.pi <= region.start_rad < math.pi and -math.pi < region.end_rad <= math.pi + 1e-9
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    rows=st.lists(st.tuples(*[st.floats(-1.6, 1.6) for _ in range(2)]), min_size=1, max_size=40),
+    margin_deg=st.sampled_from([0.0, 3.0]),
+)
+def test_regions_match_the_bins_a_cone_touches_by_brute_force(rows, margin_deg):
+    config = HeuristicConfig(heading_margin_rad=math.radians(margin_deg))
+    points = np.array([[north, east, 0.0] for north, east in rows])
+    regions = obstacle_regions(points, config)
+    blocked_bins, ambiguous_bins = set(), set()
+    for north, east in rows:
+        distance_m = math.hypot(north, east)
+        if not (1e-3 <= distance_m <= config.trigger_range_m):
+            continue
+        bearing = math.atan2(east, north)
+        half = math.asin(min(1.0, config.vehicle_radius_m / distance_m)) + config.heading_margin_rad
+        for j in range(config.n_azimuth_bins):
+            centre = -math.pi + (j + 0.5) * BIN_RAD
+            offset = abs((centre - bearing + math.pi) % (2 * math.pi) - math.pi)
+            if offset <= half + BIN_RAD / 2:
+                blocked_bins.add(j)
+            if abs(offset - (half + BIN_RAD / 2)) < 1e-7:
+                ambiguous_bins.add(j)  # the cone's edge is on the bin's edge: either answer is rounding
+    # A bin is blocked exactly when its centre lies in a region.
+    for j in set(range(config.n_azimuth_bins)) - ambiguous_bins:
+        centre = -math.pi + (j + 0.5) * BIN_RAD
+        assert any(region.contains(centre) for region in regions) == (j in blocked_bins), j
