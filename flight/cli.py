@@ -51,6 +51,20 @@ def _cmd_check(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_sitl(args: argparse.Namespace) -> int:
+    from flight.mission import load_mission
+
+    mission = load_mission(args.mission)
+    from sitl.runner import config_from_args, run_sitl
+
+    try:
+        config = config_from_args(args)
+    except ValueError as exc:
+        print(f"dualtrack sitl: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    return run_sitl(mission, config)
+
+
 def _summary(mission, world, reference) -> str:
     import numpy as np
 
@@ -77,6 +91,23 @@ def build_parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check", help="validate mission files and print a summary of each")
     check.add_argument("missions", nargs="+", help="mission files (YAML)")
     check.set_defaults(func=_cmd_check)
+    sitl = sub.add_parser("sitl", help="the simulated PX4 vehicle, in real time, over MAVLink (until stopped)")
+    sitl.add_argument("mission", help="mission file (YAML): the world, the start and the sensor")
+    sitl.add_argument("--mavlink", default="udpout://127.0.0.1:14540", help="MAVLink address (default %(default)s)")
+    sitl.add_argument("--cloud", default="udpout://127.0.0.1:15000", help="LiDAR stream address (default %(default)s)")
+    sitl.add_argument(
+        "--fdm", choices=("jsbsim", "simple"), default="jsbsim", help="vehicle model (default %(default)s)"
+    )
+    sitl.add_argument("--log", metavar="DIR", help="write the ground truth (state, clearance, events) to DIR")
+    sitl.add_argument("--seed", type=int, default=0, help="seed of sensor noise and link faults")
+    faults = sitl.add_argument_group("faults")
+    faults.add_argument("--mavlink-loss", type=float, default=0.0, metavar="P", help="drop MAVLink datagrams, 0..1")
+    faults.add_argument("--mavlink-delay-ms", type=float, default=0.0, metavar="D", help="delay MAVLink datagrams")
+    faults.add_argument("--cloud-loss", type=float, default=0.0, metavar="P", help="drop cloud datagrams, 0..1")
+    faults.add_argument("--cloud-delay-ms", type=float, default=0.0, metavar="D", help="delay cloud datagrams")
+    faults.add_argument("--wind-mps", metavar="N,E,D", help="steady wind, m/s (NED)")
+    faults.add_argument("--gusts", action="store_true", help="turbulence on")
+    sitl.set_defaults(func=_cmd_sitl)
     return parser
 
 

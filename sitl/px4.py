@@ -9,6 +9,7 @@ messages that arrived and the simulation time, and sends what it queues.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from collections.abc import Callable
@@ -187,6 +188,7 @@ class Px4:
         self._rtl_phase = "climb"
         self._offboard: OffboardSetpoint | None = None
         self._armed_at_s = 0.0
+        self._mode_since_s = 0.0
         self._took_off = False
         self._landed_since_s: float | None = None
         self._intervals_s = {msg_id: 1.0 / hz for msg_id, hz in DEFAULT_STREAMS_HZ.items()}
@@ -338,6 +340,7 @@ class Px4:
 
     def _enter(self, mode: Mode, why: str = "") -> None:
         self.mode = mode
+        self._mode_since_s = self._now_s
         self._hold_ned = self.state.position_ned.copy()
         if mode == Mode.RTL:
             self._rtl_phase = "climb"
@@ -476,7 +479,8 @@ class Px4:
     def step(self, now_s: float, dt_s: float) -> VehicleState:
         """Advance commander, navigator and the vehicle by dt_s; returns the new true state."""
         self._now_s = now_s
-        if self.crashed:
+        if self.crashed:  # the wreck lies where it hit; time goes on
+            self.state = dataclasses.replace(self.state, t_s=now_s)
             return self.state
         self._failsafes()
         setpoint = self._navigator_setpoint()
@@ -508,17 +512,21 @@ class Px4:
         if not self.armed:
             return None
         s = self.state
-        p = self.params
         if self.mode == Mode.OFFBOARD and self._offboard is not None:
             o = self._offboard
             return Setpoint(o.position_ned, o.velocity_ned, o.yaw_rad, o.yaw_rate_rad_s)
         if self.mode == Mode.TAKEOFF and self._takeoff_target_ned is not None:
-            target = self._takeoff_target_ned
-            if s.position_ned[2] - target[2] < 0.1:
+            # The setpoint climbs at MPC_TKO_SPEED from where the take-off began; the position loop
+            # follows it and settles on the target.
+            target = self._takeoff_target_ned.copy()
+            if abs(s.position_ned[2] - target[2]) < 0.1:
                 self._enter(Mode.LOITER, "take-off done")
-                return Setpoint(position_ned=target.copy())
-            climb = min(p["MPC_TKO_SPEED"], p["MPC_Z_VEL_MAX_UP"])
-            return Setpoint(position_ned=target.copy(), velocity_ned=np.array([0.0, 0.0, -climb]))
+                self._hold_ned = target  # hold the take-off altitude, not where the climb was
+                return Setpoint(position_ned=target)
+            climbed = self.params["MPC_TKO_SPEED"] * (self._now_s - self._mode_since_s)
+            ramp = target.copy()
+            ramp[2] = max(target[2], self._hold_ned[2] - climbed)
+            return Setpoint(position_ned=ramp)
         if self.mode == Mode.LAND:
             return self._descend_setpoint(self._hold_ned)
         if self.mode == Mode.RTL:

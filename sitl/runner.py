@@ -79,7 +79,6 @@ class Simulator:
         self.dt_s = 1.0 / (config.physics_hz or (250.0 if config.fdm == "jsbsim" else 100.0))
         self.mav_link = UdpEndpoint(parse_udp_url(config.mavlink_url), config.mavlink_faults, seed=config.seed)
         self.cloud_link = UdpEndpoint(parse_udp_url(config.cloud_url), config.cloud_faults, seed=config.seed + 1)
-        self._parsers: dict[tuple[str, int], mavlink.MAVLink] = {}
         self.garbage_datagrams = 0
         self.rejected_messages = 0
         self._stop = threading.Event()
@@ -106,18 +105,18 @@ class Simulator:
     def stop(self) -> None:
         self._stop.set()
 
-    def _parser(self, addr) -> mavlink.MAVLink:
-        parser = self._parsers.get(addr)
-        if parser is None:
-            parser = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-            parser.robust_parsing = True
-            self._parsers[addr] = parser
-        return parser
+    @staticmethod
+    def _parse(data: bytes) -> list:
+        """The messages of one datagram. A UDP datagram holds whole messages, so each gets a fresh parser:
+        garbage in one datagram can never swallow the next one's message."""
+        parser = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        parser.robust_parsing = True
+        return parser.parse_buffer(data) or []
 
     def _receive(self) -> None:
         for data, addr in self.mav_link.poll():
             try:
-                messages = self._parser(addr).parse_buffer(data) or []
+                messages = self._parse(data)
             except Exception:  # pymavlink raises on some garbage even when robust: drop it, count it
                 self.garbage_datagrams += 1
                 continue
@@ -152,9 +151,12 @@ class Simulator:
             float(self.world.clearance(px4.state.position_ned, self.t_s)) if self.world.has_obstacles else math.inf
         )
         self.truth.row(px4.state, clearance, px4.armed, px4.mode.label, int(px4.landed), px4.crashed)
-        for event in px4.events[self._logged_events :]:
+        self._log_events()
+
+    def _log_events(self) -> None:
+        for event in self.px4.events[self._logged_events :]:
             self.truth.event(event.t_s, event.kind, event.text)
-        self._logged_events = len(px4.events)
+        self._logged_events = len(self.px4.events)
 
     def run(self, duration_s: float | None = None) -> None:
         """Run in real time until stop() (or for duration_s of simulated time)."""
@@ -188,7 +190,7 @@ class Simulator:
 
     def close(self) -> None:
         if self.truth is not None:
-            self._log()
+            self._log_events()
             self.truth.close()
             self.truth = None
         self.mav_link.close()

@@ -1,0 +1,116 @@
+"""Test harness for the SITL: a simulator on free loopback ports, and a small raw MAVLink 2 client."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from flight.mission import load_mission
+from sitl.runner import Simulator, SitlConfig
+from tests.conftest import MISSIONS_DIR
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class RunningSitl:
+    sim: Simulator
+    thread: threading.Thread
+    mavlink_port: int
+    cloud_port: int
+
+    def stop(self) -> None:
+        self.sim.stop()
+        self.thread.join(10)
+
+
+def start_sitl(mission: str = "curriculum_trt_lines", fdm: str = "simple", **config) -> RunningSitl:
+    """A simulator in a thread, sending MAVLink to 127.0.0.1:<free port> and the cloud to another."""
+    mavlink_port, cloud_port = free_udp_port(), free_udp_port()
+    sim = Simulator(
+        load_mission(MISSIONS_DIR / f"{mission}.yaml"),
+        SitlConfig(
+            mavlink_url=f"udpout://127.0.0.1:{mavlink_port}",
+            cloud_url=f"udpout://127.0.0.1:{cloud_port}",
+            fdm=fdm,
+            **config,
+        ),
+    )
+    thread = threading.Thread(target=sim.run, name="sitl", daemon=True)
+    thread.start()
+    return RunningSitl(sim, thread, mavlink_port, cloud_port)
+
+
+class MavClient:
+    """A ground station in a few lines: listens on a port, answers whoever sends (the vehicle)."""
+
+    def __init__(self, port: int, system_id: int = 245, component_id: int = 190):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.05)
+        self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.mav.robust_parsing = True
+        self.vehicle: tuple[str, int] | None = None
+        self.received: list[tuple[float, mavlink.MAVLink_message]] = []
+
+    def pump(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self._recv_once()
+
+    def _recv_once(self) -> None:
+        try:
+            data, addr = self.sock.recvfrom(65535)
+        except TimeoutError:
+            return
+        self.vehicle = addr
+        for msg in self.mav.parse_buffer(data) or []:
+            self.received.append((time.monotonic(), msg))
+
+    def wait_for(
+        self, predicate: Callable[[mavlink.MAVLink_message], bool], timeout_s: float = 5.0, since: float | None = None
+    ):
+        """The first message (received after `since`) that satisfies the predicate, or None."""
+        since = time.monotonic() if since is None else since
+        end = time.monotonic() + timeout_s
+        while True:
+            for t, msg in self.received:
+                if t >= since and predicate(msg):
+                    return msg
+            if time.monotonic() > end:
+                return None
+            self._recv_once()
+
+    def send(self, msg: mavlink.MAVLink_message) -> None:
+        assert self.vehicle is not None, "no vehicle heard yet"
+        self.sock.sendto(msg.pack(self.mav), self.vehicle)
+
+    def send_raw(self, data: bytes) -> None:
+        assert self.vehicle is not None
+        self.sock.sendto(data, self.vehicle)
+
+    def command(self, command: int, *params: float, timeout_s: float = 2.0):
+        """Send COMMAND_LONG; return (COMMAND_ACK or None, seconds until it came)."""
+        p = list(params) + [0.0] * (7 - len(params))
+        sent = time.monotonic()
+        self.send(self.mav.command_long_encode(1, 1, command, 0, *p))
+        ack = self.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, timeout_s, since=sent)
+        return ack, (time.monotonic() - sent)
+
+    def setpoint_velocity(self, vn: float, ve: float, vd: float, frame: int = mavlink.MAV_FRAME_LOCAL_NED) -> None:
+        mask = 0b0000_1101_1100_0111  # velocity only: ignore position, acceleration, yaw and yaw rate
+        self.send(
+            self.mav.set_position_target_local_ned_encode(0, 1, 1, frame, mask, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0)
+        )
+
+    def close(self) -> None:
+        self.sock.close()
