@@ -112,3 +112,25 @@ async def test_offboard_needs_a_setpoint_and_params_round_trip(sitl):
         assert not math.isnan(next(p.value for p in all_params.float_params if p.name == "COM_OF_LOSS_T"))
     finally:
         mavsdk.destroy()
+
+
+async def test_offboard_loss_failsafe_when_the_client_dies(sitl):
+    """A flight process that dies mid-offboard stops MAVSDK's setpoint stream: PX4's failsafe takes over."""
+    mavsdk, system = await connect(sitl.mavlink_port)
+    telemetry, action, offboard = TelemetryAsync(system), ActionAsync(system), OffboardAsync(system)
+    assert await first(telemetry.subscribe_health_all_ok(), bool, 10.0)
+    await action.arm()
+    await action.takeoff()
+    await first(telemetry.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 20.0)
+    await offboard.set_velocity_ned(VelocityNedYaw(0.3, 0.0, 0.0, 0.0))
+    await offboard.start()
+    await first(telemetry.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD, 3.0)
+    mavsdk.destroy()  # the client is gone: no more setpoints
+    for _ in range(40):
+        await asyncio.sleep(0.1)
+        if sitl.sim.px4.mode != sitl.sim.px4.mode.OFFBOARD:
+            break
+    failsafes = [e for e in sitl.sim.px4.events if e.kind == "failsafe"]
+    assert failsafes and "offboard signal lost" in failsafes[-1].text
+    assert sitl.sim.px4.mode.label == "POSCTL"  # COM_OBL_RC_ACT = 0: position mode, holding
+    assert sitl.sim.px4.armed and not sitl.sim.px4.crashed
