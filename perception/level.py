@@ -191,14 +191,26 @@ def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
         )
     # On integers, -0.0 and 0.0 are the same point.
     quantised = np.rint(points * (1.0 / _QUANTUM_M)).astype(np.int64)
-    # Sort and compare neighbours rather than np.unique: the same result, several times faster here.
-    point_keys = np.sort(_pack(quantised))
-    quantised = _unpack(point_keys[_first_of_runs(point_keys)])
-
     voxel_quanta = round(voxel_size_m / _QUANTUM_M)
-    voxel_keys = _pack(np.floor_divide(quantised, voxel_quanta))
-    order = np.argsort(voxel_keys, kind="stable")
-    voxel_keys, quantised = voxel_keys[order], quantised[order]
+    voxels = np.floor_divide(quantised, voxel_quanta)
+    residual = quantised - voxels * voxel_quanta  # in [0, voxel_quanta)
+    residual_bits = max(1, int(voxel_quanta - 1).bit_length())
+    voxel_bits = (63 - 3 * residual_bits) // 3
+    if 3 * residual_bits <= 33 and np.abs(voxels).max() < (1 << (voxel_bits - 1)) - 1:
+        # One sort of one key per point: the voxel index in the high bits, the point's offset in its
+        # voxel in the low ones. Sorted keys group the voxels in index order and put equal points side
+        # by side, so that duplicates drop out of the same pass. (A LiDAR's few metres always fit.)
+        keys = np.sort(_pack_bits(voxels + (1 << (voxel_bits - 1)), voxel_bits, residual, residual_bits))
+        keys = keys[_first_of_runs(keys)]
+        voxel_keys = keys >> (3 * residual_bits)
+        quantised = _unpack_bits(keys, voxel_bits, residual_bits, voxel_quanta, 1 << (voxel_bits - 1))
+    else:
+        # Far points: sort and compare neighbours rather than np.unique (the same, several times faster).
+        point_keys = np.sort(_pack(quantised))
+        quantised = _unpack(point_keys[_first_of_runs(point_keys)])
+        voxel_keys = _pack(np.floor_divide(quantised, voxel_quanta))
+        order = np.argsort(voxel_keys, kind="stable")
+        voxel_keys, quantised = voxel_keys[order], quantised[order]
     starts = np.flatnonzero(_first_of_runs(voxel_keys))
     count = np.diff(np.append(starts, voxel_keys.shape[0]))
     # Integer sums: exact, so they cannot depend on the order the points are added in.
@@ -219,6 +231,26 @@ def _apply_affine_rowwise(a: np.ndarray, b: np.ndarray, points: np.ndarray) -> n
 def _first_of_runs(sorted_keys: np.ndarray) -> np.ndarray:
     """A mask (N,) of the entries of a sorted array (N >= 1) that differ from their predecessor."""
     return np.concatenate(([True], sorted_keys[1:] != sorted_keys[:-1]))
+
+
+def _pack_bits(voxels: np.ndarray, voxel_bits: int, residual: np.ndarray, residual_bits: int) -> np.ndarray:
+    """One int64 key per point: non-negative voxel indices (N, 3) above residuals (N, 3), x before y
+    before z in each, so that keys sort by voxel index, then by the point within its voxel."""
+    key = voxels[:, 0]
+    for column in (voxels[:, 1], voxels[:, 2]):
+        key = (key << voxel_bits) | column
+    for column in (residual[:, 0], residual[:, 1], residual[:, 2]):
+        key = (key << residual_bits) | column
+    return key
+
+
+def _unpack_bits(keys: np.ndarray, voxel_bits: int, residual_bits: int, voxel_quanta: int, offset: int) -> np.ndarray:
+    """The quantised points (N, 3) of `_pack_bits` keys."""
+    r_mask, v_mask = (1 << residual_bits) - 1, (1 << voxel_bits) - 1
+    residual = np.stack([(keys >> (residual_bits * (2 - i))) & r_mask for i in range(3)], axis=1)
+    high = keys >> (3 * residual_bits)
+    voxels = np.stack([(high >> (voxel_bits * (2 - i))) & v_mask for i in range(3)], axis=1) - offset
+    return voxels * voxel_quanta + residual
 
 
 def _pack(index: np.ndarray) -> np.ndarray:

@@ -323,3 +323,17 @@ def test_raw_points_nearest_first_zero_padded():
     np.testing.assert_array_equal(out[4:], np.zeros((2, 3)))
     np.testing.assert_array_equal(encode_raw_points(points, n=2), out[:2])
     assert encode_raw_points(np.zeros((0, 3)), n=200).shape == (200, 3)
+
+
+def test_voxel_filter_fast_path_equals_the_general_one():
+    """Near clouds take a one-sort path; a single far point sends the whole cloud down the general path.
+    Both must give the same voxels, bit for bit."""
+    from perception.level import voxel_downsample
+
+    rng = np.random.default_rng(11)
+    near = np.round(rng.uniform(-4.0, 4.0, (20_000, 3)), 3)  # rounded: duplicates and boundary points
+    far = np.array([[95.0, -90.0, 3.0]])
+    fast = voxel_downsample(near, 0.08)
+    general = voxel_downsample(np.vstack([near, far]), 0.08)
+    keep = np.linalg.norm(general, axis=1) < 50.0
+    assert np.array_equal(general[keep], fast) and (~keep).sum() == 1
