@@ -11,6 +11,7 @@ import pytest
 
 from flight.cli import main
 from flight.mission import Box, Cylinder, Hoop, Mesh, MissionError, Sphere, load_mission, parse_mission
+from sitl.paper_worlds import PAPER_SCENARIOS
 from sitl.world import World
 from tests.conftest import BROKEN_DIR, DUALTRACK, SHIPPED_MISSIONS, mission_text
 
@@ -26,14 +27,7 @@ def test_every_shipped_mission_loads(path):
 
 def test_the_paper_scenarios_and_curriculum_are_shipped():
     names = {p.stem for p in SHIPPED_MISSIONS}
-    assert {
-        "five_obstacles",
-        "nine_obstacles",
-        "random_obstacles",
-        "warehouse",
-        "drone_race",
-        "dynamic_obstacle",
-    } <= names
+    assert set(PAPER_SCENARIOS) <= names
     assert {"curriculum_cva_cylinders_010", "curriculum_cva_cylinders_025", "curriculum_cva_cuboids"} <= names
 
 
