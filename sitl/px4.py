@@ -225,9 +225,10 @@ class Px4:
         another system is ignored, as PX4 does."""
         self._now_s = now_s
         kind = msg.get_type()
-        target = getattr(msg, "target_system", 0)
-        if target not in (0, SYSTEM_ID):
+        if getattr(msg, "target_system", 0) not in (0, SYSTEM_ID):
             return
+        if getattr(msg, "target_component", 0) not in (0, COMPONENT_ID):
+            return  # for a camera, a gimbal, ...: not the autopilot's to answer
         handler = getattr(self, f"_on_{kind.lower()}", None)
         if handler is not None:
             handler(msg, sender)

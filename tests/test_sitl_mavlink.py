@@ -345,3 +345,13 @@ def test_dualtrack_sitl_bad_mission_exits_2():
         env={**os.environ},
     )
     assert out.returncode == 2 and "finite number" in out.stderr
+
+
+def test_commands_for_other_components_are_not_answered(vehicle):
+    """A command for a camera (component 100) is the camera's to answer, not the autopilot's."""
+    _, client = vehicle
+    sent = time.monotonic()
+    client.send(client.mav.command_long_encode(1, 100, M.MAV_CMD_REQUEST_MESSAGE, 0, 259, 0, 0, 0, 0, 0, 0))
+    assert client.wait_for(lambda m: m.get_type() == "COMMAND_ACK", 0.7, since=sent) is None
+    ack, _ = client.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)
+    assert ack.result == M.MAV_RESULT_ACCEPTED
