@@ -75,8 +75,10 @@ class RunMetrics:
 
 
 def count_switches(policy: Sequence[str]) -> int:
-    """Hand-overs between policies: the number of steps whose acting policy differs from the step before."""
-    return int(sum(1 for a, b in zip(policy[:-1], policy[1:], strict=True) if a != b))
+    """Hand-overs between pi_trt and pi_cva: changes of the acting policy from one step to the next,
+    counting only "trt" and "cva" steps (a "hold", when no policy may act, hands nothing over)."""
+    acting = [p for p in policy if p in ("trt", "cva")]
+    return int(sum(1 for a, b in zip(acting[:-1], acting[1:], strict=True) if a != b))
 
 
 def compute_metrics(

@@ -108,6 +108,7 @@ def test_count_switches():
     assert count_switches([]) == 0
     assert count_switches(["trt"] * 5) == 0
     assert count_switches(["trt", "cva", "trt", "trt", "cva"]) == 3
+    assert count_switches(["trt", "hold", "trt", "hold", "cva"]) == 1  # holds hand nothing over
 
 
 def test_bad_trajectories_are_refused():
