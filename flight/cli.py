@@ -108,6 +108,10 @@ def build_parser() -> argparse.ArgumentParser:
     faults.add_argument("--wind-mps", metavar="N,E,D", help="steady wind, m/s (NED)")
     faults.add_argument("--gusts", action="store_true", help="turbulence on")
     sitl.set_defaults(func=_cmd_sitl)
+
+    from policies.train_cli import add_train_parser  # light: torch loads only when training starts
+
+    add_train_parser(sub)
     return parser
 
 

@@ -101,6 +101,7 @@ _SENSORS = (
     | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
     | mavlink.MAV_SYS_STATUS_AHRS
     | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+    | mavlink.MAV_SYS_STATUS_GEOFENCE  # present, enabled and healthy: no breach (ground stations watch it)
 )
 
 _CAPABILITIES = (
