@@ -1,0 +1,256 @@
+"""The decision core: `Brain.step(observation) -> Decision`, the one function that the flight process,
+the bench, replay and the tests call.
+
+Synchronous and deterministic: it reads no clock, socket or file. Given the same sequence of
+observations it returns the same decisions, bit for bit (its timings aside, which a caller-supplied
+timer measures and which never feed back into a decision). Its state is what the paper's method needs
+between steps: the last velocity command (actions are changes of it) and which policy acted last (the
+switch's criteria).
+
+One step (the paper's Fig. 1 and "Mechanism"):
+1. refuse what must not reach a policy: non-finite state (hold), no cloud yet or a stale one (brake
+   to a hover and wait: DESIGN.md's safety behaviour);
+2. perception: the raw cloud to the level frame, motion compensated, cropped, voxel filtered, encoded;
+3. the collision heuristic (Algorithm 1) on the measured velocity: S_col when negative;
+4. the switch (the paper's collision criteria): pi_cva in S_col; once pi_cva has control it keeps it
+   until a w-step look-ahead rollout of pi_trt stays out of S_col at every step;
+5. the acting policy's action, a change of the velocity command, clamped to the vehicle's limits.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import numpy as np
+
+from flight.reference import Reference
+from perception.cloud import Cloud
+from perception.encoding import encode_nearest_range
+from perception.heuristic import HeuristicConfig, collision_heuristic, heading_heuristic, obstacle_regions
+from perception.level import LevelConfig, preprocess
+from policies.observations import (
+    ObservationConfig,
+    apply_action,
+    clip_norm,
+    cva_observation,
+    rejoin_point,
+    trt_observation,
+)
+
+Acting = Literal["trt", "cva", "hold"]
+
+
+class Policy(Protocol):
+    """What the Brain needs of a policy: policies.runtime.PolicyModel is one."""
+
+    @property
+    def kind(self) -> str: ...
+
+    def act(self, obs: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class Observation:
+    """Everything one step decides on.
+
+    t_s: the vehicle's clock (MAVLink time_boot_ms / 1000, the clock of the cloud's capture time).
+    reference_time_s: the reference clock (0 when the vehicle reached the mission's start).
+    position_ned (3,) m, velocity_ned (3,) m/s, quaternion_wxyz (4,) body-to-NED: the vehicle's estimate.
+    cloud: the latest complete scan, or None before the first one.
+    """
+
+    t_s: float
+    reference_time_s: float
+    position_ned: np.ndarray
+    velocity_ned: np.ndarray
+    quaternion_wxyz: np.ndarray
+    cloud: Cloud | None
+
+
+@dataclass(frozen=True)
+class StepTimings:
+    """Milliseconds spent in each part of a step (measured by the Brain's timer; not part of a decision)."""
+
+    perception_ms: float = 0.0
+    policy_ms: float = 0.0
+    switch_ms: float = 0.0
+    total_ms: float = 0.0
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What to command: velocity_ned (3,) m/s and yaw_rad, and why.
+
+    acting: the policy that produced the command ("hold" when no policy may act).
+    heuristic: the collision heuristic's value for the measured velocity (nan when not computed).
+    reason: why the vehicle holds, or "" when a policy acted.
+    dropped_points: non-finite points removed from this step's cloud.
+    """
+
+    velocity_ned: np.ndarray
+    yaw_rad: float
+    acting: Acting
+    heuristic: float
+    reason: str = ""
+    dropped_points: int = 0
+    cloud_age_s: float = math.nan
+    timings: StepTimings = field(default_factory=StepTimings)
+
+
+@dataclass(frozen=True)
+class VelocityResponse:
+    """How the vehicle follows a velocity command, for the look-ahead: first order with time constant
+    tau, the acceleration limited, as the `simple` SITL model (sitl/dynamics_simple.py) responds."""
+
+    time_constant_s: float = 0.15
+    max_accel_mps2: float = 2.0
+
+    def step(self, velocity_ned: np.ndarray, command_ned: np.ndarray, dt_s: float) -> np.ndarray:
+        dv = (command_ned - velocity_ned) * min(1.0, dt_s / self.time_constant_s)
+        return velocity_ned + clip_norm(dv, self.max_accel_mps2 * dt_s)
+
+
+@dataclass(frozen=True)
+class BrainConfig:
+    """The decision core's parameters.
+
+    lookahead_w: the switch's horizon w, in control steps (0 with `naive`: the paper's eq. a_simple).
+    naive_switch: switch on the current state only (the ablation baseline).
+    stale_cloud_s: a cloud older than this makes the vehicle brake to a hover (DESIGN.md: 0.3 s).
+    max_speed_mps: the mission's vehicle limit; every command is clamped to it.
+    yaw_rad: the heading held throughout (the LiDAR sees all around; turning would only smear it).
+    """
+
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+    level: LevelConfig = field(default_factory=LevelConfig)
+    heuristic: HeuristicConfig = field(default_factory=HeuristicConfig)
+    response: VelocityResponse = field(default_factory=VelocityResponse)
+    lookahead_w: int = 10
+    naive_switch: bool = False
+    stale_cloud_s: float = 0.3
+    max_speed_mps: float = 1.5
+    yaw_rad: float = 0.0
+
+
+class Brain:
+    """The dual-agent decision core for one mission's reference.
+
+    trt, cva: the two policies (kind "trt" and "cva"). timer: a monotonic clock in seconds used only to
+    report timings (default time.perf_counter); it never changes a decision.
+    """
+
+    def __init__(
+        self,
+        reference: Reference,
+        trt: Policy,
+        cva: Policy,
+        config: BrainConfig | None = None,
+        timer: Callable[[], float] = time.perf_counter,
+    ):
+        if trt.kind != "trt" or cva.kind != "cva":
+            raise ValueError(f"Brain needs a trt and a cva policy, got {trt.kind!r} and {cva.kind!r}")
+        self.reference = reference
+        self.trt = trt
+        self.cva = cva
+        self.config = config or BrainConfig()
+        self._timer = timer
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the last command and the last acting policy (a new flight)."""
+        self._command = np.zeros(3)
+        self._last: Acting = "hold"
+
+    @property
+    def command_ned(self) -> np.ndarray:
+        return self._command.copy()
+
+    def step(self, obs: Observation) -> Decision:
+        start = self._timer()
+        cfg = self.config
+        state = (obs.position_ned, obs.velocity_ned, obs.quaternion_wxyz)
+        if not all(np.all(np.isfinite(np.asarray(x, dtype=float))) for x in state) or not (
+            math.isfinite(obs.t_s) and math.isfinite(obs.reference_time_s)
+        ):
+            return self._hold("non-finite state", start)
+        if obs.cloud is None:
+            return self._hold("no cloud yet", start)
+        age_s = obs.t_s - obs.cloud.capture_time_s
+        if age_s > cfg.stale_cloud_s:
+            return self._hold(f"stale cloud ({age_s:.2f} s old)", start, age_s)
+
+        # Perception: the cloud in the level frame, and what the policies see of it.
+        try:
+            level = preprocess(obs.cloud, obs.quaternion_wxyz, obs.velocity_ned, obs.t_s, cfg.level)
+        except ValueError as exc:  # a malformed cloud: nothing to decide on
+            return self._hold(f"bad cloud: {exc}", start, age_s)
+        points = level.points
+        position = np.asarray(obs.position_ned, dtype=float)
+        velocity = np.asarray(obs.velocity_ned, dtype=float)
+        heuristic = collision_heuristic(points, velocity, cfg.heuristic)
+        perceived = self._timer()
+
+        # The switch (the paper's collision criteria).
+        if heuristic.blocked:
+            acting: Acting = "cva"
+        elif self._last == "cva" and not cfg.naive_switch and not self._lookahead_clear(obs, points):
+            acting = "cva"
+        else:
+            acting = "trt"
+        switched = self._timer()
+
+        if acting == "trt":
+            x = trt_observation(self.reference, obs.reference_time_s, position, velocity, cfg.observation)
+            action = self.trt.act(x)
+        else:
+            encoding = encode_nearest_range(points, cfg.observation.encoding)
+            target = rejoin_point(self.reference, obs.reference_time_s, position, cfg.observation)
+            action = self.cva.act(cva_observation(encoding, position, velocity, target, cfg.observation))
+        command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
+        self._command = command
+        self._last = acting
+        end = self._timer()
+        timings = StepTimings(
+            perception_ms=(perceived - start) * 1e3,
+            switch_ms=(switched - perceived) * 1e3,
+            policy_ms=(end - switched) * 1e3,
+            total_ms=(end - start) * 1e3,
+        )
+        return Decision(
+            command.copy(), cfg.yaw_rad, acting, float(heuristic.value), "", level.dropped_nonfinite, age_s, timings
+        )
+
+    def _lookahead_clear(self, obs: Observation, points_level: np.ndarray) -> bool:
+        """Whether w steps of pi_trt, rolled out through the velocity response against the current cloud,
+        stay out of S_col at every step (the paper's "no further switches for a specified horizon")."""
+        cfg = self.config
+        dt = cfg.observation.period_s
+        reach_m = cfg.heuristic.trigger_range_m + cfg.lookahead_w * dt * cfg.max_speed_mps
+        near = points_level[np.einsum("ij,ij->i", points_level, points_level) <= reach_m**2]
+        p = np.asarray(obs.position_ned, dtype=float).copy()
+        p0 = p.copy()
+        v = np.asarray(obs.velocity_ned, dtype=float).copy()
+        command = self._command.copy()
+        for k in range(cfg.lookahead_w):
+            x = trt_observation(self.reference, obs.reference_time_s + k * dt, p, v, cfg.observation)
+            command = clip_norm(apply_action(command, self.trt.act(x), cfg.observation), cfg.max_speed_mps)
+            v = cfg.response.step(v, command, dt)
+            p = p + v * dt
+            # The obstacles stay where the cloud saw them; the vehicle has moved by p - p0.
+            regions = obstacle_regions(near - (p - p0), cfg.heuristic)
+            if heading_heuristic(regions, v, cfg.heuristic).blocked:
+                return False
+        return True
+
+    def _hold(self, reason: str, start: float, age_s: float = math.nan) -> Decision:
+        """Brake to a hover: a zero velocity command (PX4 brakes within its acceleration limit)."""
+        self._command = np.zeros(3)
+        self._last = "hold"
+        total = (self._timer() - start) * 1e3
+        return Decision(
+            np.zeros(3), self.config.yaw_rad, "hold", math.nan, reason, 0, age_s, StepTimings(total_ms=total)
+        )

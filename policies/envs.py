@@ -1,0 +1,551 @@
+"""Training environments for pi_trt, pi_cva and the single agent: N simulated vehicles stepped together.
+
+The contract is Gymnasium's vector API, implemented without importing gymnasium (it is not a dependency
+of dualtrack): `reset(seed=...) -> (obs, info)`, `step(actions) -> (obs, reward, terminated, truncated,
+info)`, `observation_space` / `action_space` with `shape`, `low`, `high`, `dtype` and `sample()`.
+Arrays are batched over the N vehicles: obs (N, obs_dim) float32, actions (N, 3) in [-1, 1], reward (N,).
+An episode that ends is reset in the same step ("same-step autoreset"): the returned obs row is the first
+of the next episode, and `info["final_obs"]` (N, obs_dim) holds the last obs of the one that ended (rows
+of the other vehicles are copies of obs). `info["episodes"]` lists the statistics of the episodes that
+ended. `terminated` is a true end (goal, collision), `truncated` the time limit: learners bootstrap
+through truncation.
+
+Each vehicle is the SITL's `simple` model (sitl.dynamics_simple) under a velocity setpoint, stepped at the
+0.04 s control period (sub-stepped at model_substep_s). Observations come from policies.observations, the
+cloud from the flight LiDAR model (sitl.lidar, all 21,600 rays: a scan costs about 2.5 ms, cheap enough)
+through the flight perception code (perception.level.preprocess, perception.encoding); the LiDAR scans
+at its 10 Hz and each step sees the latest scan, motion-compensated to now, as in flight. Per episode
+the vehicle's response (time constant) and the sensor noise (range noise, dropout) are drawn at random
+so that the policies also fly the JSBSim vehicle.
+
+Curricula (the paper's "Simulation setup"):
+- trt stage 1: straight lines in random directions from (0, 0, -2) in an empty world; stage 2: the
+  vehicle starts at a random point of a box around the line and must join and follow it (stage-1
+  episodes stay mixed in, so the first skill is not forgotten).
+- cva stage 1: two 0.1 m cylinders, goal box x, y in [-1, 1] m; stage 2: two 0.25 m cylinders, [-2, 2] m;
+  stage 3: four 1.5 x 1 x 5 m cuboids, [-4, 4] m. Altitude 1..3 m, start (0, 0, -2). The goal is the target.
+- single stage 1: a line from (0, 0, -2) to a goal of the cva stage-2 box with two 0.25 m cylinders near
+  it; stage 2: the cuboid world with a line to a stage-3 goal.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from flight.mission import Box, Cylinder
+from flight.reference import Reference
+from perception.encoding import encode_nearest_range
+from perception.heuristic import HeuristicConfig, collision_heuristic
+from perception.level import LevelConfig, preprocess
+from policies.observations import (
+    ACT_DIM,
+    KINDS,
+    ObservationConfig,
+    apply_action,
+    clip_norm,
+    cva_observation,
+    single_observation,
+    trt_observation,
+)
+from sitl.dynamics_simple import SimpleQuadModel
+from sitl.lidar import LidarConfig, LidarSimulator
+from sitl.vehicle import Setpoint
+from sitl.world import PlacedObstacle, World, obstacle_mesh
+
+START_NED = (0.0, 0.0, -2.0)  # the paper's p_start, 2 m altitude
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """The paper's reward weights and the choices it leaves open.
+
+    alpha_1..alpha_4: pi_trt's r_1 = -a1 |e|^2 - a2 |e_g|^2 - a3 d(t), and +a4 while following.
+    alpha_5..alpha_9: pi_cva's r_2 = -a5 |e_g|^2 + a6 l_m + a7 c(t), +a8 at the goal, -a9 on a collision.
+    alpha_11..alpha_16: the single agent's r_3 = -a11 |e|^2 - a12 |e_g|^2 - a13 d + a14 l_m, +a15 following,
+    -a16 on a collision (the paper gives no values; those of a1..a4, a6, a9 are used).
+    following_eps_m2: eps_K, following means |e(t)|^2 <= eps_K (0.04 m^2: within 0.2 m of q(t), what the
+    simple model with tau = 0.15 s holds on a 1 m/s line when it uses the look-ahead).
+    error_clip_m: |e|, |e_g| and d are clipped to this (metres) inside the reward. The paper's e_g term
+    is -a2 |e_g|^2 = -300 per step 10 m from the goal, which swamps every other term and scales the
+    critic's targets into the tens of thousands; clipped at the observation's 3 m the terms stay within
+    [-57, +10] (trt). None: the paper's unclipped terms. NOT measured against None: a choice.
+    scale: every reward is multiplied by this (0.1 keeps Q near unit scale for the critic's learning rate).
+    lm_cap_m: l_m is the true clearance to the nearest obstacle surface, capped at the LiDAR's 4 m range.
+    """
+
+    alpha_1: float = 2.0
+    alpha_2: float = 3.0
+    alpha_3: float = 4.0
+    alpha_4: float = 10.0
+    alpha_5: float = 8.0
+    alpha_6: float = 2.0
+    alpha_7: float = 3.0
+    alpha_8: float = 10.0
+    alpha_9: float = 300.0
+    alpha_11: float = 2.0
+    alpha_12: float = 3.0
+    alpha_13: float = 4.0
+    alpha_14: float = 2.0
+    alpha_15: float = 10.0
+    alpha_16: float = 300.0
+    following_eps_m2: float = 0.04
+    error_clip_m: float | None = 3.0
+    scale: float = 0.1
+    lm_cap_m: float = 4.0
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """One training environment. Distances metres, times seconds, speeds m/s.
+
+    kind: trt | cva | single. num_envs: vehicles stepped together. stage: the curriculum stage (1-based).
+    model_substep_s: the simple model's integration step. line_length_m, ref_speed_mps: ranges the
+    reference lines are drawn from (uniform). line_climb_m: largest altitude change along a line.
+    altitude_m: altitudes lines, goals and starts are kept within. stage2_box_m: half-sizes (north, east,
+    down) of the box of random starts around a point of the line (trt stage 2). stage1_mix: share of
+    stage-1 episodes in stage 2. extra_time_s: a trt episode lasts the line's duration plus this.
+    time_constant_s: range of the model's velocity time constant tau; command_delay_steps: range
+    (inclusive) of the control periods a command waits before the model gets it. Measured on the JSBSim
+    vehicle from hover, a 1 m/s velocity step reaches 63 % in 0.64 s and 10 % only after 0.2 s, about a
+    0.5 s lag behind a 0.14 s dead time; the simple model reaches 63 % in 0.32 s at tau = 0.15 s. The
+    ranges hold both. velocity_noise_mps: std of the noise
+    on the measured velocity. range_noise_m, dropout: ranges of the LiDAR's noise and dropout per episode.
+    cva_max_steps: the cva/single time limit in steps (the paper's 20 steps = 0.8 s cannot reach a goal
+    4 m away at 1.5 m/s; 250 steps = 10 s can, with room to go around a cuboid). goal_radius_m: r_g.
+    collision_m: training's collision distance (the paper's 0.35 m; flight counts 0.25 m); a vehicle
+    below min_height_m counts as collided too. spawn_tolerance_m: the vehicle climbs to its start under a
+    position setpoint and the episode begins within this of it. vehicle: the model flown, "simple"
+    (training) or "jsbsim" (the SITL's JSBSim quadrotor under its PX4-like cascade, for evaluation: the
+    randomised time constant then does not apply).
+    """
+
+    kind: str = "trt"
+    num_envs: int = 4
+    stage: int = 1
+    model_substep_s: float = 0.01
+    line_length_m: tuple[float, float] = (4.0, 10.0)
+    ref_speed_mps: tuple[float, float] = (0.5, 1.2)
+    line_climb_m: float = 1.0
+    altitude_m: tuple[float, float] = (1.0, 3.0)
+    stage2_box_m: tuple[float, float, float] = (2.0, 2.0, 0.8)
+    stage1_mix: float = 0.3
+    extra_time_s: float = 3.0
+    time_constant_s: tuple[float, float] = (0.08, 0.6)
+    command_delay_steps: tuple[int, int] = (0, 4)
+    velocity_noise_mps: float = 0.02
+    range_noise_m: tuple[float, float] = (0.0, 0.02)
+    dropout: tuple[float, float] = (0.0, 0.1)
+    cva_max_steps: int = 250
+    goal_radius_m: float = 0.2
+    collision_m: float = 0.35
+    min_height_m: float = 0.35
+    spawn_tolerance_m: float = 0.05
+    vehicle: str = "simple"
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    observation: ObservationConfig = field(default_factory=ObservationConfig)
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"EnvConfig.kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        if self.num_envs < 1:
+            raise ValueError(f"EnvConfig.num_envs must be >= 1, got {self.num_envs}")
+        if self.vehicle not in ("simple", "jsbsim"):
+            raise ValueError(f"EnvConfig.vehicle must be 'simple' or 'jsbsim', got {self.vehicle!r}")
+        if self.stage not in range(1, n_stages(self.kind) + 1):
+            raise ValueError(f"EnvConfig.stage for {self.kind} must be in 1..{n_stages(self.kind)}, got {self.stage}")
+
+
+def n_stages(kind: str) -> int:
+    """The number of curriculum stages of a kind: trt 2, cva 3, single 2."""
+    return {"trt": 2, "cva": 3, "single": 2}[kind]
+
+
+@dataclass(frozen=True)
+class BoxSpace:
+    """A Gymnasium-style Box space: shape, bounds (arrays of that shape), dtype, and `sample()`."""
+
+    low: np.ndarray
+    high: np.ndarray
+    dtype: type = np.float32
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return tuple(self.low.shape)
+
+    def sample(self, rng: np.random.Generator | None = None) -> np.ndarray:
+        rng = rng or np.random.default_rng()
+        lo = np.where(np.isfinite(self.low), self.low, -1.0)
+        hi = np.where(np.isfinite(self.high), self.high, 1.0)
+        return rng.uniform(lo, hi).astype(self.dtype)
+
+    def contains(self, x: np.ndarray) -> bool:
+        x = np.asarray(x)
+        return x.shape == self.shape and bool(np.all(x >= self.low) and np.all(x <= self.high))
+
+
+@dataclass
+class _Episode:
+    """The per-vehicle state of one episode (mutable, private to the env)."""
+
+    model: object  # a sitl.vehicle.VehicleModel: SimpleQuadModel, or JsbsimQuadModel for evaluation
+    reference: Reference
+    goal_ned: np.ndarray
+    world: World | None
+    lidar: LidarSimulator | None
+    cmd_ned: np.ndarray
+    pending_cmds: list  # commands issued but not yet given to the model (the command delay), oldest first
+    velocity_meas_ned: np.ndarray
+    max_steps: int
+    steps: int = 0
+    t_s: float = 0.0
+    next_scan_s: float = 0.0
+    cloud: object = None
+    ret: float = 0.0
+    sum_error_m: float = 0.0
+    following_steps: int = 0
+    min_clearance_m: float = math.inf
+    stage: int = 1
+    joined_step: int | None = None
+
+
+class DualtrackVecEnv:
+    """N vehicles of one kind (see the module docstring). `set_stage` moves along the curriculum."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, config: EnvConfig, seed: int = 0):
+        self.config = config
+        self.kind = config.kind
+        self.num_envs = config.num_envs
+        self.obs_config = config.observation
+        self.obs_dim = self.obs_config.obs_dim(self.kind)
+        self.single_observation_space = BoxSpace(
+            np.full(self.obs_dim, -np.inf, np.float32), np.full(self.obs_dim, np.inf, np.float32)
+        )
+        self.single_action_space = BoxSpace(-np.ones(ACT_DIM, np.float32), np.ones(ACT_DIM, np.float32))
+        self.observation_space = BoxSpace(
+            np.full((self.num_envs, self.obs_dim), -np.inf, np.float32),
+            np.full((self.num_envs, self.obs_dim), np.inf, np.float32),
+        )
+        self.action_space = BoxSpace(
+            -np.ones((self.num_envs, ACT_DIM), np.float32), np.ones((self.num_envs, ACT_DIM), np.float32)
+        )
+        self.stage = config.stage
+        self._heuristic = HeuristicConfig()
+        self._level = LevelConfig()
+        self._seed(seed)
+        self._episodes: list[_Episode | None] = [None] * self.num_envs
+        self._jsbsim_models: list = [None] * self.num_envs  # built once per vehicle: loading JSBSim is slow
+
+    def _seed(self, seed: int) -> None:
+        self._rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(self.num_envs)]
+
+    def set_stage(self, stage: int) -> None:
+        """Use curriculum stage `stage` (1-based) for the episodes that start from now on."""
+        if stage not in range(1, n_stages(self.kind) + 1):
+            raise ValueError(f"stage for {self.kind} must be in 1..{n_stages(self.kind)}, got {stage}")
+        self.stage = int(stage)
+
+    # ---- the Gymnasium contract ------------------------------------------------------------------------
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        """Start a new episode on every vehicle. seed: re-seeds all vehicles' generators (deterministic)."""
+        if seed is not None:
+            self._seed(seed)
+        obs = np.stack([self._reset_one(i) for i in range(self.num_envs)])
+        return obs, {"stage": self.stage}
+
+    def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        """Apply actions (N, 3) in [-1, 1] for one 0.04 s control period on every vehicle."""
+        actions = np.asarray(actions, dtype=float).reshape(self.num_envs, ACT_DIM)
+        if not np.all(np.isfinite(actions)):
+            raise ValueError("step: actions must be finite")
+        obs = np.empty((self.num_envs, self.obs_dim), np.float32)
+        final_obs = np.empty_like(obs)
+        reward = np.zeros(self.num_envs, np.float32)
+        terminated = np.zeros(self.num_envs, bool)
+        truncated = np.zeros(self.num_envs, bool)
+        finished = []
+        for i in range(self.num_envs):
+            ep = self._episodes[i]
+            assert ep is not None, "call reset() before step()"
+            o, r, term, trunc, stats = self._step_one(ep, actions[i], self._rngs[i])
+            reward[i], terminated[i], truncated[i] = r, term, trunc
+            final_obs[i] = o
+            if term or trunc:
+                finished.append(stats)
+                o = self._reset_one(i)
+            obs[i] = o
+        return obs, reward, terminated, truncated, {"final_obs": final_obs, "episodes": finished}
+
+    def close(self) -> None:
+        self._episodes = [None] * self.num_envs
+
+    # ---- one vehicle -----------------------------------------------------------------------------------
+
+    def _reset_one(self, i: int) -> np.ndarray:
+        rng = self._rngs[i]
+        cfg = self.config
+        tau = float(rng.uniform(*cfg.time_constant_s))
+        model_seed = int(rng.integers(2**31))
+        if cfg.vehicle == "jsbsim":
+            if self._jsbsim_models[i] is None:
+                from sitl.dynamics_jsbsim import JsbsimQuadModel
+
+                self._jsbsim_models[i] = JsbsimQuadModel()
+            model = self._jsbsim_models[i]
+        else:
+            model = SimpleQuadModel(time_constant_s=tau, max_substep_s=cfg.model_substep_s, seed=model_seed)
+        stage = self.stage
+        if self.kind == "trt":
+            if stage == 2 and rng.random() < cfg.stage1_mix:
+                stage = 1
+            reference, start, world = self._trt_task(rng, stage)
+            goal = reference.goal
+            max_steps = int(math.ceil((reference.duration_s + cfg.extra_time_s) / self.obs_config.period_s))
+        else:
+            reference, start, world = self._obstacle_task(rng, stage)
+            goal = reference.goal
+            max_steps = cfg.cva_max_steps
+        _spawn(model, start, cfg.spawn_tolerance_m)
+        lidar = None
+        if self.kind != "trt":
+            lidar_config = LidarConfig(
+                range_noise_m=float(rng.uniform(*cfg.range_noise_m)), dropout=float(rng.uniform(*cfg.dropout))
+            )
+            lidar = LidarSimulator(world, lidar_config, seed=int(rng.integers(2**31)))
+        ep = _Episode(
+            model=model,
+            reference=reference,
+            goal_ned=goal,
+            world=world,
+            lidar=lidar,
+            cmd_ned=np.zeros(3),
+            pending_cmds=[np.zeros(3)] * int(rng.integers(cfg.command_delay_steps[0], cfg.command_delay_steps[1] + 1)),
+            velocity_meas_ned=self._measure_velocity(model, rng),
+            max_steps=max_steps,
+            stage=stage,
+        )
+        self._episodes[i] = ep
+        obs, _ = self._observe(ep)
+        return obs
+
+    def _measure_velocity(self, model, rng: np.random.Generator) -> np.ndarray:
+        return model.state.velocity_ned + rng.normal(0.0, self.config.velocity_noise_mps, 3)
+
+    def _observe(self, ep: _Episode) -> tuple[np.ndarray, object]:
+        """The policy's observation of this episode now, and the level cloud (None for trt)."""
+        state = ep.model.state
+        p, v = state.position_ned, ep.velocity_meas_ned
+        if self.kind == "trt":
+            return trt_observation(ep.reference, ep.t_s, p, v, self.obs_config), None
+        if ep.t_s >= ep.next_scan_s - 1e-9:  # the LiDAR's 10 Hz
+            ep.cloud = ep.lidar.scan(p, state.quaternion_wxyz, ep.t_s)
+            ep.next_scan_s += ep.lidar.config.period_s
+        level = preprocess(ep.cloud, state.quaternion_wxyz, v, ep.t_s, self._level)
+        enc = encode_nearest_range(level.points, self.obs_config.encoding)
+        if self.kind == "cva":
+            return cva_observation(enc, p, v, ep.goal_ned, self.obs_config), level
+        return single_observation(enc, ep.reference, ep.t_s, p, v, self.obs_config), level
+
+    def _step_one(
+        self, ep: _Episode, action: np.ndarray, rng: np.random.Generator
+    ) -> tuple[np.ndarray, float, bool, bool, dict]:
+        cfg, rw = self.config, self.config.reward
+        ep.cmd_ned = apply_action(ep.cmd_ned, action, self.obs_config)
+        ep.pending_cmds.append(ep.cmd_ned)
+        ep.model.step(self.obs_config.period_s, Setpoint(velocity_ned=ep.pending_cmds.pop(0)), True)
+        ep.steps += 1
+        ep.t_s = ep.steps * self.obs_config.period_s
+        ep.velocity_meas_ned = self._measure_velocity(ep.model, rng)
+        p = ep.model.state.position_ned
+        obs, level = self._observe(ep)
+
+        clip = (lambda x: min(x, rw.error_clip_m)) if rw.error_clip_m is not None else (lambda x: x)
+        e_m = float(np.linalg.norm(p - ep.reference.position(ep.t_s)))
+        eg_m = float(np.linalg.norm(p - ep.goal_ned))
+        following = e_m**2 <= rw.following_eps_m2
+        terminated = False
+        collided = False
+        reached = False
+        if self.kind == "trt":
+            m = self.obs_config.lookahead_steps * self.obs_config.lookahead_step_s
+            d_m = float(ep.reference.distance_to_window(p, ep.t_s, ep.t_s + m))
+            # eq. R(t): +alpha_4 while following, r_1 otherwise
+            r = (
+                rw.alpha_4
+                if following
+                else -rw.alpha_1 * clip(e_m) ** 2 - rw.alpha_2 * clip(eg_m) ** 2 - rw.alpha_3 * clip(d_m)
+            )
+        else:
+            clearance_m = float(ep.world.clearance(p, ep.t_s)) if ep.world.has_obstacles else math.inf
+            ep.min_clearance_m = min(ep.min_clearance_m, clearance_m)
+            l_m = min(clearance_m, rw.lm_cap_m)
+            collided = clearance_m < cfg.collision_m or -p[2] < cfg.min_height_m
+            if self.kind == "cva":
+                c = collision_heuristic(level.points, ep.velocity_meas_ned, self._heuristic).value
+                reached = eg_m <= cfg.goal_radius_m
+                if collided:
+                    r = -rw.alpha_9
+                elif reached:
+                    r = rw.alpha_8
+                else:  # eq. r_2
+                    r = -rw.alpha_5 * clip(eg_m) ** 2 + rw.alpha_6 * l_m + rw.alpha_7 * c
+                terminated = collided or reached
+            else:
+                m = self.obs_config.lookahead_steps * self.obs_config.lookahead_step_s
+                d_m = float(ep.reference.distance_to_window(p, ep.t_s, ep.t_s + m))
+                reached = eg_m <= cfg.goal_radius_m and ep.t_s >= ep.reference.duration_s
+                if collided:
+                    r = -rw.alpha_16
+                elif following:
+                    r = rw.alpha_15
+                else:  # eq. r_3
+                    r = (
+                        -rw.alpha_11 * clip(e_m) ** 2
+                        - rw.alpha_12 * clip(eg_m) ** 2
+                        - rw.alpha_13 * clip(d_m)
+                        + rw.alpha_14 * l_m
+                    )
+                terminated = collided or reached
+        r *= rw.scale
+        ep.ret += r
+        ep.sum_error_m += e_m
+        ep.following_steps += int(following)
+        if following and ep.joined_step is None:
+            ep.joined_step = ep.steps
+        truncated = (not terminated) and ep.steps >= ep.max_steps
+        stats = {}
+        if terminated or truncated:
+            stats = {
+                "return": ep.ret,
+                "length": ep.steps,
+                "stage": ep.stage,
+                "mean_error_m": ep.sum_error_m / ep.steps,
+                "following_fraction": ep.following_steps / ep.steps,
+                # following share from the first step it followed on (trt stage 2 must first join)
+                "following_after_join": (
+                    ep.following_steps / (ep.steps - ep.joined_step + 1) if ep.joined_step is not None else 0.0
+                ),
+                "joined_s": None if ep.joined_step is None else ep.joined_step * self.obs_config.period_s,
+                "final_goal_error_m": eg_m,
+                "collided": bool(collided),
+                "reached": bool(reached or (self.kind == "trt" and eg_m <= 0.3)),
+                "min_clearance_m": ep.min_clearance_m,
+            }
+        return obs, float(r), bool(terminated), bool(truncated), stats
+
+    # ---- tasks -----------------------------------------------------------------------------------------
+
+    def _random_line(self, rng: np.random.Generator, start: np.ndarray) -> np.ndarray:
+        """The end of a straight line from start in a random direction (length and climb bounded)."""
+        cfg = self.config
+        length = rng.uniform(*cfg.line_length_m)
+        lo, hi = -cfg.altitude_m[1], -cfg.altitude_m[0]  # NED z bounds
+        dz = rng.uniform(max(-cfg.line_climb_m, lo - start[2]), min(cfg.line_climb_m, hi - start[2]))
+        heading = rng.uniform(-math.pi, math.pi)
+        horizontal = math.sqrt(max(length**2 - dz**2, 1.0))
+        return start + np.array([horizontal * math.cos(heading), horizontal * math.sin(heading), dz])
+
+    def _trt_task(self, rng: np.random.Generator, stage: int) -> tuple[Reference, np.ndarray, None]:
+        cfg = self.config
+        line_start = np.array(START_NED)
+        line_end = self._random_line(rng, line_start)
+        reference = Reference(np.stack([line_start, line_end]), "polyline", float(rng.uniform(*cfg.ref_speed_mps)))
+        if stage == 1:
+            return reference, line_start, None
+        # stage 2: a random start in a box around a point of the line's first half (C_rdm)
+        anchor = reference.position_at_arc_length(rng.uniform(0.0, 0.5) * reference.length_m)
+        start = anchor + rng.uniform(-1.0, 1.0, 3) * np.asarray(cfg.stage2_box_m)
+        start[2] = np.clip(start[2], -cfg.altitude_m[1], -cfg.altitude_m[0])
+        return reference, start, None
+
+    def _obstacle_task(self, rng: np.random.Generator, stage: int) -> tuple[Reference, np.ndarray, World]:
+        cfg = self.config
+        start = np.array(START_NED)
+        world_stage = stage if self.kind == "cva" else stage + 1  # single: cylinders 0.25, then cuboids
+        half = {1: 1.0, 2: 2.0, 3: 4.0}[world_stage]
+        for _ in range(100):
+            goal = np.array([rng.uniform(-half, half), rng.uniform(-half, half), -rng.uniform(*cfg.altitude_m)])
+            if np.linalg.norm(goal - start) < max(0.6, 0.4 * half):
+                continue
+            specs = _obstacles(rng, world_stage, start, goal, half)
+            world = World([PlacedObstacle(i, s, obstacle_mesh(s), np.zeros(3)) for i, s in enumerate(specs)])
+            margin = cfg.collision_m + 0.1
+            if np.all(world.clearance(np.stack([start, goal])) > margin):
+                return Reference(np.stack([start, goal]), "polyline", 1.0), start, world
+        raise RuntimeError("could not place the obstacles clear of the start and the goal")
+
+
+def _obstacles(rng: np.random.Generator, world_stage: int, start: np.ndarray, goal: np.ndarray, half: float) -> list:
+    """The obstacles of a curriculum world: the first near the start-goal segment (so that it matters),
+    (80 % of worlds), the others anywhere in the goal box. Vertical, 5 m tall, standing on the ground (z 0 to -5)."""
+    out = []
+    count = 2 if world_stage < 3 else 4
+    for k in range(count):
+        if k == 0 and rng.random() < 0.8:
+            u = rng.uniform(0.35, 0.65)
+            c = start + u * (goal - start)
+            c[:2] += rng.uniform(-0.3, 0.3, 2)
+        else:
+            c = np.array([rng.uniform(-half, half), rng.uniform(-half, half), 0.0])
+        center = [float(c[0]), float(c[1]), -2.5]
+        if world_stage == 1:
+            out.append(Cylinder(kind="cylinder", center=center, radius_m=0.1, height_m=5.0))
+        elif world_stage == 2:
+            out.append(Cylinder(kind="cylinder", center=center, radius_m=0.25, height_m=5.0))
+        else:
+            yaw = float(rng.uniform(-math.pi, math.pi))
+            out.append(Box(kind="box", center=center, size=[1.5, 1.0, 5.0], yaw_rad=yaw))
+    return out
+
+
+def _spawn(model, start_ned: np.ndarray, tolerance_m: float) -> None:
+    """Reset the model on the ground below start_ned and climb there under a position setpoint, as the
+    flight process does before the reference clock starts; returns once within tolerance and slow."""
+    model.reset(np.array([start_ned[0], start_ned[1], 0.0]))
+    setpoint = Setpoint(position_ned=np.asarray(start_ned, dtype=float))
+    for _ in range(1000):  # 40 s at most; a 3 m climb takes about 4 s
+        state = model.step(0.04, setpoint, True)
+        if np.linalg.norm(state.position_ned - start_ned) < tolerance_m and np.linalg.norm(state.velocity_ned) < 0.1:
+            return
+    raise RuntimeError(f"the vehicle did not reach its start {start_ned}")
+
+
+def evaluate(act_fn, config: EnvConfig, episodes: int, seed: int, stage: int | None = None) -> tuple[dict, list[dict]]:
+    """Run a deterministic policy act_fn(obs (N, obs_dim)) -> actions (N, 3) for `episodes` episodes.
+
+    Returns the summary (means over episodes: mean_error_m, following_fraction, success, collided,
+    return) and the per-episode statistics. success: trt, following over at least 80 % of the episode's
+    steps after it first joined (|e|^2 <= eps_K) and ending within 0.3 m of the goal; cva/single, the goal
+    reached without a collision."""
+    env = DualtrackVecEnv(config, seed=seed)
+    if stage is not None:
+        env.set_stage(stage)
+    obs, _ = env.reset(seed=seed)
+    done: list[dict] = []
+    while len(done) < episodes:
+        obs, _, _, _, info = env.step(act_fn(obs))
+        done.extend(info["episodes"])
+    done = done[:episodes]
+    if config.kind == "trt":
+        success = [e["reached"] and e["following_after_join"] >= 0.8 for e in done]
+    else:
+        success = [e["reached"] and not e["collided"] for e in done]
+    summary = {
+        "episodes": len(done),
+        "mean_error_m": float(np.mean([e["mean_error_m"] for e in done])),
+        "following_fraction": float(np.mean([e["following_fraction"] for e in done])),
+        "following_after_join": float(np.mean([e["following_after_join"] for e in done])),
+        "success": float(np.mean(success)),
+        "collided": float(np.mean([e["collided"] for e in done])),
+        "return": float(np.mean([e["return"] for e in done])),
+        "final_goal_error_m": float(np.mean([e["final_goal_error_m"] for e in done])),
+    }
+    return summary, done
+
+
+__all__ = ["BoxSpace", "DualtrackVecEnv", "EnvConfig", "RewardConfig", "evaluate", "n_stages", "clip_norm"]

@@ -1,0 +1,197 @@
+"""What the policies see and what their actions mean: the one place that builds them.
+
+Training (`policies/envs.py`), the flight-time decision core and replay all call these functions, so a
+policy flies on exactly the vectors it was trained on. Pure: no clock, no I/O, numpy in, numpy out.
+
+All vectors are PX4 local NED (metres, m/s). Errors are e = q_u - q (vehicle minus reference point), as
+in the paper's eq. for S ("Trajectory Tracking"): e(t + k) = q_u(t) - q(t + k).
+
+Layouts (float32, flat; `obs_dim(kind)` gives the size; defaults m = 5, 36 x 5 encoding):
+
+- ``trt`` (pi_trt, the paper's S = {e(t), ..., e(t+m)} plus the measured velocity), 3 (m + 2) = 21:
+  [0 : 3(m+1)]     e(t + k * step_s) for k = 0..m, each clipped to a norm of error_clip_m and divided by it
+  [3(m+1) : +3]    v / velocity_scale_mps
+- ``cva`` (pi_cva: l_p(t), e_g(t), v(t)), 180 + 3 + 3 = 186:
+  [0 : 180]        the nearest-range encoding (perception.encoding.encode_nearest_range(...).ravel(),
+                   elevation-major), each in [0, 1]
+  [180 : 183]      q_u - p_rejoin, clipped to error_clip_m and divided by it (the rejoin point, see
+                   `rejoin_point`; the episode's goal in training)
+  [183 : 186]      v / velocity_scale_mps
+- ``single`` (the appendix's S = {l_p(t), e(t), ..., e(t+m)} plus v), 180 + 18 + 3 = 201:
+  [0 : 180]        the encoding, as for cva
+  [180 : 198]      the trt errors, as for trt
+  [198 : 201]      v / velocity_scale_mps
+
+Action, all three: a = Delta v / (max_accel_mps2 * period_s), in [-1, 1]^3 (the paper's Delta v, executed
+for Delta t = 0.04 s). `apply_action` turns it into the next velocity command.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from flight.reference import Reference
+from perception.encoding import EncodingConfig
+
+PolicyKind = Literal["trt", "cva", "single"]
+KINDS: tuple[str, ...] = ("trt", "cva", "single")
+ACT_DIM = 3
+
+
+@dataclass(frozen=True)
+class ObservationConfig:
+    """The observation layouts and the action's meaning. Change `version` with any change here that
+    changes what a policy sees: a policy file records it, and loading refuses another.
+
+    version: the layout's version string, written into every policy file.
+    lookahead_steps: m of the paper, the reference points after q(t) that pi_trt sees.
+    lookahead_step_s: time between two of them, seconds.
+    error_clip_m: errors are clipped to this norm (metres), then divided by it: each error is in the unit ball.
+    velocity_scale_mps: the measured velocity is divided by this (the vehicle's top speed).
+    rejoin_ahead_m: pi_cva's target is this far along the path beyond where the vehicle is (`rejoin_point`).
+    max_speed_mps, max_accel_mps2, period_s: the paper's vehicle (1.5 m/s, 2 m/s^2, 0.04 s).
+    encoding: the range image's grid (perception.encoding).
+    """
+
+    version: str = "dualtrack-obs-1"
+    lookahead_steps: int = 5
+    lookahead_step_s: float = 0.2
+    error_clip_m: float = 3.0
+    velocity_scale_mps: float = 1.5
+    rejoin_ahead_m: float = 2.0
+    max_speed_mps: float = 1.5
+    max_accel_mps2: float = 2.0
+    period_s: float = 0.04
+    encoding: EncodingConfig = field(default_factory=EncodingConfig)
+
+    def __post_init__(self) -> None:
+        if self.lookahead_steps < 0:
+            raise ValueError(f"ObservationConfig: lookahead_steps must be >= 0, got {self.lookahead_steps}")
+        for name in ("lookahead_step_s", "error_clip_m", "velocity_scale_mps", "max_speed_mps", "max_accel_mps2"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value > 0.0):
+                raise ValueError(f"ObservationConfig: {name} must be positive and finite, got {value}")
+        if not (np.isfinite(self.period_s) and self.period_s > 0.0 and self.rejoin_ahead_m >= 0.0):
+            raise ValueError("ObservationConfig: period_s must be positive and rejoin_ahead_m non-negative")
+
+    @property
+    def action_scale_mps(self) -> float:
+        """The largest change of the velocity command in one step, m/s: max_accel * period (0.08 m/s)."""
+        return self.max_accel_mps2 * self.period_s
+
+    @property
+    def trt_errors_dim(self) -> int:
+        """3 (m + 1): the look-ahead errors."""
+        return 3 * (self.lookahead_steps + 1)
+
+    def obs_dim(self, kind: str) -> int:
+        """Length of the observation vector of a policy kind (trt 21, cva 186, single 201 by default)."""
+        if kind == "trt":
+            return self.trt_errors_dim + 3
+        if kind == "cva":
+            return self.encoding.size + 3 + 3
+        if kind == "single":
+            return self.encoding.size + self.trt_errors_dim + 3
+        raise ValueError(f"unknown policy kind {kind!r}; expected one of {', '.join(KINDS)}")
+
+    def layout_name(self, kind: str) -> str:
+        """The name of a kind's layout, written into policy files, e.g. 'trt-e6-v' (6 errors, velocity)."""
+        m1 = self.lookahead_steps + 1
+        grid = f"r{self.encoding.n_elevation_bins}x{self.encoding.n_azimuth_bins}"
+        names = {"trt": f"trt-e{m1}-v", "cva": f"cva-{grid}-eg-v", "single": f"single-{grid}-e{m1}-v"}
+        if kind not in names:
+            raise ValueError(f"unknown policy kind {kind!r}; expected one of {', '.join(KINDS)}")
+        return names[kind]
+
+
+def clip_norm(vectors: np.ndarray, max_norm: float) -> np.ndarray:
+    """Each row of vectors (..., 3) scaled down to a norm of at most max_norm (same units)."""
+    v = np.asarray(vectors, dtype=float)
+    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v * np.minimum(1.0, max_norm / np.maximum(norm, 1e-12))
+
+
+def scaled_error(error_ned: np.ndarray, config: ObservationConfig) -> np.ndarray:
+    """An error (..., 3) metres, clipped to error_clip_m and divided by it: in the unit ball."""
+    return clip_norm(error_ned, config.error_clip_m) / config.error_clip_m
+
+
+def lookahead_errors(
+    reference: Reference, t_s: float, position_ned: np.ndarray, config: ObservationConfig
+) -> np.ndarray:
+    """e(t + k) = q_u(t) - q(t + k step) for k = 0..m (the paper's S), raw, metres: (m + 1, 3)."""
+    points = reference.lookahead(t_s, config.lookahead_steps, config.lookahead_step_s)
+    return np.asarray(position_ned, dtype=float)[None, :] - points
+
+
+def trt_observation(
+    reference: Reference, t_s: float, position_ned: np.ndarray, velocity_ned: np.ndarray, config: ObservationConfig
+) -> np.ndarray:
+    """pi_trt's observation (obs_dim('trt'),) float32 at reference time t_s (s), for a vehicle at
+    position_ned (3,) m with measured velocity_ned (3,) m/s. Layout: see the module docstring."""
+    errors = scaled_error(lookahead_errors(reference, t_s, position_ned, config), config)
+    v = np.asarray(velocity_ned, dtype=float) / config.velocity_scale_mps
+    return np.concatenate([errors.ravel(), v]).astype(np.float32)
+
+
+def rejoin_point(reference: Reference, t_s: float, position_ned: np.ndarray, config: ObservationConfig) -> np.ndarray:
+    """Where pi_cva steers to (3,) NED metres: the point rejoin_ahead_m along the path beyond
+    max(arc length at t, arc length of the nearest path point), clamped to the goal.
+
+    The max keeps the target ahead of both the clock and the vehicle: a vehicle pushed back by an
+    obstacle is not sent backwards, and one ahead of the clock is not pulled back to it."""
+    _, s_nearest = reference.nearest(np.asarray(position_ned, dtype=float))
+    s = max(float(reference.arc_length(t_s)), float(s_nearest)) + config.rejoin_ahead_m
+    return reference.position_at_arc_length(min(s, reference.length_m))
+
+
+def cva_observation(
+    encoding: np.ndarray,
+    position_ned: np.ndarray,
+    velocity_ned: np.ndarray,
+    target_ned: np.ndarray,
+    config: ObservationConfig,
+) -> np.ndarray:
+    """pi_cva's observation (obs_dim('cva'),) float32.
+
+    encoding: the nearest-range image (n_elevation, n_azimuth) or its ravel, in [0, 1]
+    (perception.encoding.encode_nearest_range of the level cloud). target_ned: the rejoin point (flight)
+    or the goal (training), NED metres. position_ned (3,) m, velocity_ned (3,) m/s."""
+    enc = _checked_encoding(encoding, config)
+    error = scaled_error(np.asarray(position_ned, dtype=float) - np.asarray(target_ned, dtype=float), config)
+    v = np.asarray(velocity_ned, dtype=float) / config.velocity_scale_mps
+    return np.concatenate([enc, error, v]).astype(np.float32)
+
+
+def single_observation(
+    encoding: np.ndarray,
+    reference: Reference,
+    t_s: float,
+    position_ned: np.ndarray,
+    velocity_ned: np.ndarray,
+    config: ObservationConfig,
+) -> np.ndarray:
+    """The single agent's observation (obs_dim('single'),) float32 (the appendix's S plus v): the
+    encoding, then the trt errors and velocity exactly as in `trt_observation`."""
+    enc = _checked_encoding(encoding, config)
+    return np.concatenate([enc, trt_observation(reference, t_s, position_ned, velocity_ned, config)]).astype(np.float32)
+
+
+def apply_action(prev_cmd_ned: np.ndarray, action: np.ndarray, config: ObservationConfig) -> np.ndarray:
+    """The next velocity command (3,) m/s NED: prev_cmd + clip(action, -1, 1) * action_scale_mps, its
+    norm then clamped to max_speed_mps. A non-finite action is refused (ValueError)."""
+    a = np.asarray(action, dtype=float).reshape(-1)
+    if a.shape != (ACT_DIM,) or not np.all(np.isfinite(a)):
+        raise ValueError(f"apply_action: action must be 3 finite numbers, got {action!r}")
+    cmd = np.asarray(prev_cmd_ned, dtype=float).reshape(3) + np.clip(a, -1.0, 1.0) * config.action_scale_mps
+    return clip_norm(cmd, config.max_speed_mps)
+
+
+def _checked_encoding(encoding: np.ndarray, config: ObservationConfig) -> np.ndarray:
+    enc = np.asarray(encoding, dtype=float).reshape(-1)
+    if enc.shape != (config.encoding.size,):
+        raise ValueError(f"encoding must have {config.encoding.size} values, got shape {np.shape(encoding)}")
+    return enc

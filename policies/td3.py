@@ -1,0 +1,481 @@
+"""TD3 (Fujimoto et al. 2018, "Addressing Function Approximation Error in Actor-Critic Methods") for the
+dualtrack policies, in one file that reads top to bottom, after CleanRL's td3_continuous_action.py.
+
+The paper trains with DDPG; TD3 is DDPG with three fixes, all here: twin critics (the smaller target Q),
+target policy smoothing (clipped Gaussian noise on the target action) and delayed actor updates. Done
+masks are the env's `terminated` only: at a time limit (`truncated`) the target still bootstraps from
+the final observation, since the state was not terminal.
+
+Every hyper-parameter is in `TD3Config`. Checkpoints (actor, critics, targets, optimisers, the most
+recent part of the replay buffer, step counters, every RNG) are written every `checkpoint_every` steps
+to OUT/checkpoint.pt, so `train(..., resume=True)` continues a run. The environments themselves are not
+checkpointed: on resume they start fresh episodes from a seed derived from (seed, step), so a resumed
+run is a faithful continuation, not a bit-identical replay of an uninterrupted one.
+
+Logs in OUT: episodes.csv (one row per finished training episode), eval.csv (held-out evaluations),
+progress.json (the latest state), curves.png (returns and tracking error against steps).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from policies.envs import DualtrackVecEnv, EnvConfig, evaluate, n_stages
+
+
+@dataclass(frozen=True)
+class TD3Config:
+    """TD3's hyper-parameters (defaults: CleanRL's, except where noted)."""
+
+    seed: int = 1  # seeds python, numpy, torch and the environments
+    total_timesteps: int = 1_000_000  # environment transitions (all vehicles together)
+    learning_rate: float = 3e-4  # Adam, actor and critics
+    buffer_size: int = 1_000_000  # replay buffer capacity, transitions
+    gamma: float = 0.98  # discount per 0.04 s step: a horizon of about 50 steps = 2 s (CleanRL 0.99)
+    tau: float = 0.005  # Polyak averaging of the target networks
+    batch_size: int = 256
+    policy_noise: float = 0.2  # std of the target policy smoothing noise (action units, [-1, 1])
+    noise_clip: float = 0.5  # the smoothing noise is clipped to +-noise_clip
+    exploration_noise: float = 0.1  # std of the Gaussian exploration noise on the actor's action
+    learning_starts: int = 5_000  # uniform random actions until this many transitions
+    policy_frequency: int = 2  # the actor and the targets are updated every this many critic updates
+    updates_per_transition: float = 0.5  # gradient steps per environment transition (UTD ratio)
+    hidden_sizes: tuple[int, ...] = (256, 256)  # MLP layers of the actor and of each critic
+    torch_threads: int = 1  # the machine is shared: one core
+    checkpoint_every: int = 20_000  # transitions between checkpoints
+    checkpoint_buffer: int = 200_000  # the most recent transitions saved with a checkpoint
+    eval_every: int = 20_000  # transitions between held-out evaluations
+    eval_episodes: int = 12
+    eval_seed: int = 10_000  # held-out episodes: a seed range training never uses
+    log_every: int = 5_000  # a progress line on stdout every this many transitions
+    stage_starts: tuple[int, ...] = ()  # transition counts at which curriculum stages 2, 3, ... begin
+
+
+# ---- networks --------------------------------------------------------------------------------------------
+
+
+def mlp(sizes: list[int], out_act: nn.Module | None = None) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    if out_act is not None:
+        layers.append(out_act)
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """obs (B, obs_dim) float32 -> action (B, act_dim) in [-1, 1] (tanh)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.net = mlp([obs_dim, *hidden, act_dim], nn.Tanh())
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs)
+
+
+class QNetwork(nn.Module):
+    """(obs (B, obs_dim), action (B, act_dim)) -> Q (B, 1)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
+        super().__init__()
+        self.net = mlp([obs_dim + act_dim, *hidden, 1])
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([obs, act], dim=1))
+
+
+# ---- replay buffer ---------------------------------------------------------------------------------------
+
+
+class ReplayBuffer:
+    """A ring buffer of transitions (obs, action, reward, next_obs, terminated), float32 numpy."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int):
+        self.capacity = capacity
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.act = np.zeros((capacity, act_dim), np.float32)
+        self.rew = np.zeros(capacity, np.float32)
+        self.done = np.zeros(capacity, np.float32)
+        self.ptr = 0
+        self.size = 0
+
+    def add(self, obs, act, rew, next_obs, done) -> None:
+        """Add a batch of transitions (B, ...)."""
+        for k in range(len(obs)):
+            i = self.ptr
+            self.obs[i], self.act[i], self.rew[i], self.next_obs[i], self.done[i] = (
+                obs[k],
+                act[k],
+                rew[k],
+                next_obs[k],
+                done[k],
+            )
+            self.ptr = (self.ptr + 1) % self.capacity
+            self.size = min(self.size + 1, self.capacity)
+
+    def sample(self, rng: np.random.Generator, batch_size: int) -> tuple[torch.Tensor, ...]:
+        idx = rng.integers(0, self.size, batch_size)
+        return tuple(torch.from_numpy(a[idx]) for a in (self.obs, self.act, self.rew, self.next_obs, self.done))
+
+    def recent(self, n: int) -> dict:
+        """The last n transitions in insertion order, as arrays (for checkpoints)."""
+        n = min(n, self.size)
+        idx = (self.ptr - n + np.arange(n)) % self.capacity
+        return {k: getattr(self, k)[idx].copy() for k in ("obs", "act", "rew", "next_obs", "done")}
+
+    def restore(self, data: dict) -> None:
+        n = len(data["rew"])
+        for k in ("obs", "act", "rew", "next_obs", "done"):
+            getattr(self, k)[:n] = data[k]
+        self.ptr, self.size = n % self.capacity, n
+
+
+# ---- training --------------------------------------------------------------------------------------------
+
+
+def stage_at(step: int, starts: tuple[int, ...], kind: str) -> int:
+    """The curriculum stage (1-based) at a transition count."""
+    return min(1 + sum(step >= s for s in starts), n_stages(kind))
+
+
+def config_to_dict(obj) -> dict:
+    """A (nested) dataclass as plain JSON-able data."""
+    return json.loads(json.dumps(dataclasses.asdict(obj), default=str))
+
+
+def train(cfg: TD3Config, env_cfg: EnvConfig, out_dir: str | Path, resume: bool = False, progress: bool = True) -> dict:
+    """Train one policy; returns the final progress summary. Writes checkpoints and logs to out_dir."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(cfg.torch_threads)
+    random.seed(cfg.seed)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+
+    obs_dim = env_cfg.observation.obs_dim(env_cfg.kind)
+    act_dim = 3
+    actor = Actor(obs_dim, act_dim, cfg.hidden_sizes)
+    qf1, qf2 = QNetwork(obs_dim, act_dim, cfg.hidden_sizes), QNetwork(obs_dim, act_dim, cfg.hidden_sizes)
+    actor_target = Actor(obs_dim, act_dim, cfg.hidden_sizes)
+    qf1_target = QNetwork(obs_dim, act_dim, cfg.hidden_sizes)
+    qf2_target = QNetwork(obs_dim, act_dim, cfg.hidden_sizes)
+    actor_target.load_state_dict(actor.state_dict())
+    qf1_target.load_state_dict(qf1.state_dict())
+    qf2_target.load_state_dict(qf2.state_dict())
+    q_optimizer = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=cfg.learning_rate)
+    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=cfg.learning_rate)
+    rb = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim)
+
+    meta = {"td3": config_to_dict(cfg), "env": config_to_dict(env_cfg), "kind": env_cfg.kind}
+    state = {"step": 0, "updates": 0, "episodes": 0, "wall_s": 0.0, "best_eval": None}
+    ckpt_path = out / "checkpoint.pt"
+    if resume:
+        if not ckpt_path.exists():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+        ck = torch.load(ckpt_path, weights_only=False)
+        if ck["meta"]["kind"] != env_cfg.kind or ck["meta"]["env"]["observation"] != meta["env"]["observation"]:
+            raise ValueError(f"--resume: {ckpt_path} was trained for another kind or observation layout")
+        for net, key in (
+            (actor, "actor"),
+            (qf1, "qf1"),
+            (qf2, "qf2"),
+            (actor_target, "actor_target"),
+            (qf1_target, "qf1_target"),
+            (qf2_target, "qf2_target"),
+            (q_optimizer, "q_optimizer"),
+            (actor_optimizer, "actor_optimizer"),
+        ):
+            net.load_state_dict(ck[key])
+        rb.restore(ck["replay"])
+        state.update(ck["state"])
+        rng.bit_generator.state = ck["rng"]["numpy_generator"]
+        random.setstate(ck["rng"]["python"])
+        torch.set_rng_state(ck["rng"]["torch"])
+        print(f"resumed from {ckpt_path} at step {state['step']}", flush=True)
+    (out / "config.json").write_text(json.dumps(meta, indent=2))
+
+    def save_checkpoint() -> None:
+        ck = {
+            "meta": meta,
+            "actor": actor.state_dict(),
+            "qf1": qf1.state_dict(),
+            "qf2": qf2.state_dict(),
+            "actor_target": actor_target.state_dict(),
+            "qf1_target": qf1_target.state_dict(),
+            "qf2_target": qf2_target.state_dict(),
+            "q_optimizer": q_optimizer.state_dict(),
+            "actor_optimizer": actor_optimizer.state_dict(),
+            "replay": rb.recent(cfg.checkpoint_buffer),
+            "state": dict(state),
+            "rng": {
+                "numpy_generator": rng.bit_generator.state,
+                "python": random.getstate(),
+                "torch": torch.get_rng_state(),
+            },
+        }
+        tmp = ckpt_path.with_suffix(".tmp")
+        torch.save(ck, tmp)
+        os.replace(tmp, ckpt_path)  # atomic: a crash mid-write never leaves a broken checkpoint
+
+    def act_deterministic(obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return actor(torch.from_numpy(np.asarray(obs, np.float32))).numpy()
+
+    env = DualtrackVecEnv(env_cfg, seed=cfg.seed)
+    env.set_stage(stage_at(state["step"], cfg.stage_starts, env_cfg.kind))
+    obs, _ = env.reset(seed=cfg.seed + 7919 * state["step"])
+    episodes_csv = _CsvLog(out / "episodes.csv")
+    eval_csv = _CsvLog(out / "eval.csv")
+    update_debt = 0.0
+    t0 = time.perf_counter() - state["wall_s"]
+    next_ckpt = (state["step"] // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+    next_eval = (state["step"] // cfg.eval_every + 1) * cfg.eval_every
+    next_log = (state["step"] // cfg.log_every + 1) * cfg.log_every
+    recent_returns: list[float] = []
+    recent_errors: list[float] = []
+    losses = {"qf_loss": float("nan"), "actor_loss": float("nan")}
+    bar = _Bar(cfg.total_timesteps, state["step"], enabled=progress)
+
+    while state["step"] < cfg.total_timesteps:
+        stage = stage_at(state["step"], cfg.stage_starts, env_cfg.kind)
+        if stage != env.stage:
+            env.set_stage(stage)
+            print(f"step {state['step']}: curriculum stage {stage}", flush=True)
+        # -- act: uniform random at first, then the actor plus Gaussian exploration noise
+        if state["step"] < cfg.learning_starts:
+            actions = rng.uniform(-1.0, 1.0, (env.num_envs, act_dim)).astype(np.float32)
+        else:
+            actions = act_deterministic(obs)
+            actions = np.clip(actions + rng.normal(0.0, cfg.exploration_noise, actions.shape), -1.0, 1.0)
+        next_obs, rewards, terminated, truncated, info = env.step(actions)
+        # the real next observation of a finished episode is final_obs, and only termination cuts the bootstrap
+        rb.add(obs, actions, rewards, info["final_obs"], terminated.astype(np.float32))
+        obs = next_obs
+        state["step"] += env.num_envs
+        for ep in info["episodes"]:
+            state["episodes"] += 1
+            recent_returns.append(ep["return"])
+            recent_errors.append(ep["mean_error_m"])
+            episodes_csv.write({"step": state["step"], "wall_s": round(time.perf_counter() - t0, 2), **ep})
+
+        # -- learn
+        if state["step"] >= cfg.learning_starts:
+            update_debt += env.num_envs * cfg.updates_per_transition
+            while update_debt >= 1.0:
+                update_debt -= 1.0
+                losses.update(
+                    _update(
+                        cfg,
+                        rb,
+                        rng,
+                        actor,
+                        qf1,
+                        qf2,
+                        actor_target,
+                        qf1_target,
+                        qf2_target,
+                        q_optimizer,
+                        actor_optimizer,
+                        state,
+                    )
+                )
+
+        state["wall_s"] = time.perf_counter() - t0
+        bar.update(state["step"])
+        if state["step"] >= next_log:
+            next_log += cfg.log_every
+            sps = state["step"] / max(state["wall_s"], 1e-9)
+            print(
+                f"step {state['step']} stage {stage} episodes {state['episodes']} "
+                f"return(last 20) {np.mean(recent_returns[-20:]) if recent_returns else float('nan'):.2f} "
+                f"|e|(last 20) {np.mean(recent_errors[-20:]) if recent_errors else float('nan'):.3f} m "
+                f"qf_loss {losses['qf_loss']:.4f} actor_loss {losses['actor_loss']:.4f} "
+                f"{sps:.0f} transitions/s, {state['updates'] / max(state['wall_s'], 1e-9):.0f} updates/s",
+                flush=True,
+            )
+        if state["step"] >= next_eval:
+            next_eval += cfg.eval_every
+            eval_cfg = dataclasses.replace(env_cfg, stage=stage)
+            summary, _ = evaluate(act_deterministic, eval_cfg, cfg.eval_episodes, cfg.eval_seed, stage)
+            eval_csv.write({"step": state["step"], "wall_s": round(state["wall_s"], 1), "stage": stage, **summary})
+            print(f"eval step {state['step']} stage {stage}: {json.dumps(summary)}", flush=True)
+        if state["step"] >= next_ckpt or state["step"] >= cfg.total_timesteps:
+            next_ckpt += cfg.checkpoint_every
+            save_checkpoint()
+            _write_progress(out, state, recent_returns, recent_errors)
+            plot_curves(out)
+    bar.close()
+    save_checkpoint()
+    _write_progress(out, state, recent_returns, recent_errors)
+    plot_curves(out)
+    return json.loads((out / "progress.json").read_text())
+
+
+def _update(cfg, rb, rng, actor, qf1, qf2, actor_target, qf1_target, qf2_target, q_opt, actor_opt, state) -> dict:
+    """One TD3 gradient step on a sampled batch; the actor and targets every policy_frequency steps."""
+    obs, act, rew, next_obs, done = rb.sample(rng, cfg.batch_size)
+    with torch.no_grad():
+        # target policy smoothing: clipped Gaussian noise on the target action
+        noise = (torch.randn_like(act) * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
+        next_act = (actor_target(next_obs) + noise).clamp(-1.0, 1.0)
+        # clipped double Q: the smaller of the twin targets
+        q_next = torch.min(qf1_target(next_obs, next_act), qf2_target(next_obs, next_act)).view(-1)
+        target = rew + (1.0 - done) * cfg.gamma * q_next
+    q1, q2 = qf1(obs, act).view(-1), qf2(obs, act).view(-1)
+    qf_loss = F.mse_loss(q1, target) + F.mse_loss(q2, target)
+    q_opt.zero_grad()
+    qf_loss.backward()
+    q_opt.step()
+    state["updates"] += 1
+    out = {"qf_loss": qf_loss.item()}
+    if state["updates"] % cfg.policy_frequency == 0:  # delayed policy updates
+        actor_loss = -qf1(obs, actor(obs)).mean()
+        actor_opt.zero_grad()
+        actor_loss.backward()
+        actor_opt.step()
+        out["actor_loss"] = actor_loss.item()
+        with torch.no_grad():
+            for net, tgt in ((actor, actor_target), (qf1, qf1_target), (qf2, qf2_target)):
+                for p, tp in zip(net.parameters(), tgt.parameters(), strict=True):
+                    tp.mul_(1.0 - cfg.tau).add_(cfg.tau * p)
+    return out
+
+
+def load_actor(checkpoint_path: str | Path) -> tuple[Actor, dict]:
+    """The actor of a checkpoint and the checkpoint's meta (td3, env configs, kind)."""
+    ck = torch.load(checkpoint_path, weights_only=False)
+    meta = ck["meta"]
+    obs_dim = _obs_config_from_meta(meta).obs_dim(meta["kind"])
+    actor = Actor(obs_dim, 3, tuple(meta["td3"]["hidden_sizes"]))
+    actor.load_state_dict(ck["actor"])
+    actor.eval()
+    return actor, meta
+
+
+def _obs_config_from_meta(meta: dict):
+    from perception.encoding import EncodingConfig
+    from policies.observations import ObservationConfig
+
+    o = dict(meta["env"]["observation"])
+    o["encoding"] = EncodingConfig(**o["encoding"])
+    return ObservationConfig(**o)
+
+
+# ---- logs ------------------------------------------------------------------------------------------------
+
+
+class _CsvLog:
+    """Appends dict rows to a CSV file, writing the header once (columns of the first row)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.fields: list[str] | None = None
+        if path.exists() and path.stat().st_size > 0:
+            with path.open() as f:
+                self.fields = next(csv.reader(f))
+
+    def write(self, row: dict) -> None:
+        new = self.fields is None
+        if new:
+            self.fields = list(row)
+        with self.path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+
+def _write_progress(out: Path, state: dict, returns: list[float], errors: list[float]) -> None:
+    summary = {
+        **state,
+        "transitions_per_s": state["step"] / max(state["wall_s"], 1e-9),
+        "mean_return_last_50": float(np.mean(returns[-50:])) if returns else None,
+        "mean_error_m_last_50": float(np.mean(errors[-50:])) if errors else None,
+    }
+    (out / "progress.json").write_text(json.dumps(summary, indent=2))
+
+
+def plot_curves(out: Path) -> None:
+    """curves.png: training returns and mean |e| per episode (smoothed), and held-out evaluations."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = _read_csv(out / "episodes.csv")
+    evals = _read_csv(out / "eval.csv")
+    if not rows:
+        return
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    step = np.array([float(r["step"]) for r in rows])
+    for ax, key, label in ((axes[0], "return", "episode return"), (axes[1], "mean_error_m", "mean |e(t)| (m)")):
+        y = np.array([float(r[key]) for r in rows])
+        ax.plot(step, y, ".", ms=2, alpha=0.3, label="episodes")
+        k = max(1, len(y) // 50)
+        ax.plot(step, np.convolve(y, np.ones(k) / k, mode="same"), label=f"mean of {k}")
+        if evals:
+            ax.plot([float(r["step"]) for r in evals], [float(r[key]) for r in evals], "o-", label="held-out eval")
+        ax.set_xlabel("transitions")
+        ax.set_ylabel(label)
+        if key == "mean_error_m":
+            ax.set_yscale("log")  # from metres while learning to centimetres once it tracks
+        ax.legend()
+    if evals:
+        axes[2].plot([float(r["step"]) for r in evals], [float(r["success"]) for r in evals], "o-", label="success")
+        axes[2].plot(
+            [float(r["step"]) for r in evals], [float(r["following_fraction"]) for r in evals], "s-", label="following"
+        )
+        axes[2].set_ylim(-0.05, 1.05)
+        axes[2].set_xlabel("transitions")
+        axes[2].legend()
+    fig.tight_layout()
+    fig.savefig(out / "curves.png", dpi=100)
+    plt.close(fig)
+
+
+def _read_csv(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+class _Bar:
+    """A rich progress bar on a terminal; nothing when stdout is not one (nohup logs get progress lines)."""
+
+    def __init__(self, total: int, done: int, enabled: bool):
+        self._progress = None
+        if enabled and sys.stdout.isatty():
+            from rich.progress import Progress
+
+            self._progress = Progress()
+            self._progress.start()
+            self._task = self._progress.add_task("training", total=total, completed=done)
+
+    def update(self, done: int) -> None:
+        if self._progress is not None:
+            self._progress.update(self._task, completed=done)
+
+    def close(self) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+
+
+__all__ = ["Actor", "QNetwork", "ReplayBuffer", "TD3Config", "load_actor", "plot_curves", "train"]

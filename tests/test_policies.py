@@ -1,0 +1,285 @@
+"""The training pipeline and the policy runtime: observations, actions, environments, TD3, export, loading."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from flight.reference import Reference
+from perception.encoding import EncodingConfig
+from policies.envs import DualtrackVecEnv, EnvConfig
+from policies.export import export_checkpoint
+from policies.observations import (
+    ObservationConfig,
+    apply_action,
+    cva_observation,
+    rejoin_point,
+    single_observation,
+    trt_observation,
+)
+from policies.runtime import PolicyLoadError, PolicyModel
+from policies.td3 import TD3Config, load_actor, train
+from policies.train_cli import add_train_parser, run_train
+
+OBS = ObservationConfig()
+LINE = Reference(np.array([[0.0, 0.0, -2.0], [10.0, 0.0, -2.0]]), "polyline", 1.0)
+
+
+# ---- observations -----------------------------------------------------------------------------------------
+
+
+def test_trt_observation_layout_and_clipping():
+    assert OBS.obs_dim("trt") == 21 and OBS.obs_dim("cva") == 186 and OBS.obs_dim("single") == 201
+    obs = trt_observation(LINE, 1.0, np.array([1.0, 0.0, -2.0]), np.array([1.5, 0.0, -0.75]), OBS)
+    assert obs.shape == (21,) and obs.dtype == np.float32
+    errors = obs[:18].reshape(6, 3) * 3.0
+    # e(t + k) = q_u - q(t + 0.2 k): the vehicle is on q(1.0), the look-ahead points are ahead of it
+    np.testing.assert_allclose(errors[:, 0], -0.2 * np.arange(6), atol=1e-6)
+    np.testing.assert_allclose(errors[:, 1:], 0.0, atol=1e-6)
+    np.testing.assert_allclose(obs[18:], [1.0, 0.0, -0.5], atol=1e-6)
+    far = trt_observation(LINE, 0.0, np.array([0.0, 30.0, -2.0]), np.zeros(3), OBS)
+    norms = np.linalg.norm(far[:18].reshape(6, 3), axis=1)
+    np.testing.assert_allclose(norms, 1.0, atol=1e-6)  # clipped to 3 m, divided by 3 m
+
+
+def test_cva_and_single_layouts():
+    enc = np.full(EncodingConfig().shape, 0.5, np.float32)
+    obs = cva_observation(enc, np.array([0.0, 0.0, -2.0]), np.array([0.0, 0.75, 0.0]), np.array([1.5, 0.0, -2.0]), OBS)
+    assert obs.shape == (186,)
+    np.testing.assert_array_equal(obs[:180], 0.5)
+    np.testing.assert_allclose(obs[180:183], [-0.5, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(obs[183:], [0.0, 0.5, 0.0], atol=1e-6)
+    far = cva_observation(enc, np.zeros(3), np.zeros(3), np.array([40.0, 0.0, 0.0]), OBS)
+    assert np.isclose(np.linalg.norm(far[180:183]), 1.0)
+    p, v = np.array([2.0, 0.5, -2.2]), np.array([0.3, 0.1, 0.0])
+    single = single_observation(enc, LINE, 2.0, p, v, OBS)
+    assert single.shape == (201,)
+    np.testing.assert_array_equal(single[180:], trt_observation(LINE, 2.0, p, v, OBS))
+    with pytest.raises(ValueError):
+        cva_observation(np.zeros(10), p, v, p, OBS)
+
+
+def test_rejoin_point_is_ahead_and_clamped_to_the_goal():
+    # behind the clock: 2 m beyond the clock's arc length
+    np.testing.assert_allclose(rejoin_point(LINE, 3.0, np.array([1.0, 1.0, -2.0]), OBS), [5.0, 0.0, -2.0])
+    # ahead of the clock: 2 m beyond the nearest point
+    np.testing.assert_allclose(rejoin_point(LINE, 1.0, np.array([6.0, -1.0, -2.0]), OBS), [8.0, 0.0, -2.0])
+    np.testing.assert_allclose(rejoin_point(LINE, 9.5, np.array([9.0, 0.0, -2.0]), OBS), LINE.goal)
+
+
+def test_apply_action_limits():
+    cmd = apply_action(np.zeros(3), np.array([1.0, -1.0, 0.5]), OBS)
+    np.testing.assert_allclose(cmd, [0.08, -0.08, 0.04])
+    np.testing.assert_allclose(apply_action(np.zeros(3), np.array([5.0, 0.0, 0.0]), OBS), [0.08, 0.0, 0.0])
+    fast = apply_action(np.array([1.5, 0.0, 0.0]), np.array([1.0, 1.0, 0.0]), OBS)
+    assert np.isclose(np.linalg.norm(fast), 1.5)
+    cmd = np.zeros(3)
+    for _ in range(100):
+        cmd = apply_action(cmd, np.ones(3), OBS)
+    assert np.linalg.norm(cmd) <= 1.5 + 1e-9
+    with pytest.raises(ValueError):
+        apply_action(np.zeros(3), np.array([np.nan, 0.0, 0.0]), OBS)
+
+
+# ---- environments -----------------------------------------------------------------------------------------
+
+
+def _roll(env: DualtrackVecEnv, steps: int, seed: int):
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    rewards = []
+    for _ in range(steps):
+        obs, r, term, trunc, info = env.step(rng.uniform(-1, 1, (env.num_envs, 3)))
+        out.append(obs)
+        rewards.append(r)
+    return np.stack(out), np.stack(rewards)
+
+
+def test_trt_env_contract_and_determinism():
+    cfg = EnvConfig(kind="trt", num_envs=3, line_length_m=(1.0, 1.5), extra_time_s=0.5)
+    env = DualtrackVecEnv(cfg, seed=5)
+    assert env.observation_space.shape == (3, 21) and env.action_space.shape == (3, 3)
+    assert env.single_action_space.contains(env.single_action_space.sample(np.random.default_rng(0)))
+    obs, info = env.reset(seed=5)
+    assert obs.shape == (3, 21) and obs.dtype == np.float32 and info["stage"] == 1
+    ended = []
+    for _ in range(60):  # lines of at most 1.5 m at >= 0.5 m/s, plus 0.5 s: every episode ends
+        obs, r, term, trunc, info = env.step(np.zeros((3, 3)))
+        assert obs.shape == (3, 21) and r.shape == (3,) and term.dtype == bool and trunc.dtype == bool
+        assert info["final_obs"].shape == (3, 21)
+        ended.extend(info["episodes"])
+        assert not term.any()  # trt episodes only end at the time limit
+    assert ended and all(e["length"] > 0 for e in ended)
+    a_obs, a_rew = _roll(DualtrackVecEnv(cfg, seed=0), 40, seed=11)
+    b_obs, b_rew = _roll(DualtrackVecEnv(cfg, seed=99), 40, seed=11)
+    np.testing.assert_array_equal(a_obs, b_obs)
+    np.testing.assert_array_equal(a_rew, b_rew)
+    c_obs, _ = _roll(DualtrackVecEnv(cfg, seed=0), 40, seed=12)
+    assert not np.array_equal(a_obs, c_obs)
+    env.set_stage(2)
+    obs, _ = env.reset(seed=3)
+    assert np.all(np.isfinite(obs))
+    with pytest.raises(ValueError):
+        env.set_stage(3)
+
+
+def test_cva_env_sees_the_lidar_and_is_deterministic():
+    cfg = EnvConfig(kind="cva", num_envs=2, stage=2)
+    a_obs, a_rew = _roll(DualtrackVecEnv(cfg), 6, seed=4)
+    b_obs, b_rew = _roll(DualtrackVecEnv(cfg), 6, seed=4)
+    assert a_obs.shape == (7, 2, 186)
+    np.testing.assert_array_equal(a_obs, b_obs)
+    np.testing.assert_array_equal(a_rew, b_rew)
+    enc = a_obs[0, :, :180]
+    assert np.all((enc >= 0.0) & (enc <= 1.0)) and np.any(enc < 1.0)  # the ground and an obstacle are seen
+    single = DualtrackVecEnv(EnvConfig(kind="single", num_envs=1), seed=1)
+    obs, _ = single.reset(seed=1)
+    assert obs.shape == (1, 201)
+
+
+# ---- TD3, export, runtime ----------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny TD3 run: 240 transitions, checkpointed, then resumed to 400, then exported."""
+    out = tmp_path_factory.mktemp("td3")
+    td3 = TD3Config(
+        seed=3,
+        total_timesteps=240,
+        learning_starts=80,
+        batch_size=32,
+        hidden_sizes=(32, 32),
+        checkpoint_every=120,
+        eval_every=200,
+        eval_episodes=2,
+        log_every=200,
+        updates_per_transition=0.5,
+    )
+    env = EnvConfig(kind="trt", num_envs=2, line_length_m=(1.0, 2.0), extra_time_s=0.5)
+    first = train(td3, env, out, progress=False)
+    assert first["step"] == 240 and first["updates"] > 0
+    actor_before, _ = load_actor(out / "checkpoint.pt")
+    resumed = train(dataclasses.replace(td3, total_timesteps=400), env, out, resume=True, progress=False)
+    assert resumed["step"] == 400 and resumed["updates"] > first["updates"]
+    actor_after, _ = load_actor(out / "checkpoint.pt")
+    changed = any(
+        not torch.equal(a, b) for a, b in zip(actor_before.parameters(), actor_after.parameters(), strict=True)
+    )
+    assert changed, "training after the resume must move the actor"
+    for name in ("episodes.csv", "eval.csv", "progress.json", "curves.png", "config.json"):
+        assert (out / name).exists(), name
+    path = export_checkpoint(out / "checkpoint.pt", out / "trt.onnx")
+    return out, path, actor_after
+
+
+def test_exported_policy_loads_and_matches_torch(trained):
+    _, path, actor = trained
+    model = PolicyModel.load(path, "trt", OBS)
+    assert model.info.obs_dim == 21 and model.info.kind == "trt" and model.info.train_config["env"]["kind"] == "trt"
+    assert len(model.info.git_commit) >= 7
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        obs = rng.uniform(-1.0, 1.0, 21).astype(np.float32)
+        onnx_action = model.act(obs)
+        with torch.no_grad():
+            torch_action = actor(torch.from_numpy(obs)[None]).numpy()[0]
+        assert onnx_action.shape == (3,) and onnx_action.dtype == np.float32
+        np.testing.assert_allclose(onnx_action, torch_action, atol=1e-5)
+    with pytest.raises(ValueError, match="NaN"):
+        model.act(np.full(21, np.nan, np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        model.act(np.zeros(20, np.float32))
+
+
+def test_mismatched_policies_are_refused(trained, tmp_path):
+    _, path, _ = trained
+    with pytest.raises(PolicyLoadError) as err:
+        PolicyModel.load(path, "cva", OBS)
+    assert err.value.field == "kind" and str(path) in str(err.value)
+    with pytest.raises(PolicyLoadError) as err:
+        PolicyModel.load(path, "trt", dataclasses.replace(OBS, version="dualtrack-obs-999"))
+    assert err.value.field == "obs_version"
+    with pytest.raises(PolicyLoadError) as err:
+        PolicyModel.load(path, "trt", dataclasses.replace(OBS, max_accel_mps2=3.0))
+    assert err.value.field == "action_scale_mps"
+    # a file whose metadata claims another obs_dim
+    model = onnx.load(str(path))
+    for entry in model.metadata_props:
+        if entry.key == "dualtrack.obs_dim":
+            entry.value = "22"
+    wrong_dim = tmp_path / "wrong_dim.onnx"
+    onnx.save(model, str(wrong_dim))
+    with pytest.raises(PolicyLoadError) as err:
+        PolicyModel.load(wrong_dim, "trt", OBS)
+    assert err.value.field == "obs_dim" and "wrong_dim.onnx" in str(err.value)
+    # a file without metadata
+    del model.metadata_props[:]
+    bare = tmp_path / "bare.onnx"
+    onnx.save(model, str(bare))
+    with pytest.raises(PolicyLoadError) as err:
+        PolicyModel.load(bare, "trt", OBS)
+    assert err.value.field == "kind"
+
+
+def test_missing_and_corrupt_files_are_refused(trained, tmp_path):
+    _, path, _ = trained
+    with pytest.raises(PolicyLoadError) as err:
+        PolicyModel.load(tmp_path / "nope.onnx", "trt", OBS)
+    assert err.value.field == "file" and "nope.onnx" in str(err.value)
+    corrupt = tmp_path / "corrupt.onnx"
+    corrupt.write_bytes(path.read_bytes()[:200])
+    with pytest.raises(PolicyLoadError) as err:
+        PolicyModel.load(corrupt, "trt", OBS)
+    assert err.value.field == "file" and "corrupt.onnx" in str(err.value)
+
+
+def test_train_command_refuses_a_bad_config(tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    add_train_parser(parser.add_subparsers(dest="command"))
+    bad_key = tmp_path / "bad_key.yaml"
+    bad_key.write_text("td3:\n  learning_rat: 0.001\n")
+    args = parser.parse_args(["train", "trt", "--config", str(bad_key), "--out", str(tmp_path / "out")])
+    assert run_train(args) == 2
+    assert "learning_rat" in capsys.readouterr().err
+    bad_type = tmp_path / "bad_type.yaml"
+    bad_type.write_text("env:\n  num_envs: '4'\n")
+    args = parser.parse_args(["train", "trt", "--config", str(bad_type), "--out", str(tmp_path / "out")])
+    assert run_train(args) == 2
+    assert "num_envs" in capsys.readouterr().err
+    args = parser.parse_args(["train", "trt", "--out", str(tmp_path / "none"), "--resume"])
+    assert run_train(args) == 2
+    assert not (tmp_path / "out").exists()
+
+
+def test_train_cli_kinds_match_the_observations():
+    from policies import train_cli
+    from policies.observations import KINDS
+
+    assert tuple(train_cli.KINDS) == tuple(KINDS)
+
+
+def test_command_delay_holds_the_command_back():
+    def speed_after(delay: int, steps: int) -> float:
+        cfg = EnvConfig(
+            kind="trt",
+            num_envs=1,
+            command_delay_steps=(delay, delay),
+            time_constant_s=(0.1, 0.1),
+            velocity_noise_mps=0.0,
+        )
+        env = DualtrackVecEnv(cfg, seed=2)
+        env.reset(seed=2)
+        for _ in range(steps):
+            env.step(np.array([[1.0, 0.0, 0.0]]))
+        return float(env._episodes[0].model.state.velocity_ned[0])
+
+    fast, held = speed_after(0, 3), speed_after(3, 3)
+    assert fast > 0.03
+    assert abs(held) < 0.2 * fast  # the first command reaches the model only at step 4
