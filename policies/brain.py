@@ -204,12 +204,15 @@ class Brain:
         switched = self._timer()
 
         if acting == "trt":
-            x = trt_observation(self.reference, obs.reference_time_s, position, velocity, cfg.observation)
+            x = trt_observation(
+                self.reference, obs.reference_time_s, position, velocity, self._command, cfg.observation
+            )
             action = self.trt.act(x)
         else:
             encoding = encode_nearest_range(points, cfg.observation.encoding)
             target = rejoin_point(self.reference, obs.reference_time_s, position, cfg.observation)
-            action = self.cva.act(cva_observation(encoding, position, velocity, target, cfg.observation))
+            x = cva_observation(encoding, position, velocity, self._command, target, cfg.observation)
+            action = self.cva.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
         self._command = command
         self._last = acting
@@ -236,7 +239,7 @@ class Brain:
         v = np.asarray(obs.velocity_ned, dtype=float).copy()
         command = self._command.copy()
         for k in range(cfg.lookahead_w):
-            x = trt_observation(self.reference, obs.reference_time_s + k * dt, p, v, cfg.observation)
+            x = trt_observation(self.reference, obs.reference_time_s + k * dt, p, v, command, cfg.observation)
             command = clip_norm(apply_action(command, self.trt.act(x), cfg.observation), cfg.max_speed_mps)
             v = cfg.response.step(v, command, dt)
             p = p + v * dt

@@ -341,15 +341,15 @@ class DualtrackVecEnv:
         state = ep.model.state
         p, v = state.position_ned, ep.velocity_meas_ned
         if self.kind == "trt":
-            return trt_observation(ep.reference, ep.t_s, p, v, self.obs_config), None
+            return trt_observation(ep.reference, ep.t_s, p, v, ep.cmd_ned, self.obs_config), None
         if ep.t_s >= ep.next_scan_s - 1e-9:  # the LiDAR's 10 Hz
             ep.cloud = ep.lidar.scan(p, state.quaternion_wxyz, ep.t_s)
             ep.next_scan_s += ep.lidar.config.period_s
         level = preprocess(ep.cloud, state.quaternion_wxyz, v, ep.t_s, self._level)
         enc = encode_nearest_range(level.points, self.obs_config.encoding)
         if self.kind == "cva":
-            return cva_observation(enc, p, v, ep.goal_ned, self.obs_config), level
-        return single_observation(enc, ep.reference, ep.t_s, p, v, self.obs_config), level
+            return cva_observation(enc, p, v, ep.cmd_ned, ep.goal_ned, self.obs_config), level
+        return single_observation(enc, ep.reference, ep.t_s, p, v, ep.cmd_ned, self.obs_config), level
 
     def _step_one(
         self, ep: _Episode, action: np.ndarray, rng: np.random.Generator

@@ -6,21 +6,21 @@ policy flies on exactly the vectors it was trained on. Pure: no clock, no I/O, n
 All vectors are PX4 local NED (metres, m/s). Errors are e = q_u - q (vehicle minus reference point), as
 in the paper's eq. for S ("Trajectory Tracking"): e(t + k) = q_u(t) - q(t + k).
 
-Layouts (float32, flat; `obs_dim(kind)` gives the size; defaults m = 5, 36 x 5 encoding):
+Layouts (float32, flat; `obs_dim(kind)` gives the size; defaults m = 5, 36 x 5 encoding; version 2):
 
-- ``trt`` (pi_trt, the paper's S = {e(t), ..., e(t+m)} plus the measured velocity), 3 (m + 2) = 21:
+- ``trt`` (pi_trt, the paper's S = {e(t), ..., e(t+m)} plus velocities), 3 (m + 1) + 6 = 24:
   [0 : 3(m+1)]     e(t + k * step_s) for k = 0..m, each clipped to a norm of error_clip_m and divided by it
-  [3(m+1) : +3]    v / velocity_scale_mps
-- ``cva`` (pi_cva: l_p(t), e_g(t), v(t)), 180 + 3 + 3 = 186:
+  [3(m+1) : +3]    v / velocity_scale_mps, the measured velocity
+  [3(m+1)+3 : +3]  c / velocity_scale_mps, the current velocity command (what the action changes)
+- ``cva`` (pi_cva: l_p(t), e_g(t), v(t), plus the command), 180 + 3 + 6 = 189:
   [0 : 180]        the nearest-range encoding (perception.encoding.encode_nearest_range(...).ravel(),
                    elevation-major), each in [0, 1]
   [180 : 183]      q_u - p_rejoin, clipped to error_clip_m and divided by it (the rejoin point, see
                    `rejoin_point`; the episode's goal in training)
-  [183 : 186]      v / velocity_scale_mps
-- ``single`` (the appendix's S = {l_p(t), e(t), ..., e(t+m)} plus v), 180 + 18 + 3 = 201:
+  [183 : 189]      v / velocity_scale_mps, c / velocity_scale_mps
+- ``single`` (the appendix's S = {l_p(t), e(t), ..., e(t+m)} plus velocities), 180 + 18 + 6 = 204:
   [0 : 180]        the encoding, as for cva
-  [180 : 198]      the trt errors, as for trt
-  [198 : 201]      v / velocity_scale_mps
+  [180 : 204]      the trt observation
 
 Action, all three: a = Delta v / (max_accel_mps2 * period_s), in [-1, 1]^3 (the paper's Delta v, executed
 for Delta t = 0.04 s). `apply_action` turns it into the next velocity command.
@@ -56,7 +56,7 @@ class ObservationConfig:
     encoding: the range image's grid (perception.encoding).
     """
 
-    version: str = "dualtrack-obs-1"
+    version: str = "dualtrack-obs-2"
     lookahead_steps: int = 5
     lookahead_step_s: float = 0.2
     error_clip_m: float = 3.0
@@ -88,13 +88,13 @@ class ObservationConfig:
         return 3 * (self.lookahead_steps + 1)
 
     def obs_dim(self, kind: str) -> int:
-        """Length of the observation vector of a policy kind (trt 21, cva 186, single 201 by default)."""
+        """Length of the observation vector of a policy kind (trt 24, cva 189, single 204 by default)."""
         if kind == "trt":
-            return self.trt_errors_dim + 3
+            return self.trt_errors_dim + 6
         if kind == "cva":
-            return self.encoding.size + 3 + 3
+            return self.encoding.size + 3 + 6
         if kind == "single":
-            return self.encoding.size + self.trt_errors_dim + 3
+            return self.encoding.size + self.trt_errors_dim + 6
         raise ValueError(f"unknown policy kind {kind!r}; expected one of {', '.join(KINDS)}")
 
     def layout_name(self, kind: str) -> str:
@@ -128,13 +128,28 @@ def lookahead_errors(
 
 
 def trt_observation(
-    reference: Reference, t_s: float, position_ned: np.ndarray, velocity_ned: np.ndarray, config: ObservationConfig
+    reference: Reference,
+    t_s: float,
+    position_ned: np.ndarray,
+    velocity_ned: np.ndarray,
+    command_ned: np.ndarray,
+    config: ObservationConfig,
 ) -> np.ndarray:
     """pi_trt's observation (obs_dim('trt'),) float32 at reference time t_s (s), for a vehicle at
-    position_ned (3,) m with measured velocity_ned (3,) m/s. Layout: see the module docstring."""
+    position_ned (3,) m with measured velocity_ned (3,) m/s, whose current velocity command (the one the
+    action changes) is command_ned (3,) m/s. Layout: see the module docstring."""
     errors = scaled_error(lookahead_errors(reference, t_s, position_ned, config), config)
-    v = np.asarray(velocity_ned, dtype=float) / config.velocity_scale_mps
-    return np.concatenate([errors.ravel(), v]).astype(np.float32)
+    return np.concatenate([errors.ravel(), _velocities(velocity_ned, command_ned, config)]).astype(np.float32)
+
+
+def _velocities(velocity_ned: np.ndarray, command_ned: np.ndarray, config: ObservationConfig) -> np.ndarray:
+    """The measured velocity and the current command, each / velocity_scale_mps: (6,). The command is
+    there because an action changes it: a vehicle that lags its command shows the policy a velocity
+    that is not what it has already asked for, and without the command it cannot tell (version 1 had
+    only the velocity, and oscillated on vehicles that lag)."""
+    v = np.asarray(velocity_ned, dtype=float).reshape(3) / config.velocity_scale_mps
+    c = np.asarray(command_ned, dtype=float).reshape(3) / config.velocity_scale_mps
+    return np.concatenate([v, c])
 
 
 def rejoin_point(reference: Reference, t_s: float, position_ned: np.ndarray, config: ObservationConfig) -> np.ndarray:
@@ -152,6 +167,7 @@ def cva_observation(
     encoding: np.ndarray,
     position_ned: np.ndarray,
     velocity_ned: np.ndarray,
+    command_ned: np.ndarray,
     target_ned: np.ndarray,
     config: ObservationConfig,
 ) -> np.ndarray:
@@ -159,11 +175,11 @@ def cva_observation(
 
     encoding: the nearest-range image (n_elevation, n_azimuth) or its ravel, in [0, 1]
     (perception.encoding.encode_nearest_range of the level cloud). target_ned: the rejoin point (flight)
-    or the goal (training), NED metres. position_ned (3,) m, velocity_ned (3,) m/s."""
+    or the goal (training), NED metres. position_ned (3,) m, velocity_ned (3,) m/s, command_ned (3,) m/s
+    the current velocity command."""
     enc = _checked_encoding(encoding, config)
     error = scaled_error(np.asarray(position_ned, dtype=float) - np.asarray(target_ned, dtype=float), config)
-    v = np.asarray(velocity_ned, dtype=float) / config.velocity_scale_mps
-    return np.concatenate([enc, error, v]).astype(np.float32)
+    return np.concatenate([enc, error, _velocities(velocity_ned, command_ned, config)]).astype(np.float32)
 
 
 def single_observation(
@@ -172,12 +188,14 @@ def single_observation(
     t_s: float,
     position_ned: np.ndarray,
     velocity_ned: np.ndarray,
+    command_ned: np.ndarray,
     config: ObservationConfig,
 ) -> np.ndarray:
     """The single agent's observation (obs_dim('single'),) float32 (the appendix's S plus v): the
     encoding, then the trt errors and velocity exactly as in `trt_observation`."""
     enc = _checked_encoding(encoding, config)
-    return np.concatenate([enc, trt_observation(reference, t_s, position_ned, velocity_ned, config)]).astype(np.float32)
+    trt = trt_observation(reference, t_s, position_ned, velocity_ned, command_ned, config)
+    return np.concatenate([enc, trt]).astype(np.float32)
 
 
 def apply_action(prev_cmd_ned: np.ndarray, action: np.ndarray, config: ObservationConfig) -> np.ndarray:

@@ -34,34 +34,44 @@ LINE = Reference(np.array([[0.0, 0.0, -2.0], [10.0, 0.0, -2.0]]), "polyline", 1.
 
 
 def test_trt_observation_layout_and_clipping():
-    assert OBS.obs_dim("trt") == 21 and OBS.obs_dim("cva") == 186 and OBS.obs_dim("single") == 201
-    obs = trt_observation(LINE, 1.0, np.array([1.0, 0.0, -2.0]), np.array([1.5, 0.0, -0.75]), OBS)
-    assert obs.shape == (21,) and obs.dtype == np.float32
+    assert OBS.obs_dim("trt") == 24 and OBS.obs_dim("cva") == 189 and OBS.obs_dim("single") == 204
+    command = np.array([0.75, 0.3, 0.0])
+    obs = trt_observation(LINE, 1.0, np.array([1.0, 0.0, -2.0]), np.array([1.5, 0.0, -0.75]), command, OBS)
+    assert obs.shape == (24,) and obs.dtype == np.float32
     errors = obs[:18].reshape(6, 3) * 3.0
     # e(t + k) = q_u - q(t + 0.2 k): the vehicle is on q(1.0), the look-ahead points are ahead of it
     np.testing.assert_allclose(errors[:, 0], -0.2 * np.arange(6), atol=1e-6)
     np.testing.assert_allclose(errors[:, 1:], 0.0, atol=1e-6)
-    np.testing.assert_allclose(obs[18:], [1.0, 0.0, -0.5], atol=1e-6)
-    far = trt_observation(LINE, 0.0, np.array([0.0, 30.0, -2.0]), np.zeros(3), OBS)
+    np.testing.assert_allclose(obs[18:21], [1.0, 0.0, -0.5], atol=1e-6)  # measured velocity / 1.5
+    np.testing.assert_allclose(obs[21:], [0.5, 0.2, 0.0], atol=1e-6)  # the command the action changes / 1.5
+    far = trt_observation(LINE, 0.0, np.array([0.0, 30.0, -2.0]), np.zeros(3), np.zeros(3), OBS)
     norms = np.linalg.norm(far[:18].reshape(6, 3), axis=1)
     np.testing.assert_allclose(norms, 1.0, atol=1e-6)  # clipped to 3 m, divided by 3 m
 
 
 def test_cva_and_single_layouts():
     enc = np.full(EncodingConfig().shape, 0.5, np.float32)
-    obs = cva_observation(enc, np.array([0.0, 0.0, -2.0]), np.array([0.0, 0.75, 0.0]), np.array([1.5, 0.0, -2.0]), OBS)
-    assert obs.shape == (186,)
+    zero = np.zeros(3)
+    obs = cva_observation(
+        enc,
+        np.array([0.0, 0.0, -2.0]),
+        np.array([0.0, 0.75, 0.0]),
+        np.array([0.0, 1.5, 0.0]),
+        np.array([1.5, 0.0, -2.0]),
+        OBS,
+    )
+    assert obs.shape == (189,)
     np.testing.assert_array_equal(obs[:180], 0.5)
     np.testing.assert_allclose(obs[180:183], [-0.5, 0.0, 0.0], atol=1e-6)
-    np.testing.assert_allclose(obs[183:], [0.0, 0.5, 0.0], atol=1e-6)
-    far = cva_observation(enc, np.zeros(3), np.zeros(3), np.array([40.0, 0.0, 0.0]), OBS)
+    np.testing.assert_allclose(obs[183:], [0.0, 0.5, 0.0, 0.0, 1.0, 0.0], atol=1e-6)
+    far = cva_observation(enc, zero, zero, zero, np.array([40.0, 0.0, 0.0]), OBS)
     assert np.isclose(np.linalg.norm(far[180:183]), 1.0)
-    p, v = np.array([2.0, 0.5, -2.2]), np.array([0.3, 0.1, 0.0])
-    single = single_observation(enc, LINE, 2.0, p, v, OBS)
-    assert single.shape == (201,)
-    np.testing.assert_array_equal(single[180:], trt_observation(LINE, 2.0, p, v, OBS))
+    p, v, c = np.array([2.0, 0.5, -2.2]), np.array([0.3, 0.1, 0.0]), np.array([0.4, 0.0, 0.1])
+    single = single_observation(enc, LINE, 2.0, p, v, c, OBS)
+    assert single.shape == (204,)
+    np.testing.assert_array_equal(single[180:], trt_observation(LINE, 2.0, p, v, c, OBS))
     with pytest.raises(ValueError):
-        cva_observation(np.zeros(10), p, v, p, OBS)
+        cva_observation(np.zeros(10), p, v, c, p, OBS)
 
 
 def test_rejoin_point_is_ahead_and_clamped_to_the_goal():
@@ -104,15 +114,15 @@ def _roll(env: DualtrackVecEnv, steps: int, seed: int):
 def test_trt_env_contract_and_determinism():
     cfg = EnvConfig(kind="trt", num_envs=3, line_length_m=(1.0, 1.5), extra_time_s=0.5)
     env = DualtrackVecEnv(cfg, seed=5)
-    assert env.observation_space.shape == (3, 21) and env.action_space.shape == (3, 3)
+    assert env.observation_space.shape == (3, 24) and env.action_space.shape == (3, 3)
     assert env.single_action_space.contains(env.single_action_space.sample(np.random.default_rng(0)))
     obs, info = env.reset(seed=5)
-    assert obs.shape == (3, 21) and obs.dtype == np.float32 and info["stage"] == 1
+    assert obs.shape == (3, 24) and obs.dtype == np.float32 and info["stage"] == 1
     ended = []
     for _ in range(60):  # lines of at most 1.5 m at >= 0.5 m/s, plus 0.5 s: every episode ends
         obs, r, term, trunc, info = env.step(np.zeros((3, 3)))
-        assert obs.shape == (3, 21) and r.shape == (3,) and term.dtype == bool and trunc.dtype == bool
-        assert info["final_obs"].shape == (3, 21)
+        assert obs.shape == (3, 24) and r.shape == (3,) and term.dtype == bool and trunc.dtype == bool
+        assert info["final_obs"].shape == (3, 24)
         ended.extend(info["episodes"])
         assert not term.any()  # trt episodes only end at the time limit
     assert ended and all(e["length"] > 0 for e in ended)
@@ -133,14 +143,14 @@ def test_cva_env_sees_the_lidar_and_is_deterministic():
     cfg = EnvConfig(kind="cva", num_envs=2, stage=2)
     a_obs, a_rew = _roll(DualtrackVecEnv(cfg), 6, seed=4)
     b_obs, b_rew = _roll(DualtrackVecEnv(cfg), 6, seed=4)
-    assert a_obs.shape == (7, 2, 186)
+    assert a_obs.shape == (7, 2, 189)
     np.testing.assert_array_equal(a_obs, b_obs)
     np.testing.assert_array_equal(a_rew, b_rew)
     enc = a_obs[0, :, :180]
     assert np.all((enc >= 0.0) & (enc <= 1.0)) and np.any(enc < 1.0)  # the ground and an obstacle are seen
     single = DualtrackVecEnv(EnvConfig(kind="single", num_envs=1), seed=1)
     obs, _ = single.reset(seed=1)
-    assert obs.shape == (1, 201)
+    assert obs.shape == (1, 204)
 
 
 # ---- TD3, export, runtime ----------------------------------------------------------------------------------
@@ -182,18 +192,18 @@ def trained(tmp_path_factory):
 def test_exported_policy_loads_and_matches_torch(trained):
     _, path, actor = trained
     model = PolicyModel.load(path, "trt", OBS)
-    assert model.info.obs_dim == 21 and model.info.kind == "trt" and model.info.train_config["env"]["kind"] == "trt"
+    assert model.info.obs_dim == 24 and model.info.kind == "trt" and model.info.train_config["env"]["kind"] == "trt"
     assert len(model.info.git_commit) >= 7
     rng = np.random.default_rng(0)
     for _ in range(20):
-        obs = rng.uniform(-1.0, 1.0, 21).astype(np.float32)
+        obs = rng.uniform(-1.0, 1.0, 24).astype(np.float32)
         onnx_action = model.act(obs)
         with torch.no_grad():
             torch_action = actor(torch.from_numpy(obs)[None]).numpy()[0]
         assert onnx_action.shape == (3,) and onnx_action.dtype == np.float32
         np.testing.assert_allclose(onnx_action, torch_action, atol=1e-5)
     with pytest.raises(ValueError, match="NaN"):
-        model.act(np.full(21, np.nan, np.float32))
+        model.act(np.full(24, np.nan, np.float32))
     with pytest.raises(ValueError, match="shape"):
         model.act(np.zeros(20, np.float32))
 
