@@ -7,39 +7,20 @@ import math
 
 import numpy as np
 import pytest
-import torch
 
 from flight.reference import Reference
 from perception.cloud import Cloud
 from policies.brain import Brain, BrainConfig, Observation, VelocityResponse
-from policies.export import export_actor
 from policies.observations import ObservationConfig
-from policies.runtime import PolicyModel
+from tests.policy_standins import standin_policies
 
 CONFIG = ObservationConfig()
 LEVEL = np.array([1.0, 0.0, 0.0, 0.0])
 
 
-class TrackAhead(torch.nn.Module):
-    """A stand-in pi_trt: accelerate towards q(t + 0.2 s), damped by the velocity."""
-
-    def forward(self, obs):
-        return torch.tanh(-6.0 * obs[:, 3:6] - 2.0 * obs[:, 18:21])
-
-
-class Sidestep(torch.nn.Module):
-    """A stand-in pi_cva: always push east."""
-
-    def forward(self, obs):
-        return torch.tanh(obs[:, :3] * 0.0 + torch.tensor([[0.0, 3.0, 0.0]]))
-
-
 @pytest.fixture(scope="module")
 def policies(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("models")
-    trt = export_actor(TrackAhead(), folder / "trt.onnx", "trt", CONFIG, {"test": "analytic"})
-    cva = export_actor(Sidestep(), folder / "cva.onnx", "cva", CONFIG, {"test": "analytic"})
-    return PolicyModel.load(trt, "trt", CONFIG), PolicyModel.load(cva, "cva", CONFIG)
+    return standin_policies(tmp_path_factory.mktemp("models"), CONFIG)
 
 
 def make_brain(policies, **config) -> Brain:

@@ -11,14 +11,11 @@ import math
 
 import numpy as np
 import pytest
-import torch
 
 from flight.mission import load_mission, parse_mission
 from flight.reference import Reference
 from policies.brain import Brain, BrainConfig, Decision, Observation, StepTimings
-from policies.export import export_actor
 from policies.observations import ObservationConfig
-from policies.runtime import PolicyModel
 from sitl.episode import Agent, ReferenceFollower, fly, spawn_position
 from sitl.generate import (
     KINDS,
@@ -31,30 +28,14 @@ from sitl.generate import (
 from sitl.lidar import LidarConfig, LidarSimulator
 from sitl.metrics import METRIC_KEYS
 from sitl.world import World
+from tests.policy_standins import standin_policies
 
 CONFIG = ObservationConfig()
 
 
-class TrackAhead(torch.nn.Module):
-    """A stand-in pi_trt: accelerate towards q(t + 0.2 s), damped by the velocity."""
-
-    def forward(self, obs):
-        return torch.tanh(-6.0 * obs[:, 3:6] - 2.0 * obs[:, 18:21])
-
-
-class Sidestep(torch.nn.Module):
-    """A stand-in pi_cva: always push east."""
-
-    def forward(self, obs):
-        return torch.tanh(obs[:, :3] * 0.0 + torch.tensor([[0.0, 3.0, 0.0]]))
-
-
 @pytest.fixture(scope="module")
 def policies(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("models")
-    trt = export_actor(TrackAhead(), folder / "trt.onnx", "trt", CONFIG, {"test": "analytic"})
-    cva = export_actor(Sidestep(), folder / "cva.onnx", "cva", CONFIG, {"test": "analytic"})
-    return PolicyModel.load(trt, "trt", CONFIG), PolicyModel.load(cva, "cva", CONFIG)
+    return standin_policies(tmp_path_factory.mktemp("models"), CONFIG)
 
 
 def line_mission(length_m=5.0, obstacles="[]", timeout_s=30, sensor="", name="line"):

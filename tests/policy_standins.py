@@ -1,0 +1,34 @@
+"""Stand-in policies for tests: tiny analytic actors exported and loaded through the same path as
+trained ones (policies.export.export_actor, policies.runtime.PolicyModel), so that tests run real
+ONNX models without waiting for training."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from policies.export import export_actor
+from policies.observations import ObservationConfig
+from policies.runtime import PolicyModel
+
+
+class TrackAhead(torch.nn.Module):
+    """A stand-in pi_trt: accelerate towards q(t + 0.2 s), damped by the measured velocity."""
+
+    def forward(self, obs):
+        return torch.tanh(-6.0 * obs[:, 3:6] - 2.0 * obs[:, 18:21])
+
+
+class Sidestep(torch.nn.Module):
+    """A stand-in pi_cva: always push east."""
+
+    def forward(self, obs):
+        return torch.tanh(obs[:, :3] * 0.0 + torch.tensor([[0.0, 3.0, 0.0]]))
+
+
+def standin_policies(folder: Path, config: ObservationConfig) -> tuple[PolicyModel, PolicyModel]:
+    """(trt, cva) ONNX stand-ins written to folder and loaded with their metadata checked."""
+    trt = export_actor(TrackAhead(), folder / "trt.onnx", "trt", config, {"test": "analytic"})
+    cva = export_actor(Sidestep(), folder / "cva.onnx", "cva", config, {"test": "analytic"})
+    return PolicyModel.load(trt, "trt", config), PolicyModel.load(cva, "cva", config)
