@@ -129,9 +129,7 @@ def test_offboard_is_refused_without_setpoints_then_accepted(vehicle):
     offboard = (M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
     ack, _ = client.command(*offboard)
     assert ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED
-    for _ in range(5):
-        client.setpoint_velocity(0, 0, 0)
-        client.pump(0.05)
+    client.stream_velocity(0.25, 0, 0, 0)
     ack, _ = client.command(*offboard)
     assert ack.result == M.MAV_RESULT_ACCEPTED
     since = time.monotonic()
@@ -149,9 +147,7 @@ def test_offboard_loss_failsafe(vehicle, action, expected):
         )
     )
     take_off(client)
-    for _ in range(10):
-        client.setpoint_velocity(0.5, 0, 0)
-        client.pump(0.05)
+    client.stream_velocity(0.5, 0.5, 0, 0)
     ack, _ = client.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
     assert ack.result == M.MAV_RESULT_ACCEPTED
     stopped = time.monotonic()  # the setpoint stream stops here
@@ -170,40 +166,15 @@ def test_offboard_loss_failsafe(vehicle, action, expected):
 def test_setpoints_in_body_frame_turn_with_the_heading_and_other_frames_are_refused(vehicle):
     running, client = vehicle
     take_off(client)
-    mask = 0b0000_1001_1100_0111  # velocity and yaw
-    for _ in range(10):  # turn to face east first
-        client.send(
-            client.mav.set_position_target_local_ned_encode(
-                0, 1, 1, M.MAV_FRAME_LOCAL_NED, mask, 0, 0, 0, 0, 0, 0, 0, 0, 0, np.pi / 2, 0
-            )
-        )
-        client.pump(0.05)
+    client.stream_velocity(0.5, 0, 0, 0, yaw_rad=np.pi / 2)  # a setpoint stream, facing east
     client.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
-    end = time.monotonic() + 3.0
-    while time.monotonic() < end:
-        client.send(
-            client.mav.set_position_target_local_ned_encode(
-                0, 1, 1, M.MAV_FRAME_LOCAL_NED, mask, 0, 0, 0, 0, 0, 0, 0, 0, 0, np.pi / 2, 0
-            )
-        )
-        client.pump(0.05)
+    client.stream_velocity(3.0, 0, 0, 0, yaw_rad=np.pi / 2)  # turn to face east
     p0 = running.sim.px4.state.position_ned.copy()
-    end = time.monotonic() + 2.0
-    while time.monotonic() < end:
-        client.send(
-            client.mav.set_position_target_local_ned_encode(
-                0, 1, 1, M.MAV_FRAME_BODY_NED, mask, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, np.pi / 2, 0
-            )
-        )
-        client.pump(0.05)
+    client.stream_velocity(2.0, 1.0, 0, 0, frame=M.MAV_FRAME_BODY_NED, yaw_rad=np.pi / 2)  # "forward"
     moved = running.sim.px4.state.position_ned - p0
     assert moved[1] > 1.0 and abs(moved[0]) < 0.3  # "forward" is east now
     since = time.monotonic()
-    client.send(
-        client.mav.set_position_target_local_ned_encode(
-            0, 1, 1, M.MAV_FRAME_GLOBAL, mask, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0
-        )
-    )
+    client.setpoint_velocity(1, 0, 0, frame=M.MAV_FRAME_GLOBAL)
     refusal = client.wait_for(lambda m: m.get_type() == "STATUSTEXT" and "unsupported" in m.text, 2.0, since=since)
     assert refusal is not None
     assert running.sim.px4.dropped_setpoints >= 1
@@ -265,9 +236,7 @@ def test_collision_ends_the_flight_as_a_crash(tmp_path):
     try:
         assert client.wait_for(lambda m: m.get_type() == "HEARTBEAT", 5.0)
         take_off(client, 2.5)
-        for _ in range(10):
-            client.setpoint_velocity(0.0, 0.0, 0.0)
-            client.pump(0.05)
+        client.stream_velocity(0.5, 0.0, 0.0, 0.0)
         client.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
         start = time.monotonic()
         crash = None

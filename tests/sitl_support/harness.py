@@ -106,11 +106,32 @@ class MavClient:
         ack = self.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == command, timeout_s, since=sent)
         return ack, (time.monotonic() - sent)
 
-    def setpoint_velocity(self, vn: float, ve: float, vd: float, frame: int = mavlink.MAV_FRAME_LOCAL_NED) -> None:
-        mask = 0b0000_1101_1100_0111  # velocity only: ignore position, acceleration, yaw and yaw rate
+    def setpoint_velocity(
+        self, vn: float, ve: float, vd: float, frame: int = mavlink.MAV_FRAME_LOCAL_NED, yaw_rad: float | None = None
+    ) -> None:
+        """One SET_POSITION_TARGET_LOCAL_NED with a velocity (and a yaw, if given); position, acceleration
+        and yaw rate masked out."""
+        mask = 0b0000_1001_1100_0111 if yaw_rad is not None else 0b0000_1101_1100_0111
         self.send(
-            self.mav.set_position_target_local_ned_encode(0, 1, 1, frame, mask, 0, 0, 0, vn, ve, vd, 0, 0, 0, 0, 0)
+            self.mav.set_position_target_local_ned_encode(
+                0, 1, 1, frame, mask, 0, 0, 0, vn, ve, vd, 0, 0, 0, yaw_rad or 0.0, 0
+            )
         )
+
+    def stream_velocity(
+        self,
+        seconds: float,
+        vn: float,
+        ve: float,
+        vd: float,
+        frame: int = mavlink.MAV_FRAME_LOCAL_NED,
+        yaw_rad: float | None = None,
+    ) -> None:
+        """Send the setpoint at 20 Hz (as MAVSDK does) for `seconds`, receiving meanwhile."""
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.setpoint_velocity(vn, ve, vd, frame, yaw_rad)
+            self.pump(0.05)
 
     def close(self) -> None:
         self.sock.close()
