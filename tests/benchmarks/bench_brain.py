@@ -1,0 +1,114 @@
+"""Benchmark of `Brain.step`, from a raw 21,600-ray LiDAR scan to a velocity setpoint: p50 and p99 per
+step, split into perception, the switch (its look-ahead rollout included) and the policy.
+
+The policies are actors of the shipped architecture (policies/configs: trt 128 x 128, cva 256 x 256)
+with random weights, exported to ONNX and run by onnxruntime with one thread, as in flight: the cost of
+a network does not depend on how well it was trained. Not a test:
+
+    .venv/bin/python tests/benchmarks/bench_brain.py [--steps 1000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import platform
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+
+from flight.mission import load_mission  # noqa: E402
+from flight.reference import Reference  # noqa: E402
+from policies.brain import Brain, BrainConfig, Observation  # noqa: E402
+from policies.export import export_actor  # noqa: E402
+from policies.observations import ObservationConfig  # noqa: E402
+from policies.runtime import PolicyModel  # noqa: E402
+from policies.td3 import Actor  # noqa: E402
+from sitl.lidar import LidarConfig, LidarSimulator  # noqa: E402
+from sitl.world import World  # noqa: E402
+
+
+def policies(folder: Path, config: ObservationConfig):
+    torch.manual_seed(0)
+    out = []
+    for kind, hidden in (("trt", (128, 128)), ("cva", (256, 256))):
+        actor = Actor(config.obs_dim(kind), 3, hidden)
+        out.append(PolicyModel.load(export_actor(actor, folder / f"{kind}.onnx", kind, config, {}), kind, config))
+    return out
+
+
+def run(brain: Brain, scans, positions, steps: int) -> dict[str, np.ndarray]:
+    parts = {"perception": [], "switch": [], "policy": [], "total": []}
+    acting = []
+    for k in range(steps):
+        i, t = k % len(scans), k * 0.04
+        cloud = dataclasses.replace(scans[i], capture_time_s=t - 0.05)  # 50 ms old, as in flight
+        level = np.array([1.0, 0.0, 0.0, 0.0])
+        d = brain.step(Observation(t, t, positions[i], np.array([0.8, 0.2, 0.0]), level, cloud))
+        assert d.acting != "hold", d.reason
+        acting.append(d.acting)
+        for name, value in (
+            ("perception", d.timings.perception_ms),
+            ("switch", d.timings.switch_ms),
+            ("policy", d.timings.policy_ms),
+            ("total", d.timings.total_ms),
+        ):
+            parts[name].append(value)
+    out = {k: np.percentile(v[20:], [50, 99]) for k, v in parts.items()}
+    out["cva_share"] = np.array([np.mean([a == "cva" for a in acting])] * 2)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--steps", type=int, default=1000)
+    args = parser.parse_args()
+    mission = load_mission(REPO / "missions" / "random_obstacles.yaml")
+    world = World.from_mission(mission)
+    lidar = LidarSimulator(world, LidarConfig())
+    reference = Reference.from_mission(mission)
+    # Scans along the reference: open stretches (pi_trt) and stretches next to obstacles (pi_cva, look-ahead).
+    positions = [reference.position(t) for t in np.linspace(0.0, reference.duration_s, 60)]
+    positions = [p for p in positions if world.clearance(p) > 0.3]
+    scans = [lidar.scan(p, np.array([1.0, 0.0, 0.0, 0.0]), k * 0.04, k) for k, p in enumerate(positions)]
+    config = ObservationConfig()
+    with tempfile.TemporaryDirectory() as folder:
+        trt, cva = policies(Path(folder), config)
+        rows = [
+            (
+                "look-ahead switch (w = 10)",
+                run(Brain(reference, trt, cva, BrainConfig()), scans, positions, args.steps),
+            ),
+            (
+                "naive switch",
+                run(Brain(reference, trt, cva, BrainConfig(naive_switch=True)), scans, positions, args.steps),
+            ),
+        ]
+    points = int(np.mean([len(s.points_sensor) for s in scans]))
+    print(
+        f"Machine: {platform.platform()}, {platform.machine()}, os.cpu_count() = {os.cpu_count()}, "
+        f"Python {platform.python_version()}; {len(scans)} scans of missions/random_obstacles.yaml along its "
+        f"reference, {points} points each on average (21,600 rays), {args.steps} steps\n"
+    )
+    print(
+        "| switch | total p50 ms | total p99 ms | perception p50 / p99 | switch p50 / p99 | policy p50 / p99 "
+        "| pi_cva share |"
+    )
+    print("| --- | ---: | ---: | ---: | ---: | ---: | ---: |")
+    for name, r in rows:
+        print(
+            f"| {name} | {r['total'][0]:.2f} | {r['total'][1]:.2f} | {r['perception'][0]:.2f} / "
+            f"{r['perception'][1]:.2f} | {r['switch'][0]:.2f} / {r['switch'][1]:.2f} | {r['policy'][0]:.3f} / "
+            f"{r['policy'][1]:.3f} | {r['cva_share'][0]:.0%} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
