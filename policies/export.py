@@ -4,7 +4,7 @@ The file holds the graph and its weights (`external_data=False`), input "obs" (1
 output "action" (1, 3) float32 in [-1, 1]. `metadata_props` (all strings):
 
     dualtrack.kind              trt | cva | single
-    dualtrack.obs_layout        ObservationConfig.layout_name(kind), e.g. trt-e6-v
+    dualtrack.obs_layout        ObservationConfig.layout_name(kind), e.g. trt-e6-v-c
     dualtrack.obs_version       ObservationConfig.version
     dualtrack.obs_dim           e.g. 21
     dualtrack.act_dim           3
