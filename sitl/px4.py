@@ -19,6 +19,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from flight.frames import quat_wxyz_to_euler, yaw_matrix_ned
+from flight.mission import COLLISION_CLEARANCE_M
 from sitl.px4_params import ParamError, ParamTable
 from sitl.vehicle import Limits, Setpoint, VehicleModel, VehicleState
 from sitl.world import World
@@ -196,6 +197,7 @@ class Px4:
         self._next_due_s = dict.fromkeys(self._intervals_s, 0.0)
         self._now_s = 0.0
         self.dropped_setpoints = 0
+        self.last_clearance_m = math.inf  # to the nearest obstacle, after the last step (inf: no obstacles)
         self._apply_limits()
 
     # ---- output ----------------------------------------------------------------------------------
@@ -581,8 +583,6 @@ class Px4:
     def _collision_check(self) -> None:
         if self.world is None or not self.world.has_obstacles:
             return
-        from flight.mission import COLLISION_CLEARANCE_M
-
         clearance = float(self.world.clearance(self.state.position_ned, self._now_s))
         self.last_clearance_m = clearance
         if clearance < COLLISION_CLEARANCE_M:

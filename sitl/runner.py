@@ -63,7 +63,6 @@ class Simulator:
     so that a bad address fails before anything runs."""
 
     def __init__(self, mission: Mission, config: SitlConfig):
-        from flight.mission import COLLISION_CLEARANCE_M  # noqa: F401  (documented threshold, used by Px4)
         from sitl.lidar import LidarConfig, LidarSimulator
 
         self.mission = mission
@@ -147,10 +146,8 @@ class Simulator:
         if self.truth is None:
             return
         px4 = self.px4
-        clearance = (
-            float(self.world.clearance(px4.state.position_ned, self.t_s)) if self.world.has_obstacles else math.inf
-        )
-        self.truth.row(px4.state, clearance, px4.armed, px4.mode.label, int(px4.landed), px4.crashed)
+        # Px4 measured it for its collision check, at this state and time: not cast twice a step.
+        self.truth.row(px4.state, px4.last_clearance_m, px4.armed, px4.mode.label, int(px4.landed), px4.crashed)
         self._log_events()
 
     def _log_events(self) -> None:
