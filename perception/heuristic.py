@@ -147,21 +147,64 @@ def obstacle_regions(points_level: np.ndarray, config: HeuristicConfig | None = 
     points = np.asarray(points_level, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"obstacle_regions: points_level must have shape (M, 3), got {points.shape}")
+    occupied = _occupancy(points[np.all(np.isfinite(points), axis=1)][None], config)[0]
+    return _runs(occupied, _TWO_PI / config.n_azimuth_bins)
+
+
+def blocked_along(
+    points_level: np.ndarray, offsets_ned: np.ndarray, velocities_ned: np.ndarray, config: HeuristicConfig | None = None
+) -> np.ndarray:
+    """Whether each of K hypothetical states is in S_col, against one cloud: (K,) bool.
+
+    State k is the vehicle moved by offsets_ned[k] (K, 3) metres from where the level-frame cloud
+    points_level (M, 3) was seen (the obstacles stay put), flying velocities_ned[k] (K, 3) m/s. Entry k
+    equals `collision_heuristic(points_level - offsets_ned[k], velocities_ned[k], config).blocked`,
+    computed for all K at once (the switch's look-ahead rollout). Non-finite points are ignored.
+    """
+    config = config or HeuristicConfig()
+    points = np.asarray(points_level, dtype=np.float64)
+    offsets = np.asarray(offsets_ned, dtype=np.float64).reshape(-1, 3)
+    velocities = np.asarray(velocities_ned, dtype=np.float64).reshape(-1, 3)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"blocked_along: points_level must have shape (M, 3), got {points.shape}")
+    if offsets.shape != velocities.shape or not (np.all(np.isfinite(offsets)) and np.all(np.isfinite(velocities))):
+        raise ValueError("blocked_along: offsets_ned and velocities_ned must be finite and of the same shape (K, 3)")
     points = points[np.all(np.isfinite(points), axis=1)]
-    north, east, down = points[:, 0], points[:, 1], points[:, 2]
+    occupied = _occupancy(points[None, :, :] - offsets[:, None, :], config)
+    n = config.n_azimuth_bins
+    bin_width_rad = _TWO_PI / n
+    out = np.zeros(len(offsets), dtype=bool)
+    for k, (v_north, v_east, _) in enumerate(velocities):
+        if math.hypot(v_north, v_east) < config.min_speed_mps or not occupied[k].any():
+            continue
+        heading_rad = math.atan2(v_east, v_north)
+        j = int((heading_rad + math.pi) // bin_width_rad) % n
+        # A region holds the heading only if it holds the heading's bin or ends on one of its edges.
+        if occupied[k, (j - 1) % n] or occupied[k, j] or occupied[k, (j + 1) % n]:
+            out[k] = any(region.contains(heading_rad) for region in _runs(occupied[k], bin_width_rad))
+    return out
+
+
+def _occupancy(points: np.ndarray, config: HeuristicConfig) -> np.ndarray:
+    """The occupied azimuth bins (K, n) of K finite point sets (K, M, 3) in the level frame."""
+    k_sets = points.shape[0]
+    n = config.n_azimuth_bins
+    north, east, down = points[..., 0], points[..., 1], points[..., 2]
     horizontal_m = np.sqrt(north * north + east * east)
     near = (
         (horizontal_m <= config.trigger_range_m)
         & (np.abs(down) <= config.vertical_band_m)
         & (horizontal_m >= _MIN_HORIZONTAL_M)
     )
+    occupied = np.zeros((k_sets, n), dtype=bool)
     if not np.any(near):
-        return ()
+        return occupied
+    set_index = np.broadcast_to(np.arange(k_sets)[:, None], near.shape)[near]
+    horizontal_m = horizontal_m[near]
     bearing_rad = np.arctan2(east[near], north[near])
-    cone_half_rad = np.arcsin(np.minimum(1.0, config.vehicle_radius_m / horizontal_m[near]))
+    cone_half_rad = np.arcsin(np.minimum(1.0, config.vehicle_radius_m / horizontal_m))
     cone_half_rad = cone_half_rad + config.heading_margin_rad
 
-    n = config.n_azimuth_bins
     bin_width_rad = _TWO_PI / n
     # Bin j (centre -pi + (j + 1/2) w) is occupied when its closed interval meets a point's closed cone,
     # i.e. when its centre is within (half-angle + w/2) of the bearing on the circle. In units of bins:
@@ -171,14 +214,19 @@ def obstacle_regions(points_level: np.ndarray, config: HeuristicConfig | None = 
     reach_bins = (cone_half_rad + 0.5 * bin_width_rad + _EDGE_EPS_RAD) / bin_width_rad
     first = np.ceil(centre_index - reach_bins).astype(np.int64)
     last = np.floor(centre_index + reach_bins).astype(np.int64)
-    if np.any(last - first + 1 >= n):
-        return _runs(np.ones(n, dtype=bool), bin_width_rad)
-    # Each cone spans fewer than n bins, and first >= -n, last < 2n: mark the spans on three copies of
-    # the circle with a difference array, then fold the copies together.
-    marks = np.bincount(first + n, minlength=3 * n + 1) - np.bincount(last + n + 1, minlength=3 * n + 1)
-    covered = np.cumsum(marks)[: 3 * n].reshape(3, n).sum(axis=0)
-    occupied = covered > 0
-    return _runs(occupied, bin_width_rad)
+    whole = last - first + 1 >= n
+    if np.any(whole):  # a cone as wide as the circle: every bin of that set
+        occupied[np.unique(set_index[whole])] = True
+        keep = ~whole
+        set_index, first, last = set_index[keep], first[keep], last[keep]
+    # Each remaining cone spans fewer than n bins, and first >= -n, last < 2n: mark the spans on three
+    # copies of the circle with a difference array (one row per set), then fold the copies together.
+    width = 3 * n + 1
+    marks = np.bincount(set_index * width + first + n, minlength=k_sets * width) - np.bincount(
+        set_index * width + last + n + 1, minlength=k_sets * width
+    )
+    covered = np.cumsum(marks.reshape(k_sets, width), axis=1)[:, : 3 * n].reshape(k_sets, 3, n).sum(axis=1)
+    return occupied | (covered > 0)
 
 
 def heading_heuristic(

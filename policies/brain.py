@@ -30,7 +30,7 @@ import numpy as np
 from flight.reference import Reference
 from perception.cloud import Cloud
 from perception.encoding import encode_nearest_range
-from perception.heuristic import HeuristicConfig, collision_heuristic, heading_heuristic, obstacle_regions
+from perception.heuristic import HeuristicConfig, blocked_along, collision_heuristic
 from perception.level import LevelConfig, preprocess
 from policies.observations import (
     ObservationConfig,
@@ -39,6 +39,7 @@ from policies.observations import (
     cva_observation,
     rejoin_point,
     trt_observation,
+    trt_observation_from_points,
 )
 
 Acting = Literal["trt", "cva", "hold"]
@@ -229,25 +230,38 @@ class Brain:
 
     def _lookahead_clear(self, obs: Observation, points_level: np.ndarray) -> bool:
         """Whether w steps of pi_trt, rolled out through the velocity response against the current cloud,
-        stay out of S_col at every step (the paper's "no further switches for a specified horizon")."""
+        stay out of S_col at every step (the paper's "no further switches for a specified horizon").
+
+        The obstacles stay where the cloud saw them while the vehicle moves. The reference points of all
+        w observations are evaluated at once (their times do not depend on the rollout), and S_col is
+        tested for all w states in one pass (perception.heuristic.blocked_along)."""
         cfg = self.config
-        dt = cfg.observation.period_s
-        reach_m = cfg.heuristic.trigger_range_m + cfg.lookahead_w * dt * cfg.max_speed_mps
+        oc = cfg.observation
+        dt = oc.period_s
+        w = cfg.lookahead_w
+        if w <= 0:
+            return True
+        reach_m = cfg.heuristic.trigger_range_m + w * dt * cfg.max_speed_mps
         near = points_level[np.einsum("ij,ij->i", points_level, points_level) <= reach_m**2]
-        p = np.asarray(obs.position_ned, dtype=float).copy()
-        p0 = p.copy()
+        times = (
+            obs.reference_time_s
+            + dt * np.arange(w)[:, None]
+            + oc.lookahead_step_s * np.arange(oc.lookahead_steps + 1)[None, :]
+        )
+        reference_points = self.reference.position(times.ravel()).reshape(w, oc.lookahead_steps + 1, 3)
+        p0 = np.asarray(obs.position_ned, dtype=float)
+        p = p0.copy()
         v = np.asarray(obs.velocity_ned, dtype=float).copy()
         command = self._command.copy()
-        for k in range(cfg.lookahead_w):
-            x = trt_observation(self.reference, obs.reference_time_s + k * dt, p, v, command, cfg.observation)
-            command = clip_norm(apply_action(command, self.trt.act(x), cfg.observation), cfg.max_speed_mps)
+        offsets = np.empty((w, 3))
+        velocities = np.empty((w, 3))
+        for k in range(w):
+            x = trt_observation_from_points(reference_points[k], p, v, command, oc)
+            command = clip_norm(apply_action(command, self.trt.act(x), oc), cfg.max_speed_mps)
             v = cfg.response.step(v, command, dt)
             p = p + v * dt
-            # The obstacles stay where the cloud saw them; the vehicle has moved by p - p0.
-            regions = obstacle_regions(near - (p - p0), cfg.heuristic)
-            if heading_heuristic(regions, v, cfg.heuristic).blocked:
-                return False
-        return True
+            offsets[k], velocities[k] = p - p0, v
+        return not bool(blocked_along(near, offsets, velocities, cfg.heuristic).any())
 
     def _hold(self, reason: str, start: float, age_s: float = math.nan) -> Decision:
         """Brake to a hover: a zero velocity command (PX4 brakes within its acceleration limit)."""

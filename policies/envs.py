@@ -74,6 +74,15 @@ class RewardConfig:
     [-57, +10] (trt). None: the paper's unclipped terms. NOT measured against None: a choice.
     scale: every reward is multiplied by this (0.1 keeps Q near unit scale for the critic's learning rate).
     lm_cap_m: l_m is the true clearance to the nearest obstacle surface, capped at the LiDAR's 4 m range.
+    cva_form: "paper" is r_2 as printed; "progress" (the default) keeps its terms and weights but makes
+    the goal term the progress towards the goal, a5 (|e_g|(t-1) - |e_g|(t)) / (1 m/s x period), and keeps
+    only the penalising parts of l_m and c: a6 min(l_m - lm_safe_m, 0) + a7 min(c, 0). Measured: with the
+    paper's form, per-step rewards of -72..+17 make both ending the episode early (a crash costs a9 = 300,
+    less than 50 steps far from the goal) and loitering in open space (l_m and c are positive) worth more
+    than reaching the goal; after 130k transitions 15 % of episodes crashed and only 27 % reached the goal
+    (runs/train/cva, observation v1). Progress is a potential-based term, so it does not move the optimum.
+    lm_safe_m: the clearance from which l_m no longer penalises (progress form).
+    goal_bonus: the terminal goal reward is goal_bonus x a8 in the progress form.
     """
 
     alpha_1: float = 2.0
@@ -95,6 +104,13 @@ class RewardConfig:
     error_clip_m: float | None = 3.0
     scale: float = 0.1
     lm_cap_m: float = 4.0
+    cva_form: str = "progress"
+    lm_safe_m: float = 1.0
+    goal_bonus: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.cva_form not in ("paper", "progress"):
+            raise ValueError(f"RewardConfig.cva_form must be 'paper' or 'progress', got {self.cva_form!r}")
 
 
 @dataclass(frozen=True)
@@ -209,6 +225,7 @@ class _Episode:
     min_clearance_m: float = math.inf
     stage: int = 1
     joined_step: int | None = None
+    goal_error_m: float | None = None  # |e_g| after the previous step (the progress reward)
 
 
 class DualtrackVecEnv:
@@ -328,6 +345,7 @@ class DualtrackVecEnv:
             velocity_meas_ned=self._measure_velocity(model, rng),
             max_steps=max_steps,
             stage=stage,
+            goal_error_m=float(np.linalg.norm(model.state.position_ned - goal)),
         )
         self._episodes[i] = ep
         obs, _ = self._observe(ep)
@@ -388,12 +406,22 @@ class DualtrackVecEnv:
             if self.kind == "cva":
                 c = collision_heuristic(level.points, ep.velocity_meas_ned, self._heuristic).value
                 reached = eg_m <= cfg.goal_radius_m
-                if collided:
+                prev_eg_m = eg_m if ep.goal_error_m is None else ep.goal_error_m
+                ep.goal_error_m = eg_m
+                if rw.cva_form == "paper":
+                    if collided:
+                        r = -rw.alpha_9
+                    elif reached:
+                        r = rw.alpha_8
+                    else:  # eq. r_2
+                        r = -rw.alpha_5 * clip(eg_m) ** 2 + rw.alpha_6 * l_m + rw.alpha_7 * c
+                elif collided:
                     r = -rw.alpha_9
-                elif reached:
-                    r = rw.alpha_8
-                else:  # eq. r_2
-                    r = -rw.alpha_5 * clip(eg_m) ** 2 + rw.alpha_6 * l_m + rw.alpha_7 * c
+                else:  # r_2 with progress towards the goal (see RewardConfig)
+                    progress = (prev_eg_m - eg_m) / self.obs_config.period_s  # m/s, 1 m/s -> 1
+                    r = rw.alpha_5 * progress + rw.alpha_6 * min(l_m - rw.lm_safe_m, 0.0) + rw.alpha_7 * min(c, 0.0)
+                    if reached:
+                        r += rw.goal_bonus * rw.alpha_8
                 terminated = collided or reached
             else:
                 m = self.obs_config.lookahead_steps * self.obs_config.lookahead_step_s

@@ -28,6 +28,7 @@ for Delta t = 0.04 s). `apply_action` turns it into the next velocity command.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -111,6 +112,9 @@ class ObservationConfig:
 def clip_norm(vectors: np.ndarray, max_norm: float) -> np.ndarray:
     """Each row of vectors (..., 3) scaled down to a norm of at most max_norm (same units)."""
     v = np.asarray(vectors, dtype=float)
+    if v.ndim == 1:  # one vector: the same arithmetic without the array machinery (the look-ahead's hot path)
+        norm = math.sqrt(float(np.dot(v, v)))
+        return v * min(1.0, max_norm / max(norm, 1e-12))
     norm = np.linalg.norm(v, axis=-1, keepdims=True)
     return v * np.minimum(1.0, max_norm / np.maximum(norm, 1e-12))
 
@@ -139,7 +143,21 @@ def trt_observation(
     """pi_trt's observation (obs_dim('trt'),) float32 at reference time t_s (s), for a vehicle at
     position_ned (3,) m with measured velocity_ned (3,) m/s, whose current velocity command (the one the
     action changes) is command_ned (3,) m/s. Layout: see the module docstring."""
-    errors = scaled_error(lookahead_errors(reference, t_s, position_ned, config), config)
+    points = reference.lookahead(t_s, config.lookahead_steps, config.lookahead_step_s)
+    return trt_observation_from_points(points, position_ned, velocity_ned, command_ned, config)
+
+
+def trt_observation_from_points(
+    reference_points_ned: np.ndarray,
+    position_ned: np.ndarray,
+    velocity_ned: np.ndarray,
+    command_ned: np.ndarray,
+    config: ObservationConfig,
+) -> np.ndarray:
+    """`trt_observation` from the (m + 1, 3) reference points it looks at (`Reference.lookahead`),
+    already evaluated: the switch's look-ahead evaluates those of all its rollout steps at once."""
+    raw = np.asarray(position_ned, dtype=float)[None, :] - reference_points_ned
+    errors = scaled_error(raw, config)
     return np.concatenate([errors.ravel(), _velocities(velocity_ned, command_ned, config)]).astype(np.float32)
 
 

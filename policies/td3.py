@@ -316,6 +316,9 @@ def train(cfg: TD3Config, env_cfg: EnvConfig, out_dir: str | Path, resume: bool 
             summary, _ = evaluate(act_deterministic, eval_cfg, cfg.eval_episodes, cfg.eval_seed, stage)
             eval_csv.write({"step": state["step"], "wall_s": round(state["wall_s"], 1), "stage": stage, **summary})
             print(f"eval step {state['step']} stage {stage}: {json.dumps(summary)}", flush=True)
+            if stage == n_stages(env_cfg.kind) and _better(summary, state["best_eval"]):
+                state["best_eval"] = {"step": state["step"], **summary}
+                _save_best(out / "best.pt", meta, actor, state)
         if state["step"] >= next_ckpt or state["step"] >= cfg.total_timesteps:
             next_ckpt += cfg.checkpoint_every
             save_checkpoint()
@@ -356,6 +359,21 @@ def _update(cfg, rb, rng, actor, qf1, qf2, actor_target, qf1_target, qf2_target,
                 for p, tp in zip(net.parameters(), tgt.parameters(), strict=True):
                     tp.mul_(1.0 - cfg.tau).add_(cfg.tau * p)
     return out
+
+
+def _better(summary: dict, best: dict | None) -> bool:
+    """Whether a held-out evaluation beats the best so far: success first, then fewer collisions, then return."""
+    if best is None:
+        return True
+    key = (summary["success"], -summary["collided"], summary["return"])
+    return key > (best["success"], -best["collided"], best["return"])
+
+
+def _save_best(path: Path, meta: dict, actor: Actor, state: dict) -> None:
+    """best.pt: the actor of the best held-out evaluation in the last curriculum stage (load_actor reads it)."""
+    tmp = path.with_suffix(".tmp")
+    torch.save({"meta": meta, "actor": actor.state_dict(), "state": dict(state)}, tmp)
+    os.replace(tmp, path)
 
 
 def load_actor(checkpoint_path: str | Path) -> tuple[Actor, dict]:

@@ -16,6 +16,7 @@ from perception.heuristic import (
     HeuristicConfig,
     HeuristicResult,
     Region,
+    blocked_along,
     collision_heuristic,
     heading_heuristic,
     in_collision_set,
@@ -209,3 +210,32 @@ def test_regions_match_the_bins_a_cone_touches_by_brute_force(rows, margin_deg):
     for j in set(range(config.n_azimuth_bins)) - ambiguous_bins:
         centre = -math.pi + (j + 0.5) * BIN_RAD
         assert any(region.contains(centre) for region in regions) == (j in blocked_bins), j
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    rows=st.lists(st.tuples(*[st.floats(-2.5, 2.5) for _ in range(3)]), min_size=0, max_size=50),
+    offsets=st.lists(st.tuples(*[st.floats(-0.8, 0.8) for _ in range(3)]), min_size=1, max_size=12),
+    headings=st.lists(st.floats(-4.0, 4.0), min_size=12, max_size=12),
+    speed=st.sampled_from([0.0, 0.03, 0.7, 1.5]),
+)
+def test_blocked_along_is_the_heuristic_of_each_moved_state(rows, offsets, headings, speed):
+    """The look-ahead's batched S_col test gives, for every hypothetical state, what the heuristic says
+    of the cloud seen from there (points are moved by minus the offset; the obstacles stay put)."""
+    points = np.array(rows, dtype=float).reshape(-1, 3)
+    offsets = np.array(offsets)
+    velocities = np.array([velocity(math.degrees(h), speed) for h in headings[: len(offsets)]])
+    batched = blocked_along(points, offsets, velocities)
+    one_by_one = [collision_heuristic(points - o, v).blocked for o, v in zip(offsets, velocities, strict=True)]
+    assert batched.tolist() == one_by_one
+
+
+def test_blocked_along_a_path_into_a_post():
+    """Flying north at 1 m/s towards a post 2.5 m ahead: out of the trigger range at first, in S_col
+    once the post is within 1.5 m."""
+    points = post(0.0, 2.5)
+    offsets = np.array([[0.2 * k, 0.0, 0.0] for k in range(10)])
+    blocked = blocked_along(points, offsets, np.tile(velocity(0.0, 1.0), (10, 1)))
+    assert blocked.tolist() == [0.2 * k >= 1.0 - 1e-9 for k in range(10)]
+    with pytest.raises(ValueError):
+        blocked_along(points, offsets, np.full((10, 3), np.nan))

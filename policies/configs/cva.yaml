@@ -1,7 +1,7 @@
 # pi_cva: the collision avoider (paper, "Collision Avoidance"; curriculum worlds in "Simulation setup").
 td3:
   seed: 2
-  total_timesteps: 600000
+  total_timesteps: 640000
   gamma: 0.98
   learning_starts: 5000
   updates_per_transition: 0.5
@@ -9,8 +9,8 @@ td3:
   torch_threads: 1
   checkpoint_every: 10000
   eval_every: 20000
-  eval_episodes: 12
-  stage_starts: [150000, 300000]   # 0.25 m cylinders from 150k, cuboids from 300k transitions
+  eval_episodes: 24
+  stage_starts: [100000, 220000]   # 0.25 m cylinders from 100k, cuboids from 220k transitions
 env:
   num_envs: 4
   stage: 1

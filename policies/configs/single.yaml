@@ -1,7 +1,7 @@
 # The single agent of the paper's appendix: tracking and avoidance in one policy.
 td3:
   seed: 3
-  total_timesteps: 600000
+  total_timesteps: 400000
   gamma: 0.98
   learning_starts: 5000
   updates_per_transition: 0.5
@@ -9,8 +9,8 @@ td3:
   torch_threads: 1
   checkpoint_every: 10000
   eval_every: 20000
-  eval_episodes: 12
-  stage_starts: [300000]           # cuboids from 300k transitions
+  eval_episodes: 24
+  stage_starts: [150000]           # cuboids from 150k transitions
 env:
   num_envs: 4
   stage: 1
