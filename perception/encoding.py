@@ -35,6 +35,10 @@ class EncodingConfig:
     nothing is within range. The sensor's maximum range (4 m).
 
     The default grid is 5 x 36 = 180 floats, fewer than the paper's 200 x 3 = 600.
+
+    representation: "range_image" (the above, the default) or "raw_points", the paper's list for the
+    ablation: `encode_raw_points` of n_points points, each coordinate divided by max_range_m
+    (n_points x 3 floats). `encode` picks the one configured.
     """
 
     n_azimuth_bins: int = 36
@@ -42,8 +46,16 @@ class EncodingConfig:
     elevation_min_rad: float = math.radians(-30.0)
     elevation_max_rad: float = math.radians(30.0)
     max_range_m: float = 4.0
+    representation: str = "range_image"
+    n_points: int = 200
 
     def __post_init__(self) -> None:
+        if self.representation not in ("range_image", "raw_points"):
+            raise ValueError(
+                f"EncodingConfig: representation must be 'range_image' or 'raw_points', got {self.representation!r}"
+            )
+        if self.n_points < 1:
+            raise ValueError(f"EncodingConfig: n_points must be at least 1, got {self.n_points}")
         if self.n_azimuth_bins < 1 or self.n_elevation_bins < 1:
             raise ValueError(
                 f"EncodingConfig: bin counts must be at least 1, got {self.n_azimuth_bins} x {self.n_elevation_bins}"
@@ -58,13 +70,30 @@ class EncodingConfig:
 
     @property
     def shape(self) -> tuple[int, int]:
-        """The shape of `encode_nearest_range`'s output: (n_elevation_bins, n_azimuth_bins)."""
+        """The shape of `encode`'s output: (n_elevation_bins, n_azimuth_bins), or (n_points, 3)."""
+        if self.representation == "raw_points":
+            return (self.n_points, 3)
         return (self.n_elevation_bins, self.n_azimuth_bins)
 
     @property
     def size(self) -> int:
-        """The number of floats in the encoding: n_elevation_bins * n_azimuth_bins."""
-        return self.n_elevation_bins * self.n_azimuth_bins
+        """The number of floats in the encoding: n_elevation_bins * n_azimuth_bins, or 3 n_points."""
+        return self.shape[0] * self.shape[1]
+
+    @property
+    def name(self) -> str:
+        """The encoding's part of an observation layout's name: r5x36 (range image) or p200 (raw points)."""
+        if self.representation == "raw_points":
+            return f"p{self.n_points}"
+        return f"r{self.n_elevation_bins}x{self.n_azimuth_bins}"
+
+
+def encode(points_level: np.ndarray, config: EncodingConfig | None = None) -> np.ndarray:
+    """The configured encoding of a level-frame cloud (M, 3): float32 of `config.shape`, in [-1, 1]."""
+    config = config or EncodingConfig()
+    if config.representation == "raw_points":
+        return encode_raw_points(points_level, config.n_points) / np.float32(config.max_range_m)
+    return encode_nearest_range(points_level, config)
 
 
 def encode_nearest_range(points_level: np.ndarray, config: EncodingConfig | None = None) -> np.ndarray:

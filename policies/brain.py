@@ -23,13 +23,14 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Literal, Protocol
 
 import numpy as np
 
 from flight.reference import Reference
 from perception.cloud import Cloud
-from perception.encoding import encode_nearest_range
+from perception.encoding import encode
 from perception.heuristic import HeuristicConfig, blocked_along, collision_heuristic
 from perception.level import LevelConfig, preprocess
 from policies.observations import (
@@ -38,11 +39,12 @@ from policies.observations import (
     clip_norm,
     cva_observation,
     rejoin_point,
+    single_observation,
     trt_observation,
     trt_observation_from_points,
 )
 
-Acting = Literal["trt", "cva", "hold"]
+Acting = Literal["trt", "cva", "single", "hold"]
 
 
 class Policy(Protocol):
@@ -144,6 +146,8 @@ class Brain:
     report timings (default time.perf_counter); it never changes a decision.
     """
 
+    name = "dual"
+
     def __init__(
         self,
         reference: Reference,
@@ -210,7 +214,7 @@ class Brain:
             )
             action = self.trt.act(x)
         else:
-            encoding = encode_nearest_range(points, cfg.observation.encoding)
+            encoding = encode(points, cfg.observation.encoding)
             target = rejoin_point(self.reference, obs.reference_time_s, position, cfg.observation)
             x = cva_observation(encoding, position, velocity, self._command, target, cfg.observation)
             action = self.cva.act(x)
@@ -271,3 +275,96 @@ class Brain:
         return Decision(
             np.zeros(3), self.config.yaw_rad, "hold", math.nan, reason, 0, age_s, StepTimings(total_ms=total)
         )
+
+
+class SingleAgent:
+    """The single-agent baseline of the paper's appendix behind the decision core's interface: one
+    policy (kind "single") on the cloud encoding and the tracking errors acts at every step. It shares
+    everything else with `Brain`: the refusals (non-finite state, no or stale cloud: hold), the perception,
+    the action's meaning and the limits. Its decisions report acting "single"."""
+
+    name = "single"
+
+    def __init__(
+        self,
+        reference: Reference,
+        policy: Policy,
+        config: BrainConfig | None = None,
+        timer: Callable[[], float] = time.perf_counter,
+    ):
+        if policy.kind != "single":
+            raise ValueError(f"SingleAgent needs a single policy, got {policy.kind!r}")
+        self.reference = reference
+        self.policy = policy
+        self.config = config or BrainConfig()
+        self._timer = timer
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the last command (a new flight)."""
+        self._command = np.zeros(3)
+
+    def step(self, obs: Observation) -> Decision:
+        start = self._timer()
+        cfg = self.config
+        state = (obs.position_ned, obs.velocity_ned, obs.quaternion_wxyz)
+        if not all(np.all(np.isfinite(np.asarray(x, dtype=float))) for x in state) or not (
+            math.isfinite(obs.t_s) and math.isfinite(obs.reference_time_s)
+        ):
+            return self._hold("non-finite state", start)
+        if obs.cloud is None:
+            return self._hold("no cloud yet", start)
+        age_s = obs.t_s - obs.cloud.capture_time_s
+        if age_s > cfg.stale_cloud_s:
+            return self._hold(f"stale cloud ({age_s:.2f} s old)", start, age_s)
+        try:
+            level = preprocess(obs.cloud, obs.quaternion_wxyz, obs.velocity_ned, obs.t_s, cfg.level)
+        except ValueError as exc:
+            return self._hold(f"bad cloud: {exc}", start, age_s)
+        position = np.asarray(obs.position_ned, dtype=float)
+        velocity = np.asarray(obs.velocity_ned, dtype=float)
+        heuristic = collision_heuristic(level.points, velocity, cfg.heuristic)
+        encoding = encode(level.points, cfg.observation.encoding)
+        perceived = self._timer()
+        x = single_observation(
+            encoding, self.reference, obs.reference_time_s, position, velocity, self._command, cfg.observation
+        )
+        action = self.policy.act(x)
+        command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
+        self._command = command
+        end = self._timer()
+        timings = StepTimings(
+            perception_ms=(perceived - start) * 1e3, policy_ms=(end - perceived) * 1e3, total_ms=(end - start) * 1e3
+        )
+        return Decision(
+            command.copy(), cfg.yaw_rad, "single", float(heuristic.value), "", level.dropped_nonfinite, age_s, timings
+        )
+
+    def _hold(self, reason: str, start: float, age_s: float = math.nan) -> Decision:
+        self._command = np.zeros(3)
+        total = (self._timer() - start) * 1e3
+        return Decision(
+            np.zeros(3), self.config.yaw_rad, "hold", math.nan, reason, 0, age_s, StepTimings(total_ms=total)
+        )
+
+
+MODELS_DIR = Path(__file__).resolve().parent / "models"
+
+
+def load_agent(
+    name: str, reference: Reference, models_dir: str | Path | None = None, config: BrainConfig | None = None
+) -> Brain | SingleAgent:
+    """The shipped agent `name` ("dual": Brain with trt.onnx and cva.onnx; "single": SingleAgent with
+    single.onnx) from models_dir (default policies/models), for one mission's reference. A policy file
+    that is missing or does not match the code's observation layout raises PolicyLoadError."""
+    from policies.runtime import PolicyModel
+
+    folder = Path(models_dir) if models_dir is not None else MODELS_DIR
+    config = config or BrainConfig()
+    if name == "dual":
+        trt = PolicyModel.load(folder / "trt.onnx", "trt", config.observation)
+        cva = PolicyModel.load(folder / "cva.onnx", "cva", config.observation)
+        return Brain(reference, trt, cva, config)
+    if name == "single":
+        return SingleAgent(reference, PolicyModel.load(folder / "single.onnx", "single", config.observation), config)
+    raise ValueError(f"unknown agent {name!r}; expected dual or single")

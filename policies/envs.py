@@ -31,13 +31,14 @@ Curricula (the paper's "Simulation setup"):
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from flight.mission import Box, Cylinder
 from flight.reference import Reference
-from perception.encoding import encode_nearest_range
+from perception.encoding import encode
 from perception.heuristic import HeuristicConfig, collision_heuristic
 from perception.level import LevelConfig, preprocess
 from policies.observations import (
@@ -256,6 +257,7 @@ class DualtrackVecEnv:
         self._seed(seed)
         self._episodes: list[_Episode | None] = [None] * self.num_envs
         self._jsbsim_models: list = [None] * self.num_envs  # built once per vehicle: loading JSBSim is slow
+        self.placement_failures = 0  # episodes whose obstacles could not be placed (flown without)
 
     def _seed(self, seed: int) -> None:
         self._rngs = [np.random.default_rng(s) for s in np.random.SeedSequence(int(seed)).spawn(self.num_envs)]
@@ -364,7 +366,7 @@ class DualtrackVecEnv:
             ep.cloud = ep.lidar.scan(p, state.quaternion_wxyz, ep.t_s)
             ep.next_scan_s += ep.lidar.config.period_s
         level = preprocess(ep.cloud, state.quaternion_wxyz, v, ep.t_s, self._level)
-        enc = encode_nearest_range(level.points, self.obs_config.encoding)
+        enc = encode(level.points, self.obs_config.encoding)
         if self.kind == "cva":
             return cva_observation(enc, p, v, ep.cmd_ned, ep.goal_ned, self.obs_config), level
         return single_observation(enc, ep.reference, ep.t_s, p, v, ep.cmd_ned, self.obs_config), level
@@ -496,16 +498,30 @@ class DualtrackVecEnv:
         start = np.array(START_NED)
         world_stage = stage if self.kind == "cva" else stage + 1  # single: cylinders 0.25, then cuboids
         half = {1: 1.0, 2: 2.0, 3: 4.0}[world_stage]
+        margin = cfg.collision_m + 0.1
+        last = None
         for _ in range(100):
             goal = np.array([rng.uniform(-half, half), rng.uniform(-half, half), -rng.uniform(*cfg.altitude_m)])
             if np.linalg.norm(goal - start) < max(0.6, 0.4 * half):
                 continue
             specs = _obstacles(rng, world_stage, start, goal, half)
             world = World([PlacedObstacle(i, s, obstacle_mesh(s), np.zeros(3)) for i, s in enumerate(specs)])
-            margin = cfg.collision_m + 0.1
-            if np.all(world.clearance(np.stack([start, goal])) > margin):
+            clearance = world.clearance(np.stack([start, goal]))
+            if np.all(clearance > margin):
                 return Reference(np.stack([start, goal]), "polyline", 1.0), start, world
-        raise RuntimeError("could not place the obstacles clear of the start and the goal")
+            last = (goal, specs, clearance)
+        # Never seen in thousands of seeded draws, but seen once in a training run (Open3D's inside test
+        # votes with rays of its own, unseeded): count it, say so, and fly this episode in an empty world
+        # rather than end a run of hours.
+        self.placement_failures += 1
+        print(
+            f"warning: could not place the obstacles clear of the start and the goal in 100 draws (last goal "
+            f"{last[0] if last else None}, clearances {last[2] if last else None}); this episode has no obstacles",
+            file=sys.stderr,
+            flush=True,
+        )
+        goal = np.array([half, 0.0, start[2]])
+        return Reference(np.stack([start, goal]), "polyline", 1.0), start, World([])
 
 
 def _obstacles(rng: np.random.Generator, world_stage: int, start: np.ndarray, goal: np.ndarray, half: float) -> list:

@@ -102,7 +102,7 @@ class ObservationConfig:
         """The name of a kind's layout, written into policy files, e.g. 'trt-e6-v-c' (6 errors, velocity,
         command)."""
         m1 = self.lookahead_steps + 1
-        grid = f"r{self.encoding.n_elevation_bins}x{self.encoding.n_azimuth_bins}"
+        grid = self.encoding.name
         names = {"trt": f"trt-e{m1}-v-c", "cva": f"cva-{grid}-eg-v-c", "single": f"single-{grid}-e{m1}-v-c"}
         if kind not in names:
             raise ValueError(f"unknown policy kind {kind!r}; expected one of {', '.join(KINDS)}")

@@ -32,3 +32,21 @@ def standin_policies(folder: Path, config: ObservationConfig) -> tuple[PolicyMod
     trt = export_actor(TrackAhead(), folder / "trt.onnx", "trt", config, {"test": "analytic"})
     cva = export_actor(Sidestep(), folder / "cva.onnx", "cva", config, {"test": "analytic"})
     return PolicyModel.load(trt, "trt", config), PolicyModel.load(cva, "cva", config)
+
+
+class SingleTrackAhead(torch.nn.Module):
+    """A stand-in single agent: the trt stand-in on the tracking part of the single observation."""
+
+    def __init__(self, encoding_size: int):
+        super().__init__()
+        self.offset = encoding_size
+
+    def forward(self, obs):
+        o = self.offset
+        return torch.tanh(-6.0 * obs[:, o + 3 : o + 6] - 2.0 * obs[:, o + 18 : o + 21])
+
+
+def standin_single(folder: Path, config: ObservationConfig) -> PolicyModel:
+    """A single-agent ONNX stand-in written to folder and loaded with its metadata checked."""
+    path = export_actor(SingleTrackAhead(config.encoding.size), folder / "single.onnx", "single", config, {})
+    return PolicyModel.load(path, "single", config)

@@ -144,3 +144,34 @@ def test_velocity_response_matches_the_simple_sitl_model():
         state = model.step(0.04, Setpoint(velocity_ned=np.array([1.0, 0.0, 0.0])), True)
         v = response.step(v, np.array([1.0, 0.0, 0.0]), 0.04)
         assert abs(state.velocity_ned[0] - v[0]) < 0.12
+
+
+def test_single_agent_shares_the_refusals_and_tracks(tmp_path):
+    from policies.brain import SingleAgent
+    from tests.policy_standins import standin_single
+
+    reference = Reference(np.array([[0.0, 0.0, -2.0], [20.0, 0.0, -2.0]]), "polyline", 1.0)
+    agent = SingleAgent(reference, standin_single(tmp_path, CONFIG))
+    assert agent.step(obs(points=None)).acting == "hold"
+    assert agent.step(obs(t=2.0, points=wall(3.0), captured=1.6)).acting == "hold"
+    points = wall(3.0)
+    points[::5] = np.nan
+    d = agent.step(obs(t=1.0, position=(0.0, 0.0, -2.0), points=points))
+    # 1 s into a 1 m/s line q(t + 0.2 s) is 1.2 m north: tanh(6 x 1.2 / 3) of the 0.08 m/s step, northwards
+    assert d.acting == "single" and d.dropped_points > 0
+    np.testing.assert_allclose(d.velocity_ned, [CONFIG.action_scale_mps * math.tanh(2.4), 0.0, 0.0], atol=1e-6)
+    with pytest.raises(ValueError, match="single policy"):
+        SingleAgent(reference, standin_policies(tmp_path, CONFIG)[0])
+
+
+def test_load_agent_refuses_missing_files_and_unknown_agents(tmp_path):
+    from policies.brain import load_agent
+    from policies.runtime import PolicyLoadError
+
+    reference = Reference(np.array([[0.0, 0.0, -2.0], [20.0, 0.0, -2.0]]), "polyline", 1.0)
+    with pytest.raises(PolicyLoadError):
+        load_agent("dual", reference, tmp_path)
+    with pytest.raises(ValueError, match="unknown agent"):
+        load_agent("optimus", reference, tmp_path)
+    standin_policies(tmp_path, CONFIG)
+    assert load_agent("dual", reference, tmp_path).name == "dual"

@@ -337,3 +337,21 @@ def test_voxel_filter_fast_path_equals_the_general_one():
     general = voxel_downsample(np.vstack([near, far]), 0.08)
     keep = np.linalg.norm(general, axis=1) < 50.0
     assert np.array_equal(general[keep], fast) and (~keep).sum() == 1
+
+
+def test_encode_picks_the_configured_representation_and_the_layout_name_says_which():
+    from perception.encoding import encode
+    from policies.observations import ObservationConfig
+
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-3.0, 3.0, (500, 3))
+    raw = EncodingConfig(representation="raw_points", n_points=200)
+    out = encode(points, raw)
+    assert out.shape == (200, 3) and raw.size == 600 and np.all(np.abs(out) <= 1.0)
+    np.testing.assert_array_equal(out, encode(points[rng.permutation(500)], raw))
+    np.testing.assert_array_equal(encode(points), encode_nearest_range(points))
+    assert ObservationConfig(encoding=raw).layout_name("cva") == "cva-p200-eg-v-c"
+    assert ObservationConfig(encoding=raw).obs_dim("cva") == 609
+    assert ObservationConfig().layout_name("cva") == "cva-r5x36-eg-v-c"
+    with pytest.raises(ValueError, match="representation"):
+        EncodingConfig(representation="voxels")

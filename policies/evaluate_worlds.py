@@ -1,0 +1,168 @@
+"""Evaluate agents on generated worlds, the decision core's acceptance figures (issue "decision core"):
+
+    python -m policies.evaluate_worlds --worlds 200 --agents dual,single --json runs/eval/worlds.json
+
+World i (0-based) is `forest:seed=S` for even i and `mixed:seed=S` for odd i, S = first_seed + i // 2,
+with the generators' default densities (sitl.generate): cylinders around a straight 20 m reference, and
+boxes and cylinders around a curved one. Training never sees these worlds (it draws its own curriculum
+worlds in policies.envs, and generate.py is not used there), and the default first seed, 1000, is
+outside every seed range of the tests. Each world is flown once per agent by `sitl.episode.fly`, the
+bench's in-process flight, on the `simple` vehicle model (or --fdm jsbsim) at the reference's 1 m/s,
+with the LiDAR seeded by the world index.
+
+Ablations of the switch: `--switch naive` (the paper's a_simple, no look-ahead) and `--lookahead-w W`.
+Stuck = the episode timed out (neither goal nor collision). Prints a Markdown table (success and
+collision rates with 95 % Wilson intervals, stuck, mean M_dev and T_exec of the successful runs, mean
+switches, and the medians over runs of each run's step-time p50 and p99) and
+writes every run's metrics to --json. Exit status 2 on bad input (an unknown agent, a bad model file).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from flight.reference import Reference
+from policies.brain import BrainConfig, load_agent
+from policies.runtime import PolicyLoadError
+from sitl.episode import fly
+from sitl.generate import generate
+from sitl.world import World
+
+AGENTS = ("dual", "single")
+
+
+def world_spec(index: int, first_seed: int) -> tuple[str, dict]:
+    """The generator kind and parameters of world `index`."""
+    return ("forest" if index % 2 == 0 else "mixed"), {"seed": first_seed + index // 2}
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The 95 % Wilson score interval of a rate (lower, upper)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def summarize(runs: list[dict]) -> dict:
+    """Rates and means of a list of run records (metrics plus end_reason)."""
+    n = len(runs)
+    succ = sum(r["success"] for r in runs)
+    coll = sum(r["collided"] for r in runs)
+    stuck = sum(r["end_reason"] == "timeout" for r in runs)
+    ok = [r for r in runs if r["success"]]
+    p50 = [r["step_ms_p50"] for r in runs if r["step_ms_p50"] is not None]
+    p99 = [r["step_ms_p99"] for r in runs if r["step_ms_p99"] is not None]
+    return {
+        "runs": n,
+        "success": succ / n if n else math.nan,
+        "success_ci95": wilson(succ, n),
+        "collided": coll / n if n else math.nan,
+        "collided_ci95": wilson(coll, n),
+        "stuck": stuck / n if n else math.nan,
+        "M_dev_m": float(np.mean([r["M_dev_m"] for r in ok])) if ok else math.nan,
+        "T_exec_s": float(np.mean([r["T_exec_s"] for r in ok])) if ok else math.nan,
+        "switches": float(np.mean([r["switches"] for r in runs])) if runs else math.nan,
+        "step_ms_p50": float(np.median(p50)) if p50 else math.nan,
+        "step_ms_p99": float(np.median(p99)) if p99 else math.nan,
+        "step_ms_p99_worst": float(np.max(p99)) if p99 else math.nan,
+    }
+
+
+def table(summaries: dict[str, dict]) -> str:
+    """A Markdown table of summaries keyed by row label."""
+    lines = [
+        "| agent | runs | success (95 % CI) | collisions (95 % CI) | stuck | M_dev m | T_exec s | switches "
+        "| step ms p50 / p99 |",
+        "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for label, s in summaries.items():
+        lines.append(
+            f"| {label} | {s['runs']} | {s['success']:.1%} ({s['success_ci95'][0]:.1%}-{s['success_ci95'][1]:.1%}) "
+            f"| {s['collided']:.1%} ({s['collided_ci95'][0]:.1%}-{s['collided_ci95'][1]:.1%}) | {s['stuck']:.1%} "
+            f"| {s['M_dev_m']:.3f} | {s['T_exec_s']:.1f} | {s['switches']:.1f} "
+            f"| {s['step_ms_p50']:.2f} / {s['step_ms_p99']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def evaluate_worlds(
+    agents: list[str],
+    worlds: int,
+    first_seed: int = 1000,
+    models_dir: str | None = None,
+    fdm: str = "simple",
+    config: BrainConfig | None = None,
+    progress: bool = True,
+) -> tuple[dict[str, dict], list[dict]]:
+    """Fly every world with every agent; returns (summary per agent, run records)."""
+    config = config or BrainConfig()
+    records: list[dict] = []
+    t0 = time.perf_counter()
+    for i in range(worlds):
+        kind, params = world_spec(i, first_seed)
+        mission = generate(kind, params)
+        world = World.from_mission(mission)
+        reference = Reference.from_mission(mission)
+        for name in agents:
+            agent = load_agent(name, reference, models_dir, dataclasses.replace(config, max_speed_mps=1.5))
+            result = fly(mission, agent, fdm=fdm, seed=i, agent_name=name, world=world)
+            records.append({**result.metrics.to_dict(), "end_reason": result.end_reason, "world": i, "kind": kind})
+        if progress:
+            done = [r for r in records if r["world"] <= i]
+            rates = ", ".join(
+                f"{a} {np.mean([r['success'] for r in done if r['agent'] == a]):.0%}" for a in agents
+            )
+            elapsed_s = time.perf_counter() - t0
+            print(f"\rworld {i + 1}/{worlds} ({elapsed_s:.0f} s): success {rates}", end="", file=sys.stderr)
+    if progress:
+        print(file=sys.stderr)
+    return {a: summarize([r for r in records if r["agent"] == a]) for a in agents}, records
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--worlds", type=int, default=200)
+    parser.add_argument("--agents", default="dual,single", help="comma-separated: dual, single")
+    parser.add_argument("--first-seed", type=int, default=1000)
+    parser.add_argument("--models", default=None, help="folder of trt.onnx, cva.onnx, single.onnx")
+    parser.add_argument("--fdm", choices=("simple", "jsbsim"), default="simple")
+    parser.add_argument("--switch", choices=("lookahead", "naive"), default="lookahead")
+    parser.add_argument("--lookahead-w", type=int, default=BrainConfig().lookahead_w)
+    parser.add_argument("--json", default=None, help="write every run's metrics and the summaries here")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    agents = [a.strip() for a in args.agents.split(",") if a.strip()]
+    bad = [a for a in agents if a not in AGENTS]
+    if bad or not agents or args.worlds < 1 or args.lookahead_w < 0:
+        print(f"error: agents must be among {', '.join(AGENTS)}, --worlds >= 1, --lookahead-w >= 0", file=sys.stderr)
+        return 2
+    config = BrainConfig(lookahead_w=args.lookahead_w, naive_switch=args.switch == "naive")
+    try:
+        summaries, records = evaluate_worlds(
+            agents, args.worlds, args.first_seed, args.models, args.fdm, config, not args.no_progress
+        )
+    except PolicyLoadError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    label = {"dual": f"dual ({'naive switch' if config.naive_switch else f'look-ahead w = {config.lookahead_w}'})"}
+    print(table({label.get(a, a): s for a, s in summaries.items()}))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        out = {"args": vars(args), "summaries": summaries, "runs": records}
+        Path(args.json).write_text(json.dumps(out, indent=1, allow_nan=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
