@@ -115,7 +115,8 @@ def evaluate_worlds(
         world = World.from_mission(mission)
         reference = Reference.from_mission(mission)
         for name in agents:
-            agent = load_agent(name, reference, models_dir, dataclasses.replace(config, max_speed_mps=1.5))
+            limits = dataclasses.replace(config, max_speed_mps=min(config.max_speed_mps, mission.vehicle.max_speed_mps))
+            agent = load_agent(name, reference, models_dir, limits)
             result = fly(mission, agent, fdm=fdm, seed=i, agent_name=name, world=world)
             records.append({**result.metrics.to_dict(), "end_reason": result.end_reason, "world": i, "kind": kind})
         if progress:
