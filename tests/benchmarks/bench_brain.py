@@ -1,11 +1,13 @@
 """Benchmark of `Brain.step`, from a raw 21,600-ray LiDAR scan to a velocity setpoint: p50 and p99 per
 step, split into perception, the switch (its look-ahead rollout included) and the policy.
 
-The policies are actors of the shipped architecture (policies/configs: trt 128 x 128, cva 256 x 256)
-with random weights, exported to ONNX and run by onnxruntime with one thread, as in flight: the cost of
-a network does not depend on how well it was trained. Not a test:
+The policies are the shipped ONNX files (policies/models/trt.onnx, cva.onnx), or with --random actors
+of the shipped architecture (trt 128 x 128, cva 256 x 256) with random weights; both run on onnxruntime
+with one thread, as in flight. A last row times the look-ahead rollout alone (pi_trt w times, the
+velocity response, S_col of all w states), the most a step can add to perception and a policy when
+pi_cva holds control. Not a test:
 
-    .venv/bin/python tests/benchmarks/bench_brain.py [--steps 1000]
+    .venv/bin/python tests/benchmarks/bench_brain.py [--steps 1000] [--random]
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import os
 import platform
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +36,11 @@ from policies.runtime import PolicyModel  # noqa: E402
 from policies.td3 import Actor  # noqa: E402
 from sitl.lidar import LidarConfig, LidarSimulator  # noqa: E402
 from sitl.world import World  # noqa: E402
+
+
+def shipped(config: ObservationConfig):
+    folder = REPO / "policies" / "models"
+    return [PolicyModel.load(folder / f"{kind}.onnx", kind, config) for kind in ("trt", "cva")]
 
 
 def policies(folder: Path, config: ObservationConfig):
@@ -69,6 +77,7 @@ def run(brain: Brain, scans, positions, steps: int) -> dict[str, np.ndarray]:
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--steps", type=int, default=1000)
+    parser.add_argument("--random", action="store_true", help="random-weight actors instead of the shipped files")
     args = parser.parse_args()
     mission = load_mission(REPO / "missions" / "random_obstacles.yaml")
     world = World.from_mission(mission)
@@ -80,7 +89,7 @@ def main() -> None:
     scans = [lidar.scan(p, np.array([1.0, 0.0, 0.0, 0.0]), k * 0.04, k) for k, p in enumerate(positions)]
     config = ObservationConfig()
     with tempfile.TemporaryDirectory() as folder:
-        trt, cva = policies(Path(folder), config)
+        trt, cva = policies(Path(folder), config) if args.random else shipped(config)
         rows = [
             (
                 "look-ahead switch (w = 10)",
@@ -91,6 +100,7 @@ def main() -> None:
                 run(Brain(reference, trt, cva, BrainConfig(naive_switch=True)), scans, positions, args.steps),
             ),
         ]
+        lookahead_ms = lookahead_alone(Brain(reference, trt, cva, BrainConfig()), scans, positions, args.steps)
     points = int(np.mean([len(s.points_sensor) for s in scans]))
     print(
         f"Machine: {platform.platform()}, {platform.machine()}, os.cpu_count() = {os.cpu_count()}, "
@@ -108,6 +118,24 @@ def main() -> None:
             f"{r['perception'][1]:.2f} | {r['switch'][0]:.2f} / {r['switch'][1]:.2f} | {r['policy'][0]:.3f} / "
             f"{r['policy'][1]:.3f} | {r['cva_share'][0]:.0%} |"
         )
+    print(f"\nLook-ahead rollout alone (w = 10): p50 {lookahead_ms[0]:.2f} ms, p99 {lookahead_ms[1]:.2f} ms")
+
+
+def lookahead_alone(brain: Brain, scans, positions, steps: int) -> np.ndarray:
+    """p50, p99 of one look-ahead rollout (ms) on the perceived clouds of the scans."""
+    from perception.level import preprocess
+
+    level_q = np.array([1.0, 0.0, 0.0, 0.0])
+    velocity = np.array([0.8, 0.2, 0.0])
+    clouds = [preprocess(s, level_q, velocity, s.capture_time_s, brain.config.level).points for s in scans]
+    times = []
+    for k in range(steps):
+        i = k % len(scans)
+        obs = Observation(k * 0.04, k * 0.04, positions[i], velocity, level_q, scans[i])
+        t = time.perf_counter()
+        brain._lookahead_clear(obs, clouds[i])
+        times.append((time.perf_counter() - t) * 1e3)
+    return np.percentile(times[20:], [50, 99])
 
 
 if __name__ == "__main__":
