@@ -44,7 +44,7 @@ from policies.observations import (
     trt_observation_from_points,
 )
 
-Acting = Literal["trt", "cva", "single", "hold"]
+Acting = Literal["trt", "cva", "single", "apf", "optim", "hold"]
 
 
 class Policy(Protocol):

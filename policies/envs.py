@@ -84,6 +84,12 @@ class RewardConfig:
     (runs/train/cva, observation v1). Progress is a potential-based term, so it does not move the optimum.
     lm_safe_m: the clearance from which l_m no longer penalises (progress form).
     goal_bonus: the terminal goal reward is goal_bonus x a8 in the progress form.
+    beyond_goal_m: None (the default), or, in the progress form, c(t) sees only the points within
+    |e_g| + this of the vehicle: an obstacle behind the goal is not in the way to it. The reason to try
+    it: in stage 1 (goal box +-1 m, two obstacles in it) most headings towards the goal are in a region
+    whatever lies beyond the goal, and a7 c = -27 |v| there outweighs the progress (8 |v|); after 100k
+    transitions the default policy reached the goal in 0-8 % of held-out episodes, with 0 % collisions.
+    NOT yet measured to help.
     """
 
     alpha_1: float = 2.0
@@ -108,6 +114,7 @@ class RewardConfig:
     cva_form: str = "progress"
     lm_safe_m: float = 1.0
     goal_bonus: float = 10.0
+    beyond_goal_m: float | None = None
 
     def __post_init__(self) -> None:
         if self.cva_form not in ("paper", "progress"):
@@ -406,7 +413,11 @@ class DualtrackVecEnv:
             l_m = min(clearance_m, rw.lm_cap_m)
             collided = clearance_m < cfg.collision_m or -p[2] < cfg.min_height_m
             if self.kind == "cva":
-                c = collision_heuristic(level.points, ep.velocity_meas_ned, self._heuristic).value
+                points = level.points
+                if rw.cva_form == "progress" and rw.beyond_goal_m is not None:  # beyond the goal: not in the way
+                    reach_m = eg_m + rw.beyond_goal_m
+                    points = points[np.einsum("ij,ij->i", points, points) <= reach_m * reach_m]
+                c = collision_heuristic(points, ep.velocity_meas_ned, self._heuristic).value
                 reached = eg_m <= cfg.goal_radius_m
                 prev_eg_m = eg_m if ep.goal_error_m is None else ep.goal_error_m
                 ep.goal_error_m = eg_m
