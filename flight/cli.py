@@ -65,6 +65,12 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     return run_sitl(mission, config)
 
 
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from sitl.bench import bench_command
+
+    return bench_command(args)
+
+
 def _summary(mission, world, reference) -> str:
     import numpy as np
 
@@ -108,6 +114,29 @@ def build_parser() -> argparse.ArgumentParser:
     faults.add_argument("--wind-mps", metavar="N,E,D", help="steady wind, m/s (NED)")
     faults.add_argument("--gusts", action="store_true", help="turbulence on")
     sitl.set_defaults(func=_cmd_sitl)
+
+    bench = sub.add_parser(
+        "bench", help="fly agents on many missions in one process, faster than real time, and report metrics"
+    )
+    bench.add_argument("missions", nargs="*", metavar="MISSION_OR_DIR", help="mission files, or folders of *.yaml")
+    bench.add_argument(
+        "--agents", default="dual,single,optim,apf", help="comma-separated, of dual, single, optim, apf (default all)"
+    )
+    bench.add_argument(
+        "--fdm", choices=("simple", "jsbsim"), default="simple", help="vehicle model (default %(default)s)"
+    )
+    bench.add_argument("--seeds", type=int, default=1, metavar="N", help="runs per mission and agent, seeds 0..N-1")
+    bench.add_argument(
+        "--generate",
+        action="append",
+        metavar="SPEC",
+        help="generated worlds, KIND:key=value,... (count=N: N worlds, seeds seed..seed+N-1); repeatable",
+    )
+    bench.add_argument("--json", metavar="OUT", help='write {"runs": [...], "extra": [...]} to OUT')
+    bench.add_argument("--report", metavar="DIR", help="write DIR/results.md and a figure per mission")
+    bench.add_argument("--models", metavar="DIR", help="folder of trt.onnx, cva.onnx, single.onnx (default shipped)")
+    bench.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    bench.set_defaults(func=_cmd_bench)
 
     from policies.train_cli import add_train_parser  # light: torch loads only when training starts
 
