@@ -90,6 +90,10 @@ class RewardConfig:
     whatever lies beyond the goal, and a7 c = -27 |v| there outweighs the progress (8 |v|); after 100k
     transitions the default policy reached the goal in 0-8 % of held-out episodes, with 0 % collisions.
     NOT yet measured to help.
+    step_penalty: subtracted from every step's reward in the progress form (0 by default). Progress sums
+    to the distance covered whatever the speed, so only the discount rewards arriving soon; measured: the
+    default policy after 160k transitions approached a goal in empty space at ~0.1 m/s and stopped 0.6 m
+    short of it within the 10 s episode.
     """
 
     alpha_1: float = 2.0
@@ -115,6 +119,7 @@ class RewardConfig:
     lm_safe_m: float = 1.0
     goal_bonus: float = 10.0
     beyond_goal_m: float | None = None
+    step_penalty: float = 0.0
 
     def __post_init__(self) -> None:
         if self.cva_form not in ("paper", "progress"):
@@ -433,6 +438,7 @@ class DualtrackVecEnv:
                 else:  # r_2 with progress towards the goal (see RewardConfig)
                     progress = (prev_eg_m - eg_m) / self.obs_config.period_s  # m/s, 1 m/s -> 1
                     r = rw.alpha_5 * progress + rw.alpha_6 * min(l_m - rw.lm_safe_m, 0.0) + rw.alpha_7 * min(c, 0.0)
+                    r -= rw.step_penalty
                     if reached:
                         r += rw.goal_bonus * rw.alpha_8
                 terminated = collided or reached

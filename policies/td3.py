@@ -190,7 +190,8 @@ def train(cfg: TD3Config, env_cfg: EnvConfig, out_dir: str | Path, resume: bool 
         if not ckpt_path.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
         ck = torch.load(ckpt_path, weights_only=False)
-        if ck["meta"]["kind"] != env_cfg.kind or ck["meta"]["env"]["observation"] != meta["env"]["observation"]:
+        # fields added to the observation config since (with their defaults) do not make it another layout
+        if ck["meta"]["kind"] != env_cfg.kind or _obs_config_from_meta(ck["meta"]) != env_cfg.observation:
             raise ValueError(f"--resume: {ckpt_path} was trained for another kind or observation layout")
         for net, key in (
             (actor, "actor"),

@@ -1,8 +1,9 @@
-# pi_cva, variant: a smaller network updated twice as often, three times the exploration noise, and c(t) blind beyond the goal.
+# pi_cva, run B: a smaller network updated twice as often, 3x the exploration noise, a 4 s horizon, c(t) blind
+# beyond the goal, a step penalty, and a shorter curriculum (see policies/envs.py RewardConfig).
 td3:
   seed: 4
-  total_timesteps: 640000
-  gamma: 0.98
+  total_timesteps: 500000
+  gamma: 0.99                      # a 4 s horizon: going round a cuboid takes 3-4 s
   learning_starts: 5000
   updates_per_transition: 1.0
   hidden_sizes: [128, 128]
@@ -11,7 +12,7 @@ td3:
   checkpoint_every: 10000
   eval_every: 20000
   eval_episodes: 24
-  stage_starts: [100000, 220000]   # 0.25 m cylinders from 100k, cuboids from 220k transitions
+  stage_starts: [60000, 140000]    # 0.25 m cylinders from 60k, cuboids from 140k transitions
 env:
   num_envs: 4
   stage: 1
@@ -26,3 +27,4 @@ env:
     error_clip_m: 3.0
     scale: 0.1
     beyond_goal_m: 0.5              # c(t) ignores obstacles beyond the goal (see RewardConfig)
+    step_penalty: 1.0               # arrive soon (see RewardConfig)
