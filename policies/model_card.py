@@ -1,0 +1,138 @@
+"""Write a shipped policy's model card from its training run and its evaluations:
+
+    python -m policies.model_card --onnx policies/models/cva.onnx --run runs/train/cva \
+        [--worlds runs/eval/worlds.json] [--status "..."] [--config policies/configs/cva.yaml]
+
+The card (`<onnx stem>.md` beside the file) gives what DESIGN.md and the issue ask of one: the layout
+and network (from the file's own metadata, so the card cannot disagree with the file), the training
+(transitions, wall time, throughput, machine, curriculum, randomisation, the configuration file), the
+learning curves (copied beside the card as `<stem>_curves.png`), the held-out evaluations recorded
+during training (`eval.csv`), and, with --worlds, the agent's results on generated worlds
+(`python -m policies.evaluate_worlds --json`). The status paragraph says, in words, what the file is
+good for; it is the one part written by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import platform
+import shutil
+import sys
+from pathlib import Path
+
+import onnx
+
+from policies.export import META_PREFIX
+
+NAMES = {"trt": "pi_trt, the trajectory tracker", "cva": "pi_cva, the collision avoider", "single": "the single agent"}
+
+
+def _meta(path: Path) -> dict[str, str]:
+    model = onnx.load(str(path))
+    return {p.key[len(META_PREFIX) :]: p.value for p in model.metadata_props if p.key.startswith(META_PREFIX)}
+
+
+def _read_csv(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def card(onnx_path: Path, run: Path, worlds: Path | None, status: str, config_file: str) -> str:
+    meta = _meta(onnx_path)
+    train = json.loads(meta.get("train_config", "{}"))
+    td3, env = train.get("td3", {}), train.get("env", {})
+    progress = json.loads((run / "progress.json").read_text())
+    kind = meta.get("kind", "?")
+    size_kb = onnx_path.stat().st_size / 1024
+    hidden = td3.get("hidden_sizes", [])
+    obs_dim = meta.get("obs_dim", "?")
+    wall_min = progress["wall_s"] / 60.0
+    lines = [
+        f"# {NAMES.get(kind, kind)} (`{onnx_path.name}`): model card",
+        "",
+        status.strip(),
+        "",
+        "| field | value |",
+        "| --- | --- |",
+        f"| kind | `{kind}` |",
+        f"| observation | `{meta.get('obs_layout', '?')}`, version `{meta.get('obs_version', '?')}`, {obs_dim} inputs "
+        "(see `docs/decision-core.md`) |",
+        "| action | 3 outputs in [-1, 1], each a change of the velocity command scaled by "
+        f"{meta.get('action_scale_mps', '?')} m/s per 0.04 s step |",
+        f"| network | MLP {obs_dim} → {' → '.join(str(h) for h in hidden)} → 3, ReLU, tanh output; "
+        f"{size_kb:.0f} KB ONNX, onnxruntime with one thread |",
+        f"| algorithm | TD3 (`policies/td3.py`), configuration `{config_file}`, seed {td3.get('seed', '?')}, "
+        f"gamma {td3.get('gamma', '?')}, {td3.get('updates_per_transition', '?')} updates per transition, "
+        f"exploration noise {td3.get('exploration_noise', '?')} |",
+        f"| training | {progress['step']:,} transitions ({progress['updates']:,} updates) in {wall_min:.0f} min "
+        f"of wall time, {progress['step'] / max(progress['wall_s'], 1e-9):.0f} transitions/s on one core of "
+        f"{platform.machine()} Linux with 2 cores (other jobs shared the machine) |",
+        f"| curriculum | stages begin at {td3.get('stage_starts', [])} transitions (`policies/envs.py`) |",
+        f"| randomisation | time constant {env.get('time_constant_s')} s, command delay "
+        f"{env.get('command_delay_steps')} periods, range noise {env.get('range_noise_m')} m, "
+        f"dropout {env.get('dropout')} |",
+        f"| reward | `{json.dumps(env.get('reward', {}))}` |",
+        f"| code | exported at commit `{meta.get('git_commit', '?')[:7]}`"
+        f"{' (with uncommitted changes)' if meta.get('git_dirty') == 'true' else ''} |",
+        f"| curves | `{onnx_path.stem}_curves.png` |",
+        "",
+        "## Held-out evaluations during training",
+        "Episodes of the training curriculum from a seed range training never uses (`td3.eval_seed`), the",
+        "deterministic actor, every 20k transitions (the last five):",
+        "",
+        "| transitions | stage | episodes | success | collided | final goal error m | mean \\|e\\| m |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for row in _read_csv(run / "eval.csv")[-5:]:
+        lines.append(
+            f"| {int(row['step']):,} | {row['stage']} | {row['episodes']} | {float(row['success']):.0%} "
+            f"| {float(row['collided']):.0%} | {float(row['final_goal_error_m']):.2f} "
+            f"| {float(row['mean_error_m']):.2f} |"
+        )
+    if worlds is not None:
+        data = json.loads(worlds.read_text())
+        args = data.get("args", {})
+        lines += [
+            "",
+            "## Generated worlds",
+            f"`python -m policies.evaluate_worlds --worlds {args.get('worlds')} --agents {args.get('agents')}"
+            f" --first-seed {args.get('first_seed')} --switch {args.get('switch')}"
+            f" --lookahead-w {args.get('lookahead_w')}` on the `{args.get('fdm')}` model:",
+            "",
+        ]
+        from policies.evaluate_worlds import table
+
+        lines.append(table(data["summaries"]))
+    lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--onnx", required=True)
+    parser.add_argument("--run", required=True, help="the training run's folder (progress.json, eval.csv, curves.png)")
+    parser.add_argument("--worlds", default=None, help="evaluate_worlds JSON of an agent with this policy")
+    parser.add_argument("--status", default="", help="what the file is good for, in words")
+    parser.add_argument("--config", default=None, help="the configuration file that reproduces it")
+    args = parser.parse_args(argv)
+    onnx_path, run = Path(args.onnx), Path(args.run)
+    if not onnx_path.exists() or not (run / "progress.json").exists():
+        print(f"error: need {onnx_path} and {run / 'progress.json'}", file=sys.stderr)
+        return 2
+    kind = _meta(onnx_path).get("kind", "?")
+    text = card(onnx_path, run, Path(args.worlds) if args.worlds else None, args.status,
+                args.config or f"policies/configs/{kind}.yaml")  # fmt: skip
+    if (run / "curves.png").exists():
+        shutil.copyfile(run / "curves.png", onnx_path.with_name(f"{onnx_path.stem}_curves.png"))
+    out = onnx_path.with_suffix(".md")
+    out.write_text(text)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
