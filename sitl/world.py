@@ -156,10 +156,12 @@ class World:
         d = np.asarray(directions_ned, dtype=float)
         o = np.broadcast_to(np.asarray(origins_ned, dtype=float), d.shape)
         hit = np.full(len(d), np.inf)
+        rays = np.empty((len(d), 6), dtype=np.float32)  # filled in place: no float64 intermediate of (K, 6)
+        rays[:, 3:] = d
         for scene, velocity in self._scenes:
-            rays = np.hstack([o - velocity * t_s, d]).astype(np.float32)
-            t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(float)
-            hit = np.minimum(hit, t_hit)
+            np.subtract(o, velocity * t_s, out=rays[:, :3], casting="same_kind")
+            t_hit = scene.cast_rays(o3d.core.Tensor.from_numpy(rays))["t_hit"].numpy()
+            np.minimum(hit, t_hit, out=hit)
         if ground:
             with np.errstate(divide="ignore", invalid="ignore"):
                 t_ground = (GROUND_Z_M - o[:, 2]) / d[:, 2]
