@@ -315,6 +315,28 @@ class DualtrackVecEnv:
     def close(self) -> None:
         self._episodes = [None] * self.num_envs
 
+    def expert_actions(self, experts: list) -> np.ndarray:
+        """Actions (N, 3) in [-1, 1] of one expert agent per vehicle (an object with `step(Observation)
+        -> Decision`, e.g. policies.baselines.PotentialFieldAgent on the episode's reference), from the
+        episode's state as the policy sees it (measured velocity, latest scan): the demonstrations of
+        `td3.TD3Config.demo_transitions`. The expert's velocity command becomes the change of this
+        vehicle's command that reaches it, within the action's bounds. Call `reset_experts` when
+        episodes end."""
+        from policies.brain import Observation
+
+        out = np.zeros((self.num_envs, ACT_DIM))
+        for i, (ep, expert) in enumerate(zip(self._episodes, experts, strict=True)):
+            state = ep.model.state
+            cloud = ep.cloud if ep.cloud is not None else None
+            obs = Observation(ep.t_s, ep.t_s, state.position_ned, ep.velocity_meas_ned, state.quaternion_wxyz, cloud)
+            want = expert.step(obs).velocity_ned
+            out[i] = np.clip((want - ep.cmd_ned) / self.obs_config.action_scale_mps, -1.0, 1.0)
+        return out
+
+    def episode_reference(self, i: int) -> Reference:
+        """The reference of vehicle i's current episode (the line to the goal for cva and single)."""
+        return self._episodes[i].reference
+
     # ---- one vehicle -----------------------------------------------------------------------------------
 
     def _reset_one(self, i: int) -> np.ndarray:

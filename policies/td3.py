@@ -62,6 +62,10 @@ class TD3Config:
     eval_seed: int = 10_000  # held-out episodes: a seed range training never uses
     log_every: int = 5_000  # a progress line on stdout every this many transitions
     stage_starts: tuple[int, ...] = ()  # transition counts at which curriculum stages 2, 3, ... begin
+    # Demonstrations: before learning, this many transitions flown by an expert (the "apf" baseline,
+    # policies/baselines.py, on each episode's reference) fill the replay buffer, spread over the
+    # curriculum's stages; they stay in the buffer like any other transition (DDPGfD-style prefill).
+    demo_transitions: int = 0
 
 
 # ---- networks --------------------------------------------------------------------------------------------
@@ -254,6 +258,9 @@ def train(cfg: TD3Config, env_cfg: EnvConfig, out_dir: str | Path, resume: bool 
     losses = {"qf_loss": float("nan"), "actor_loss": float("nan")}
     bar = _Bar(cfg.total_timesteps, state["step"], enabled=progress)
 
+    if cfg.demo_transitions > 0 and state["step"] == 0:
+        _fill_with_demonstrations(cfg, env_cfg, rb, episodes_csv)
+
     while state["step"] < cfg.total_timesteps:
         stage = stage_at(state["step"], cfg.stage_starts, env_cfg.kind)
         if stage != env.stage:
@@ -360,6 +367,37 @@ def _update(cfg, rb, rng, actor, qf1, qf2, actor_target, qf1_target, qf2_target,
                 for p, tp in zip(net.parameters(), tgt.parameters(), strict=True):
                     tp.mul_(1.0 - cfg.tau).add_(cfg.tau * p)
     return out
+
+
+def _fill_with_demonstrations(cfg: TD3Config, env_cfg: EnvConfig, rb: ReplayBuffer, log: _CsvLog) -> None:
+    """cfg.demo_transitions transitions of the apf expert, an equal share from each curriculum stage,
+    into the replay buffer (their episodes are logged with stage "demo-S"); they do not count as
+    training steps."""
+    from policies.baselines import PotentialFieldAgent
+
+    stages = n_stages(env_cfg.kind)
+    per_stage = cfg.demo_transitions // stages
+    for stage in range(1, stages + 1):
+        env = DualtrackVecEnv(dataclasses.replace(env_cfg, stage=stage), seed=cfg.seed + 104_729 * stage)
+        obs, _ = env.reset(seed=cfg.seed + 104_729 * stage)
+        experts = [PotentialFieldAgent(env.episode_reference(i)) for i in range(env.num_envs)]
+        added, reached = 0, []
+        while added < per_stage:
+            actions = env.expert_actions(experts).astype(np.float32)
+            next_obs, rewards, terminated, truncated, info = env.step(actions)
+            rb.add(obs, actions, rewards, info["final_obs"], terminated.astype(np.float32))
+            obs = next_obs
+            added += env.num_envs
+            for i in np.flatnonzero(terminated | truncated):
+                experts[i] = PotentialFieldAgent(env.episode_reference(int(i)))
+            for ep in info["episodes"]:
+                reached.append(ep["reached"] and not ep["collided"])
+                log.write({"step": 0, "wall_s": 0.0, **ep, "stage": f"demo-{stage}"})
+        print(
+            f"demonstrations: {added} transitions of stage {stage}, the expert reached {np.mean(reached):.0%} "
+            f"of {len(reached)} episodes",
+            flush=True,
+        )
 
 
 def _better(summary: dict, best: dict | None) -> bool:

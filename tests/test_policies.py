@@ -293,3 +293,24 @@ def test_command_delay_holds_the_command_back():
     fast, held = speed_after(0, 3), speed_after(3, 3)
     assert fast > 0.03
     assert abs(held) < 0.2 * fast  # the first command reaches the model only at step 4
+
+
+def test_demonstrations_fill_the_buffer_with_the_experts_actions(tmp_path):
+    """The apf expert's transitions prefill the replay buffer: each stage's episodes are logged as
+    demonstrations, and the actions are what reaches the expert's command within the action bounds."""
+    import csv
+
+    from policies.baselines import PotentialFieldAgent
+    from policies.td3 import ReplayBuffer, _CsvLog, _fill_with_demonstrations
+
+    env_cfg = EnvConfig(kind="cva", num_envs=2, cva_max_steps=30)
+    rb = ReplayBuffer(1000, env_cfg.observation.obs_dim("cva"), 3)
+    _fill_with_demonstrations(TD3Config(demo_transitions=180, seed=1), env_cfg, rb, _CsvLog(tmp_path / "e.csv"))
+    assert rb.size == 180
+    stages = {row["stage"] for row in csv.DictReader((tmp_path / "e.csv").open())}
+    assert stages == {"demo-1", "demo-2", "demo-3"}
+    env = DualtrackVecEnv(env_cfg, seed=4)
+    env.reset(seed=4)
+    experts = [PotentialFieldAgent(env.episode_reference(i)) for i in range(2)]
+    actions = env.expert_actions(experts)
+    assert actions.shape == (2, 3) and np.all(np.abs(actions) <= 1.0)

@@ -1,5 +1,5 @@
 # pi_cva, run B: a smaller network updated twice as often, 3x the exploration noise, a 4 s horizon, c(t) blind
-# beyond the goal, a step penalty, and a shorter curriculum (see policies/envs.py RewardConfig).
+# beyond the goal, a step penalty, alpha_7 = 0.3, and a shorter curriculum (see policies/envs.py RewardConfig).
 td3:
   seed: 4
   total_timesteps: 500000
@@ -28,3 +28,4 @@ env:
     scale: 0.1
     beyond_goal_m: 0.5              # c(t) ignores obstacles beyond the goal (see RewardConfig)
     step_penalty: 1.0               # arrive soon (see RewardConfig)
+    alpha_7: 0.3                    # c(t)'s weight (paper 3): at 3, -27 |v| heading into a region outweighed the progress
