@@ -1,0 +1,471 @@
+"""The flight process's control loop: a fixed-rate 25 Hz tick from offboard start to the goal, and the
+watchdogs that decide when the loop must stop commanding.
+
+The tick (`FixedRateTicker`). Deadlines are t0 + k x 0.04 s on the monotonic clock, computed from t0 and
+k (never by adding periods, so the schedule does not drift), and the loop sleeps until the next one. A
+tick that overruns into later deadlines does not make the loop run them back to back: the deadlines
+already passed are skipped (and counted), and the loop runs once, at the latest one, late by less than
+a period. A bunch of catch-up ticks would only send a burst of setpoints from stale inputs.
+
+One tick, in order:
+1. a signal (SIGINT, SIGTERM) ends the loop: the flight process then holds and lands;
+2. link lost: MAVSDK says the system is disconnected, or no telemetry of any kind for `link_lost_s`
+   (3 s, MAVSDK's own heartbeat timeout): the loop ends at once (nothing can be commanded any more);
+3. after a stall cut (below) nothing is sent any more; the loop waits for PX4 to leave OFFBOARD (its
+   offboard-loss failsafe), or commands HOLD itself if PX4 has not done so within `offboard_loss_wait_s`;
+4. the vehicle left OFFBOARD (the pilot or PX4 took over; seen in the flight mode of the heartbeat,
+   1 Hz from PX4): the setpoint stream is cut, the loop ends, and the flight process exits without
+   fighting for control (and without landing: the vehicle is the pilot's);
+5. telemetry stale (no position for `telemetry_stale_s`, 0.5 s): a zero velocity is commanded (PX4
+   brakes and hovers) instead of stepping the Brain on an old state; the Brain is reset before its next
+   step (it would otherwise continue from a command that was never sent);
+6. the phase's command: climb (a position setpoint at the mission's start, until within 0.15 m of it
+   and slower than 0.2 m/s, as the bench's episodes fly it: that instant starts the reference clock),
+   track (`Brain.step` on the latest telemetry and the latest complete cloud; a cloud older than 0.3 s
+   makes the Brain itself hold, and its zero velocity is what is sent), hold at the goal (a position
+   setpoint at the last reference point for `goal_hold_s` once within the goal radius);
+7. the tick is logged, and the stall watchdog is told that it completed.
+
+The Observation's time is the vehicle's boot clock now (flight.link.VehicleClock, from the stamps of
+ATTITUDE_QUATERNION): the clock of MAVLink's time_boot_ms and of the cloud's capture times (the SITL
+stamps both from its simulation clock, sitl/runner.py), so that the Brain's cloud age is the true age.
+The reference clock is the same clock, from the instant the climb arrived.
+
+The stall watchdog (`StallWatchdog`) is a thread, not an asyncio task: a stalled event loop would stall a
+task with it. When no tick has completed for `stall_s` (0.2 s), it cuts the setpoint stream
+(`Link.cut_setpoint_stream`: MAVSDK's 20 Hz re-send included, without a mode change), so that PX4's
+offboard-loss failsafe takes over COM_OF_LOSS_T later instead of the vehicle flying its last velocity.
+It watches from offboard start to the loop's end; before (the wait for OFFBOARD) and after (the landing)
+the last setpoint is a position or a zero velocity, which PX4 holds.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from mavsdk.plugins.telemetry import FlightMode
+
+from flight.mission import Mission
+from policies.brain import Brain, Decision, Observation
+
+CONTROL_PERIOD_S = 0.04  # DESIGN.md: 25 Hz
+ARRIVAL_DISTANCE_M = 0.15  # the climb is done within this of the start ... (as sitl/episode.py)
+ARRIVAL_SPEED_MPS = 0.2  # ... and slower than this
+CLIMB_LIMIT_S = 30.0  # the climb gives up after this plus 2 s per metre from the arming point to the start
+VERTICAL_FIRST_M = 0.3  # a start further than this sideways from the arming point: climb first, then go there
+
+
+@dataclass(frozen=True)
+class LoopLimits:
+    """The watchdogs' thresholds (seconds) and the goal hold.
+
+    stall_s: no completed tick for this long cuts the setpoint stream (DESIGN.md: 200 ms).
+    telemetry_stale_s: no position for this long commands a zero velocity.
+    link_lost_s: no telemetry at all for this long (or MAVSDK reports the system disconnected) ends the
+    flight at once.
+    offboard_loss_wait_s: after a cut, PX4 should leave OFFBOARD by its COM_OF_LOSS_T (1 s by default);
+    if it has not by this time, the flight process commands HOLD.
+    goal_hold_s: how long the vehicle holds at the goal before it lands.
+    """
+
+    stall_s: float = 0.2
+    telemetry_stale_s: float = 0.5
+    link_lost_s: float = 3.0
+    offboard_loss_wait_s: float = 3.0
+    goal_hold_s: float = 1.0
+
+
+@dataclass(frozen=True)
+class TickTiming:
+    """One tick's place in the schedule (monotonic seconds).
+
+    index: k, the tick's deadline is t0 + k x period. lateness_s: start - deadline (>= 0). period_s: the
+    time since the previous tick started (nan for the first). skipped: deadlines passed over just before
+    this tick; skipped_total: since the loop started. work_s: the tick's own time, start to command sent
+    (filled in once known).
+    """
+
+    index: int
+    deadline_s: float
+    start_s: float
+    lateness_s: float
+    period_s: float
+    skipped: int
+    skipped_total: int
+    work_s: float = math.nan
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        return {
+            "index": d["index"],
+            "deadline_s": d["deadline_s"],
+            "lateness_ms": d["lateness_s"] * 1e3,
+            "period_ms": d["period_s"] * 1e3,
+            "skipped": d["skipped"],
+            "skipped_total": d["skipped_total"],
+            "work_ms": d["work_s"] * 1e3,
+        }
+
+
+class FixedRateTicker:
+    """Deadlines at t0 + k x period_s (monotonic); `await tick()` returns at the next one.
+
+    The first call starts the schedule (t0 = now, tick 0 at once). After an overrun the deadlines already
+    passed are skipped and counted: the tick runs at the latest deadline that has passed."""
+
+    def __init__(self, period_s: float = CONTROL_PERIOD_S, clock: Callable[[], float] = time.monotonic):
+        if not period_s > 0:
+            raise ValueError(f"period must be positive, got {period_s}")
+        self.period_s = period_s
+        self._clock = clock
+        self._t0: float | None = None
+        self._index = -1
+        self._last_start = math.nan
+        self.skipped_total = 0
+
+    async def tick(self) -> TickTiming:
+        now = self._clock()
+        if self._t0 is None:
+            self._t0 = now
+            self._index = 0
+            self._last_start = now
+            return TickTiming(0, now, now, 0.0, math.nan, 0, 0)
+        index = self._index + 1
+        deadline = self._t0 + index * self.period_s
+        if now < deadline:
+            await asyncio.sleep(deadline - now)
+            now = self._clock()
+        latest = max(index, math.floor((now - self._t0) / self.period_s))
+        skipped = latest - index
+        if skipped:
+            index = latest
+            deadline = self._t0 + index * self.period_s
+            self.skipped_total += skipped
+        self._index = index
+        period, self._last_start = now - self._last_start, now
+        return TickTiming(index, deadline, now, max(0.0, now - deadline), period, skipped, self.skipped_total)
+
+
+class StallWatchdog:
+    """A thread that calls `on_stall(age_s)` once, from its own thread, when no `beat()` has come for more
+    than `limit_s` seconds. It checks every `poll_s` seconds, so it trips within limit_s + poll_s."""
+
+    def __init__(
+        self,
+        limit_s: float,
+        on_stall: Callable[[float], None],
+        poll_s: float = 0.01,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        self.limit_s = limit_s
+        self.poll_s = poll_s
+        self._on_stall = on_stall
+        self._clock = clock
+        self._last_beat = clock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="stall-watchdog", daemon=True)
+        self.tripped_at_s: float | None = None
+        self.trip_age_s: float | None = None
+
+    def start(self) -> None:
+        self.beat()
+        self._thread.start()
+
+    def beat(self) -> None:
+        self._last_beat = self._clock()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(1.0)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.poll_s):
+            now = self._clock()
+            age = now - self._last_beat
+            if age > self.limit_s and self.tripped_at_s is None:
+                self.tripped_at_s, self.trip_age_s = now, age
+                try:
+                    self._on_stall(age)
+                except Exception as exc:  # the watchdog must outlive whatever its action raises
+                    print(f"flight: stall watchdog action failed: {exc!r}", file=sys.stderr, flush=True)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """How the loop ended. kind: "goal", "timeout", "offboard_left", "stalled", "stalled_no_failsafe",
+    "link_lost" or "interrupted"; message: one line for the pilot."""
+
+    kind: str
+    message: str
+
+
+def percentile(values: list[float], q: float) -> float:
+    return float(np.percentile(values, q)) if values else math.nan
+
+
+class FlightLoop:
+    """The loop from offboard start to the end of the flight (the phases and watchdogs of the module
+    docstring). `await run()` returns an Outcome; the flight process lands (or not) accordingly.
+
+    link: flight.link.Link (OFFBOARD already confirmed, a setpoint already set); clouds: the
+    CloudReceiver; brain: the dual-agent Brain for the mission's reference; log: the FlightLog;
+    interrupted(): the name of a signal received, or None; debug_stall_at_s: a test hook, blocks the event
+    loop for debug_stall_s once, when the reference clock passes it.
+    """
+
+    def __init__(
+        self,
+        link,
+        clouds,
+        brain: Brain,
+        mission: Mission,
+        log,
+        limits: LoopLimits | None = None,
+        period_s: float = CONTROL_PERIOD_S,
+        interrupted: Callable[[], str | None] = lambda: None,
+        debug_stall_at_s: float | None = None,
+        debug_stall_s: float = 1.0,
+    ):
+        self.link = link
+        self.clouds = clouds
+        self.brain = brain
+        self.mission = mission
+        self.log = log
+        self.limits = limits or LoopLimits()
+        self.period_s = period_s
+        self._interrupted = interrupted
+        self._debug_stall_at_s = debug_stall_at_s
+        self._debug_stall_s = debug_stall_s
+        self.start_ned = mission.start_ned
+        self.goal_ned = mission.goal_ned
+        self.yaw_rad = brain.config.yaw_rad
+        self.phase = "climb"
+        self.reference_t0_s: float | None = None  # vehicle clock when the start was reached
+        self._arm_position = np.asarray(link.telemetry.position_ned, dtype=float).copy()
+        self._climb_started_s = time.monotonic()
+        self._climb_limit_s = CLIMB_LIMIT_S + 2.0 * float(np.linalg.norm(self.start_ned - self._arm_position))
+        self._vertical_first = float(np.linalg.norm((self.start_ned - self._arm_position)[:2])) > VERTICAL_FIRST_M
+        self._goal_hold_until_s: float | None = None
+        self._reset_pending = False
+        self._telemetry_stale = False
+        self._cloud_stale = False
+        self._stalled_once = False
+        self.watchdog = StallWatchdog(self.limits.stall_s, self._on_stall)
+        self.lateness_s: list[float] = []
+        self.periods_s: list[float] = []
+        self.first_track_setpoint_s: float | None = None
+
+    # ---- the stall watchdog's action (its own thread) -----------------------------------------------
+
+    def _on_stall(self, age_s: float) -> None:
+        cut = self.link.cut_setpoint_stream(f"loop stalled: no tick completed for {age_s * 1e3:.0f} ms")
+        self.log.log_event("watchdog", check="stall", age_ms=round(age_s * 1e3, 1), stream_cut=cut)
+        print(
+            f"flight: WATCHDOG loop stalled ({age_s * 1e3:.0f} ms without a tick): setpoint stream cut, "
+            "PX4's offboard-loss failsafe takes over",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    # ---- the loop --------------------------------------------------------------------------------
+
+    async def run(self) -> Outcome:
+        ticker = FixedRateTicker(self.period_s)
+        self.watchdog.start()
+        self.log.log_event("phase", phase=self.phase, target_ned=self.climb_target())
+        try:
+            while True:
+                timing = await ticker.tick()
+                outcome = self._tick(timing)
+                self.watchdog.beat()
+                if outcome is not None:
+                    return outcome
+        finally:
+            self.watchdog.stop()
+            self.log.log_event(
+                "loop_summary",
+                ticks=len(self.periods_s) + 1,
+                skipped=ticker.skipped_total,
+                period_ms_p50=percentile(self.periods_s, 50) * 1e3,
+                period_ms_p99=percentile(self.periods_s, 99) * 1e3,
+                lateness_ms_p50=percentile(self.lateness_s, 50) * 1e3,
+                lateness_ms_p99=percentile(self.lateness_s, 99) * 1e3,
+                lateness_ms_max=max(self.lateness_s, default=math.nan) * 1e3,
+            )
+
+    def climb_target(self) -> list[float]:
+        """Where the climb goes now: straight up first when the start is not above the arming point."""
+        if self._vertical_first:
+            return [float(self._arm_position[0]), float(self._arm_position[1]), float(self.start_ned[2])]
+        return [float(x) for x in self.start_ned]
+
+    def _tick(self, timing: TickTiming) -> Outcome | None:
+        if not math.isnan(timing.period_s):
+            self.periods_s.append(timing.period_s)
+        self.lateness_s.append(timing.lateness_s)
+        now = timing.start_s
+        link, tel, limits = self.link, self.link.telemetry, self.limits
+        t_s = link.clock.now(now)
+
+        signal_name = self._interrupted()
+        if signal_name:
+            return Outcome("interrupted", f"{signal_name} received: holding and landing")
+        silence = tel.silence_s(now)
+        if not tel.connected or silence > limits.link_lost_s:
+            why = "MAVSDK reports the system disconnected" if not tel.connected else f"no telemetry for {silence:.1f} s"
+            return Outcome("link_lost", f"link to the vehicle lost on {link.url}: {why}")
+
+        if link.stream_cut:  # the stall watchdog cut the stream: never command again
+            self._log(timing, self._observation(t_s), None, {"kind": "none"}, brain=None)
+            if tel.flight_mode != FlightMode.OFFBOARD:
+                mode = tel.flight_mode.name if tel.flight_mode is not None else "unknown"
+                return Outcome("stalled", f"the control loop stalled; PX4's offboard-loss failsafe took over ({mode})")
+            tripped = self.watchdog.tripped_at_s
+            if tripped is not None and now - tripped > limits.offboard_loss_wait_s:
+                return Outcome(
+                    "stalled_no_failsafe",
+                    f"the control loop stalled and PX4 stayed in OFFBOARD {limits.offboard_loss_wait_s:g} s later",
+                )
+            return None
+
+        if tel.flight_mode is not None and tel.flight_mode != FlightMode.OFFBOARD:
+            link.cut_setpoint_stream(f"vehicle left OFFBOARD for {tel.flight_mode.name}")
+            self.log.log_event("watchdog", check="offboard_left", mode=tel.flight_mode.name, phase=self.phase)
+            return Outcome(
+                "offboard_left",
+                f"the vehicle left OFFBOARD for {tel.flight_mode.name} (the pilot or PX4 took over): "
+                "not commanding any more; the vehicle is the pilot's",
+            )
+
+        stale = tel.position_age_s(now) > limits.telemetry_stale_s
+        if stale != self._telemetry_stale:
+            self._telemetry_stale = stale
+            age = tel.position_age_s(now)
+            self.log.log_event(
+                "watchdog", check="telemetry_stale" if stale else "telemetry_fresh", position_age_ms=round(age * 1e3, 1)
+            )
+        obs = self._observation(t_s)
+        position, velocity = obs.position_ned, obs.velocity_ned
+
+        if self.phase == "climb":
+            target = np.array(self.climb_target())
+            if self._vertical_first and abs(position[2] - self.start_ned[2]) < VERTICAL_FIRST_M and not stale:
+                self._vertical_first = False
+                target = self.start_ned
+                self.log.log_event("phase", phase="climb", target_ned=self.climb_target())
+            link.set_position_ned(target, self.yaw_rad)
+            self._log(timing, obs, None, _position_command(target, self.yaw_rad), brain=None)
+            arrived = (
+                not stale
+                and not self._vertical_first
+                and float(np.linalg.norm(position - self.start_ned)) < ARRIVAL_DISTANCE_M
+                and float(np.linalg.norm(velocity)) < ARRIVAL_SPEED_MPS
+            )
+            if arrived:
+                self.phase = "track"
+                self.reference_t0_s = t_s
+                self._reset_pending = True  # a fresh Brain for the flight: nothing commanded yet
+                self.log.log_event("phase", phase="track", vehicle_time_s=t_s, position_ned=position)
+            elif now - self._climb_started_s > self._climb_limit_s:
+                return Outcome(
+                    "timeout", f"the climb did not reach the mission's start within {self._climb_limit_s:.0f} s"
+                )
+            return None
+
+        if self.phase == "hold_goal":
+            link.set_position_ned(self.goal_ned, self.yaw_rad)
+            self._log(timing, obs, None, _position_command(self.goal_ned, self.yaw_rad), brain=None)
+            if now >= self._goal_hold_until_s:
+                return Outcome("goal", f"reached the goal of {self.mission.name} and held it {limits.goal_hold_s:g} s")
+            return None
+
+        # Track.
+        reference_time_s = obs.reference_time_s
+        if stale:
+            self._reset_pending = True
+            zero = np.zeros(3)
+            link.set_velocity_ned(zero, self.yaw_rad)
+            self._log(timing, obs, None, _velocity_command(zero, self.yaw_rad, "telemetry stale"), brain=None)
+        else:
+            tag = "step"
+            if self._reset_pending:
+                self.brain.reset()
+                self._reset_pending = False
+                tag = "reset+step"
+            decision = self.brain.step(obs)
+            link.set_velocity_ned(decision.velocity_ned, decision.yaw_rad)
+            if self.first_track_setpoint_s is None:
+                self.first_track_setpoint_s = time.monotonic()
+            self._watch_cloud(decision)
+            self._log(timing, obs, decision, _velocity_command(decision.velocity_ned, decision.yaw_rad), brain=tag)
+            if float(np.linalg.norm(position - self.goal_ned)) <= self.mission.goal_radius_m:
+                self.phase = "hold_goal"
+                self._goal_hold_until_s = now + limits.goal_hold_s
+                self.log.log_event("phase", phase="hold_goal", reference_time_s=reference_time_s, position_ned=position)
+        if reference_time_s > self.mission.timeout_s:
+            return Outcome("timeout", f"the goal was not reached within the mission's {self.mission.timeout_s:g} s")
+        self._debug_stall(reference_time_s)
+        return None
+
+    def _observation(self, t_s: float) -> Observation:
+        tel = self.link.telemetry
+        reference_time_s = math.nan if self.reference_t0_s is None else t_s - self.reference_t0_s
+        return Observation(
+            t_s=t_s,
+            reference_time_s=reference_time_s,
+            position_ned=tel.position_ned.copy(),
+            velocity_ned=tel.velocity_ned.copy(),
+            quaternion_wxyz=tel.quaternion_wxyz.copy(),
+            cloud=self.clouds.latest,
+        )
+
+    def _watch_cloud(self, decision: Decision) -> None:
+        stale = decision.reason.startswith("stale cloud") or decision.reason == "no cloud yet"
+        if stale != self._cloud_stale:
+            self._cloud_stale = stale
+            self.log.log_event(
+                "watchdog",
+                check="cloud_stale" if stale else "cloud_fresh",
+                reason=decision.reason,
+                cloud_age_s=decision.cloud_age_s,
+            )
+
+    def _log(self, timing: TickTiming, obs: Observation, decision, command: dict, brain: str | None) -> None:
+        done = TickTiming(**{**asdict(timing), "work_s": time.monotonic() - timing.start_s})
+        self.log.log_tick(
+            obs,
+            decision,
+            done,
+            command=command,
+            phase=self.phase,
+            brain=brain,
+            telemetry_stale=self._telemetry_stale,
+            stream_cut=self.link.stream_cut,
+        )
+
+    def _debug_stall(self, reference_time_s: float) -> None:
+        """The test hook: block the event loop (the whole process's asyncio thread) once."""
+        if self._debug_stall_at_s is None or self._stalled_once or not reference_time_s >= self._debug_stall_at_s:
+            return
+        self._stalled_once = True
+        self.log.log_event("debug_stall", seconds=self._debug_stall_s, reference_time_s=reference_time_s)
+        time.sleep(self._debug_stall_s)
+
+
+def _velocity_command(v: np.ndarray, yaw_rad: float, why: str = "") -> dict:
+    command = {"kind": "velocity", "ned": [float(x) for x in v], "yaw_rad": float(yaw_rad)}
+    if why:
+        command["why"] = why
+    return command
+
+
+def _position_command(p: np.ndarray, yaw_rad: float) -> dict:
+    return {"kind": "position", "ned": [float(x) for x in p], "yaw_rad": float(yaw_rad)}

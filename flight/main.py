@@ -1,0 +1,574 @@
+"""`python flight/main.py --mission M`: the flight process. It connects to PX4 through MAVSDK (native asyncio
+API), listens for the LiDAR cloud stream, and flies the mission's reference with the dual-agent Brain in
+offboard velocity mode at 25 Hz.
+
+    python flight/main.py --mission missions/five_obstacles.yaml
+        [--mavlink udpin://0.0.0.0:14540] [--cloud udpin://0.0.0.0:15000]
+        [--log runs/flights/<timestamp>] [--config FILE] [--models DIR]
+
+The sequence:
+1. Everything given is validated before anything is opened: the mission (`load_mission`), the policies
+   (`load_agent("dual", ...)`: missing or mismatched files are refused), the addresses, the config file.
+   Any of them wrong: a clear message and exit status 2, before connecting, let alone arming.
+2. Listen for the cloud and connect to the autopilot; wait for the telemetry, the vehicle's health (local
+   position, home, armable; on the ground, disarmed) and a first fresh cloud. No cloud: no arming; each
+   wait has a timeout with its own message, and exit status 1.
+3. Arm; set a position setpoint at the mission's start (offboard needs a setpoint before it starts, as
+   PX4 requires); start OFFBOARD and wait until the vehicle reports it.
+4. The loop (flight/loop.py): climb to the start, track with the Brain until within the goal radius,
+   hold the goal 1 s. The watchdogs are there.
+5. Land and wait until the vehicle is on the ground and disarmed: exit status 0. A mission timeout also
+   lands, with status 1. The vehicle leaving OFFBOARD (the pilot, a failsafe) and a lost link end with
+   status 1 and no further command. SIGINT or SIGTERM: hold, land, exit 1 (a second signal exits at
+   once, leaving the vehicle in LAND).
+
+The log (flight/flightlog.py) goes to --log DIR (default runs/flights/<timestamp>).
+
+--config FILE is a YAML mapping of any of: mission, mavlink, cloud, log, models (paths relative to the
+file's folder), connect_timeout_s, ready_timeout_s, cloud_timeout_s, land_timeout_s, and `limits`
+(flight.loop.LoopLimits' fields: stall_s, telemetry_stale_s, link_lost_s, offboard_loss_wait_s,
+goal_hold_s). Options on the command line win over the file.
+
+The process ends with os._exit once its log is closed and MAVSDK released, so that a MAVSDK call still
+blocked in a worker thread on a dead link can never keep it alive.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from pathlib import Path
+
+PROCESS_START_S = time.monotonic()
+
+if __package__ in (None, ""):  # run as a script: the repository root, not flight/, goes on sys.path
+    _HERE = Path(__file__).resolve().parent
+    sys.path[:] = [p for p in sys.path if Path(p or os.getcwd()).resolve() != _HERE]
+    sys.path.insert(0, str(_HERE.parent))
+
+import argparse  # noqa: E402
+import asyncio  # noqa: E402
+import dataclasses  # noqa: E402
+import math  # noqa: E402
+import platform  # noqa: E402
+import signal  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from datetime import datetime  # noqa: E402
+from typing import Annotated, Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+import yaml  # noqa: E402
+from pydantic import BaseModel, ConfigDict, Field, ValidationError  # noqa: E402
+
+from flight.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK  # noqa: E402
+from flight.loop import LoopLimits  # noqa: E402
+from flight.udp_url import UrlError, parse_udp_url  # noqa: E402
+
+DEFAULT_MAVLINK = "udpin://0.0.0.0:14540"
+DEFAULT_CLOUD = "udpin://0.0.0.0:15000"
+POLL_S = 0.02
+
+
+class ConfigError(ValueError):
+    """A config file or option that cannot be used (exit status 2)."""
+
+
+PositiveReal = Annotated[float, Field(strict=False, gt=0.0, allow_inf_nan=False)]
+
+
+class _LimitsFile(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    stall_s: PositiveReal = LoopLimits.stall_s
+    telemetry_stale_s: PositiveReal = LoopLimits.telemetry_stale_s
+    link_lost_s: PositiveReal = LoopLimits.link_lost_s
+    offboard_loss_wait_s: PositiveReal = LoopLimits.offboard_loss_wait_s
+    goal_hold_s: Annotated[float, Field(ge=0.0, allow_inf_nan=False)] = LoopLimits.goal_hold_s
+
+
+class _ConfigFile(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    mission: str | None = None
+    mavlink: str | None = None
+    cloud: str | None = None
+    log: str | None = None
+    models: str | None = None
+    connect_timeout_s: PositiveReal = 10.0
+    ready_timeout_s: PositiveReal = 20.0
+    cloud_timeout_s: PositiveReal = 10.0
+    land_timeout_s: PositiveReal = 60.0
+    limits: _LimitsFile = Field(default_factory=_LimitsFile)
+
+
+@dataclasses.dataclass(frozen=True)
+class FlightSettings:
+    """Everything the flight process was told, resolved: paths, addresses, timeouts (s), loop limits."""
+
+    mission: Path
+    mavlink: str
+    cloud: str
+    log_dir: Path
+    models_dir: Path | None
+    connect_timeout_s: float
+    ready_timeout_s: float
+    cloud_timeout_s: float
+    land_timeout_s: float
+    limits: LoopLimits
+    debug_stall_at_s: float | None = None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from flight.cli import _Parser
+
+    p = _Parser(prog="flight/main.py", description="The dualtrack flight process: fly a mission over PX4 offboard.")
+    p.add_argument("--mission", metavar="M", help="mission file (YAML)")
+    p.add_argument("--mavlink", metavar="URL", help=f"MAVLink address (default {DEFAULT_MAVLINK})")
+    p.add_argument("--cloud", metavar="URL", help=f"LiDAR cloud stream address (default {DEFAULT_CLOUD})")
+    p.add_argument("--log", metavar="DIR", help="log folder (default runs/flights/<timestamp>)")
+    p.add_argument("--config", metavar="FILE", help="YAML settings (see the module docstring)")
+    p.add_argument("--models", metavar="DIR", help="folder of trt.onnx and cva.onnx (default the shipped ones)")
+    p.add_argument("--debug-stall-at", type=float, metavar="S", help=argparse.SUPPRESS)  # test hook
+    return p
+
+
+def resolve_settings(args: argparse.Namespace) -> FlightSettings:
+    """The settings from the options and the config file; raises ConfigError or UrlError."""
+    base = Path.cwd()
+    cfg = _ConfigFile()
+    if args.config:
+        path = Path(args.config)
+        try:
+            data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        except (OSError, yaml.YAMLError) as exc:
+            raise ConfigError(f"{path}: cannot read the config file: {exc}") from exc
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: expected a mapping of settings, got {type(data).__name__}")
+        try:
+            cfg = _ConfigFile.model_validate(data)
+        except ValidationError as exc:
+            problems = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())
+            raise ConfigError(f"{path}: {problems}") from exc
+        base = path.resolve().parent
+
+    def from_file(value: str | None) -> Path | None:
+        return None if value is None else (base / value)
+
+    mission = Path(args.mission) if args.mission else from_file(cfg.mission)
+    if mission is None:
+        raise ConfigError("no mission: give --mission M (or `mission:` in --config)")
+    mavlink = args.mavlink or cfg.mavlink or DEFAULT_MAVLINK
+    cloud = args.cloud or cfg.cloud or DEFAULT_CLOUD
+    parse_udp_url(mavlink)
+    if not parse_udp_url(cloud).listens:
+        raise UrlError(f"--cloud {cloud!r}: the flight process listens for the cloud; expected udpin://HOST:PORT")
+    log_dir = Path(args.log) if args.log else from_file(cfg.log) or default_log_dir()
+    models = Path(args.models) if args.models else from_file(cfg.models)
+    if args.debug_stall_at is not None and not math.isfinite(args.debug_stall_at):
+        raise ConfigError("--debug-stall-at: expected a finite time in seconds")
+    return FlightSettings(
+        mission=mission,
+        mavlink=mavlink,
+        cloud=cloud,
+        log_dir=log_dir,
+        models_dir=models,
+        connect_timeout_s=cfg.connect_timeout_s,
+        ready_timeout_s=cfg.ready_timeout_s,
+        cloud_timeout_s=cfg.cloud_timeout_s,
+        land_timeout_s=cfg.land_timeout_s,
+        limits=LoopLimits(**cfg.limits.model_dump()),
+        debug_stall_at_s=args.debug_stall_at,
+    )
+
+
+def default_log_dir() -> Path:
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    path = Path("runs") / "flights" / stamp
+    n = 1
+    while path.exists():
+        n += 1
+        path = Path("runs") / "flights" / f"{stamp}-{n}"
+    return path
+
+
+# ---------------------------------------------------------------------------------------------------
+# The flight
+
+
+class FlightFailure(Exception):
+    """The flight cannot go on; `str()` says why, for the pilot. Exit status 1."""
+
+
+class Interrupted(FlightFailure):
+    pass
+
+
+class Flight:
+    """One run of the flight process, from the validated inputs to the exit status."""
+
+    def __init__(self, settings: FlightSettings, mission, brain, log, meta: dict):
+        from flight.link import Link
+
+        self.settings = settings
+        self.mission = mission
+        self.brain = brain
+        self.log = log
+        self.meta = meta
+        self.link = Link(log.log_event)
+        self.clouds = None
+        self.signals: list[str] = []
+        self._signal_event: asyncio.Event | None = None
+
+    # ---- messages, signals, waits ----------------------------------------------------------------
+
+    def say(self, text: str, **fields: Any) -> None:
+        print(f"flight: {text}", flush=True)
+        self.log.log_event("message", text=text, **fields)
+
+    def warn(self, text: str, **fields: Any) -> None:
+        print(f"flight: {text}", file=sys.stderr, flush=True)
+        self.log.log_event("error", text=text, **fields)
+
+    def _on_signal(self, name: str) -> None:
+        self.signals.append(name)
+        self.log.log_event("signal", signal=name, count=len(self.signals))
+        print(f"flight: {name} received" + (" again: exiting now" if len(self.signals) > 1 else ""), flush=True)
+        if self._signal_event is not None:
+            self._signal_event.set()
+
+    def interrupted(self) -> str | None:
+        return self.signals[0] if self.signals else None
+
+    def _check_link(self) -> None:
+        tel = self.link.telemetry
+        now = time.monotonic()
+        if not tel.connected or tel.silence_s(now) > self.settings.limits.link_lost_s:
+            why = "disconnected" if not tel.connected else f"no telemetry for {tel.silence_s(now):.1f} s"
+            raise FlightFailure(f"link to the vehicle lost on {self.settings.mavlink}: {why}")
+
+    async def until(self, ready: Callable[[], bool], timeout_s: float, what: str, *, signals_allowed: int = 0) -> None:
+        """Poll `ready()` until it holds; FlightFailure after timeout_s (saying `what` was awaited) or when
+        the link is lost; Interrupted on more than `signals_allowed` signals."""
+        end = time.monotonic() + timeout_s
+        while not ready():
+            if len(self.signals) > signals_allowed:
+                raise Interrupted(f"{self.signals[-1]} received while waiting for {what}")
+            if self.link.telemetry.received_at_s > -math.inf:
+                self._check_link()
+            if time.monotonic() > end:
+                raise FlightFailure(f"timed out after {timeout_s:g} s waiting for {what}")
+            await asyncio.sleep(POLL_S)
+
+    async def interruptible(self, awaitable, what: str):
+        """Await `awaitable`, or raise Interrupted as soon as a signal comes."""
+        task = asyncio.ensure_future(awaitable)
+        stop = asyncio.ensure_future(self._signal_event.wait())
+        done, _ = await asyncio.wait({task, stop}, return_when=asyncio.FIRST_COMPLETED)
+        stop.cancel()
+        if task in done:
+            return task.result()
+        task.cancel()
+        raise Interrupted(f"{self.signals[-1]} received while {what}")
+
+    # ---- the sequence ----------------------------------------------------------------------------
+
+    async def run(self) -> int:
+        from flight.link import LinkAddressError, LinkError
+
+        loop = asyncio.get_running_loop()
+        self._signal_event = asyncio.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, self._on_signal, sig.name)
+        code = EXIT_FAILED
+        try:
+            code = await self._run()
+        except LinkAddressError as exc:
+            self.warn(f"error: {exc}")
+            code = EXIT_BAD_INPUT
+        except (FlightFailure, LinkError) as exc:
+            self.warn(f"failed: {exc}")
+            code = EXIT_FAILED
+        except Exception as exc:  # a bug: the log says so; closing the link below stops every setpoint
+            import traceback
+
+            traceback.print_exc()
+            self.warn(f"failed: internal error {exc!r}; the setpoint stream stops, PX4's failsafe takes over")
+            code = EXIT_FAILED
+        finally:
+            stats = self.clouds.stats if self.clouds is not None else None
+            self.log.log_event(
+                "exit",
+                code=code,
+                cloud_stats=dataclasses.asdict(stats) if stats is not None else None,
+                cloud_scans=self.clouds.scans if self.clouds is not None else 0,
+                setpoints_sent=self.link.setpoints_sent,
+            )
+            if stats is not None and (stats.malformed or stats.duplicates or stats.late):
+                print(
+                    f"flight: cloud stream: {stats.scans_completed} scans, {stats.malformed} malformed, "
+                    f"{stats.duplicates} duplicate and {stats.late} late datagrams dropped",
+                    flush=True,
+                )
+            await self.link.close()
+            if self.clouds is not None:
+                self.clouds.close()
+        return code
+
+    async def _run(self) -> int:
+        from flight.cloud_rx import CloudReceiver
+        from flight.link import LinkError
+        from flight.loop import FlightLoop
+
+        s, tel = self.settings, self.link.telemetry
+        try:
+            self.clouds = await CloudReceiver.open(s.cloud)
+        except OSError as exc:
+            self.warn(f"error: cannot listen for the cloud on {s.cloud}: {exc}")
+            return EXIT_BAD_INPUT
+        self.log.log_event("cloud_listening", url=s.cloud, receive_buffer_bytes=self.clouds.receive_buffer_bytes)
+
+        self.say(f"connecting to the vehicle on {s.mavlink}")
+        await self.interruptible(self.link.connect(s.mavlink, s.connect_timeout_s), "connecting")
+        self.say("autopilot found; waiting for its telemetry and health")
+
+        def health_ok() -> bool:
+            h, now = tel.health, time.monotonic()
+            return (
+                h is not None
+                and h.is_local_position_ok
+                and h.is_home_position_ok
+                and h.is_armable
+                and tel.position_age_s(now) < s.limits.telemetry_stale_s
+                and now - tel.attitude_at_s < s.limits.telemetry_stale_s
+                and self.link.clock.synced
+                and tel.flight_mode is not None
+                and tel.armed is not None
+                and tel.landed_state is not None
+            )
+
+        await self.until(health_ok, s.ready_timeout_s, "the vehicle's telemetry and health (local position, home)")
+        from mavsdk.plugins.telemetry import FlightMode, LandedState
+
+        if tel.armed or tel.landed_state != LandedState.ON_GROUND:
+            raise FlightFailure(
+                f"the vehicle is {'armed' if tel.armed else 'not on the ground'}; dualtrack takes off from the "
+                "ground, disarmed"
+            )
+
+        await self.until(
+            lambda: self.clouds.latest is not None,
+            s.cloud_timeout_s,
+            f"a first LiDAR cloud on {s.cloud} (no cloud: not arming)",
+        )
+        stale_s = self.brain.config.stale_cloud_s
+        await self.until(
+            lambda: self._cloud_age_s() <= stale_s,
+            max(2.0, 3 * stale_s),
+            f"a fresh LiDAR cloud (the last one is {self._cloud_age_s():.2f} s old; not arming)",
+        )
+        self.say(
+            f"ready: position {np.round(tel.position_ned, 2).tolist()}, cloud {len(self.clouds.latest.points_sensor)} "
+            f"points, {self._cloud_age_s() * 1e3:.0f} ms old"
+        )
+
+        await self.interruptible(self.link.arm(), "arming")
+        self.say("armed")
+        arm_position = tel.position_ned.copy()
+        flight_loop = FlightLoop(
+            self.link,
+            self.clouds,
+            self.brain,
+            self.mission,
+            self.log,
+            limits=s.limits,
+            interrupted=self.interrupted,
+            debug_stall_at_s=s.debug_stall_at_s,
+        )
+        target = np.array(flight_loop.climb_target())
+        self.link.set_position_ned(target, flight_loop.yaw_rad)
+        first_setpoint_s = time.monotonic() - PROCESS_START_S
+        self.log.log_event("first_setpoint", since_process_start_s=round(first_setpoint_s, 3), target_ned=target)
+        try:
+            for attempt in range(3):
+                try:
+                    await self.interruptible(self.link.start_offboard(), "starting offboard")
+                    break
+                except LinkError:
+                    if attempt == 2:
+                        raise
+                    await asyncio.sleep(0.3)
+            await self.until(lambda: tel.flight_mode == FlightMode.OFFBOARD, 3.0, "the vehicle to report OFFBOARD")
+        except (FlightFailure, LinkError):
+            self.link.cut_setpoint_stream("offboard did not start")
+            await self._disarm_on_ground()
+            raise
+        self.say(f"offboard: climbing to the start {target.tolist()} from {np.round(arm_position, 2).tolist()}")
+        outcome = await flight_loop.run()
+        self.log.log_event("outcome", kind=outcome.kind, message=outcome.message)
+        if flight_loop.first_track_setpoint_s is not None:
+            self.log.log_event(
+                "first_track_setpoint",
+                since_process_start_s=round(flight_loop.first_track_setpoint_s - PROCESS_START_S, 3),
+            )
+        return await self._finish(outcome)
+
+    def _cloud_age_s(self) -> float:
+        latest = self.clouds.latest
+        if latest is None:
+            return math.inf
+        return self.link.clock.now(time.monotonic()) - latest.capture_time_s
+
+    async def _finish(self, outcome) -> int:
+        """Land (or not) according to how the loop ended; the exit status."""
+        from flight.link import LinkError
+
+        kind = outcome.kind
+        link = self.link
+        if kind in ("link_lost", "offboard_left", "stalled"):
+            self.warn(f"failed: {outcome.message}", outcome=kind)
+            return EXIT_FAILED
+        zero = np.zeros(3)
+        try:
+            if kind in ("interrupted", "stalled_no_failsafe"):
+                self.warn(outcome.message, outcome=kind)
+                link.set_velocity_ned(zero, self.brain.config.yaw_rad)  # brake now, while HOLD is asked for
+                try:
+                    await link.hold()
+                    self.say("hold commanded")
+                except LinkError as exc:
+                    self.warn(f"hold refused ({exc}); landing")
+                link.cut_setpoint_stream(kind)
+                await self._wait_braked(2.0)
+            else:
+                if kind == "timeout":
+                    link.set_velocity_ned(zero, self.brain.config.yaw_rad)  # no more tracking while LAND comes
+                self.say(outcome.message, outcome=kind)
+            await link.land()
+            link.cut_setpoint_stream("landing")
+            self.say("landing")
+            await self._wait_landed()
+        except Interrupted as exc:
+            self.warn(f"failed: {exc}; the vehicle was left landing")
+            return EXIT_FAILED
+        except (FlightFailure, LinkError) as exc:
+            self.warn(f"failed: {exc}")
+            return EXIT_FAILED
+        self.say("landed and disarmed")
+        if kind == "goal":
+            return EXIT_OK
+        self.warn(f"failed: {outcome.message}", outcome=kind)
+        return EXIT_FAILED
+
+    async def _wait_braked(self, timeout_s: float) -> None:
+        tel = self.link.telemetry
+        try:
+            await self.until(
+                lambda: float(np.linalg.norm(tel.velocity_ned)) < 0.3, timeout_s, "braking", signals_allowed=1
+            )
+        except Interrupted:
+            raise
+        except FlightFailure:
+            pass  # land anyway
+
+    async def _wait_landed(self) -> None:
+        from mavsdk.plugins.telemetry import LandedState
+
+        tel = self.link.telemetry
+        await self.until(
+            lambda: tel.landed_state == LandedState.ON_GROUND and tel.armed is False,
+            self.settings.land_timeout_s,
+            "the vehicle to land and disarm",
+            signals_allowed=1,
+        )
+
+    async def _disarm_on_ground(self) -> None:
+        from flight.link import LinkError
+
+        try:
+            await self.link.disarm()
+            self.say("disarmed")
+        except LinkError as exc:
+            self.warn(f"could not disarm: {exc}")
+
+
+# ---------------------------------------------------------------------------------------------------
+# Entry point
+
+
+def prepare(args: argparse.Namespace):
+    """Validate every input; (settings, mission, brain, meta) or raise the error that means status 2."""
+    from flight.mission import load_mission
+    from flight.reference import Reference
+    from policies.brain import BrainConfig, load_agent
+
+    settings = resolve_settings(args)
+    mission = load_mission(settings.mission)
+    reference = Reference.from_mission(mission)
+    config = dataclasses.replace(BrainConfig(), max_speed_mps=mission.vehicle.max_speed_mps)
+    brain = load_agent("dual", reference, settings.models_dir, config)
+    meta = {
+        "argv": sys.argv,
+        "mission": mission.name,
+        "mission_file": str(Path(settings.mission).resolve()),
+        "models": {"trt": str(brain.trt.path), "cva": str(brain.cva.path)},
+        "settings": dataclasses.asdict(settings),
+        "brain_config": dataclasses.asdict(config),
+        "python": platform.python_version(),
+        "versions": _versions(),
+        "started": datetime.now().isoformat(timespec="seconds"),
+    }
+    return settings, mission, brain, meta
+
+
+def _versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in ("dualtrack", "mavsdk", "onnxruntime", "numpy"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    from flight.flightlog import FlightLog
+    from flight.mission import MissionError
+    from policies.runtime import PolicyLoadError
+
+    args = build_parser().parse_args(argv)
+    try:
+        settings, mission, brain, meta = prepare(args)
+    except KeyboardInterrupt:
+        print("flight: interrupted before anything started", file=sys.stderr)
+        return EXIT_FAILED
+    except MissionError as exc:
+        print(f"flight: error: invalid mission\n{exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except PolicyLoadError as exc:
+        print(f"flight: error: invalid policy: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except (ConfigError, UrlError) as exc:
+        print(f"flight: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    try:
+        log = FlightLog.open(settings.log_dir, meta)
+    except OSError as exc:
+        print(f"flight: error: cannot write the log to {settings.log_dir}: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(f"flight: {mission.name}: log in {settings.log_dir}", flush=True)
+    loop = asyncio.new_event_loop()
+    try:
+        return loop.run_until_complete(Flight(settings, mission, brain, log, meta).run())
+    finally:
+        log.close()
+        loop.close()  # does not wait for executor threads (a MAVSDK call blocked on a dead link)
+
+
+if __name__ == "__main__":
+    status = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)

@@ -1,0 +1,511 @@
+"""The flight process (flight/main.py) as a real subprocess, against the SITL over UDP loopback, through
+real MAVSDK (native asyncio API): it flies a mission to its goal and lands, refuses bad input before
+anything arms, does not arm without a cloud, and each watchdog does what docs/DESIGN.md's "Safety
+behaviour a pilot expects" says, judged by the SITL's ground truth and the flight log.
+
+The policies are the shipped-architecture stand-ins of tests/policy_standins.py (the shipped files may
+change); the mission is curriculum_trt_lines (a 6.7 m line at 1 m/s from a 2 m start, empty world).
+A few fast tests of the loop's parts (the fixed-rate ticker, the vehicle clock, the cloud log) come first.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from flight.cloud_wire import encode_scan
+from flight.flightlog import FlightLog, read_clouds, read_events, read_flight_log, read_ticks
+from flight.link import VehicleClock
+from flight.loop import FixedRateTicker
+from flight.mission import load_mission
+from flight.reference import Reference
+from perception.cloud import Cloud, SensorMount
+from policies.brain import BrainConfig, Decision, Observation, load_agent
+from policies.observations import ObservationConfig
+from sitl.truth_log import read_truth
+from tests.conftest import BROKEN_DIR, DUALTRACK, MISSIONS_DIR, REPO
+from tests.policy_standins import standin_policies
+from tests.sitl_support.harness import MavClient, free_udp_port, start_sitl
+
+MISSION = "curriculum_trt_lines"
+MISSION_FILE = MISSIONS_DIR / f"{MISSION}.yaml"
+FLIGHT = REPO / "flight" / "main.py"
+
+
+# ---------------------------------------------------------------------------------------------------
+# Helpers
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("standins")
+    standin_policies(folder, ObservationConfig())
+    return folder
+
+
+class FlightProcess:
+    """`python flight/main.py ...` as a subprocess; its output goes to a file (a pipe could fill up)."""
+
+    def __init__(self, tmp_path: Path, mavlink_port: int, cloud_port: int, models: Path, *extra: str, mission=None):
+        self.log_dir = tmp_path / "flight"
+        self.out_path = tmp_path / "flight_output.txt"
+        self._out = open(self.out_path, "w")  # noqa: SIM115
+        cmd = [
+            sys.executable,
+            str(FLIGHT),
+            "--mission",
+            str(mission or MISSION_FILE),
+            "--mavlink",
+            f"udpin://127.0.0.1:{mavlink_port}",
+            "--cloud",
+            f"udpin://127.0.0.1:{cloud_port}",
+            "--log",
+            str(self.log_dir),
+            "--models",
+            str(models),
+            *extra,
+        ]
+        self.started = time.monotonic()
+        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=self._out, stderr=subprocess.STDOUT, text=True)
+
+    @property
+    def output(self) -> str:
+        if not self._out.closed:
+            self._out.flush()
+        return self.out_path.read_text()
+
+    def wait(self, timeout_s: float) -> int:
+        try:
+            return self.proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(5)
+            pytest.fail(f"the flight process did not exit within {timeout_s} s:\n{self.output}")
+        finally:
+            self._out.close()
+
+    def events(self) -> list[dict]:
+        path = self.log_dir / "events.jsonl"
+        if not path.exists():
+            return []
+        lines = path.read_text().splitlines()
+        return [json.loads(line) for line in lines if line.endswith("}")]
+
+    def wait_event(self, predicate, timeout_s: float) -> dict:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            for e in self.events():
+                if predicate(e):
+                    return e
+            if self.proc.poll() is not None:
+                pytest.fail(f"the flight process exited with {self.proc.returncode}:\n{self.output}")
+            time.sleep(0.05)
+        pytest.fail(f"no such event within {timeout_s} s:\n{self.output}")
+
+    def wait_phase(self, phase: str, timeout_s: float = 30.0) -> dict:
+        return self.wait_event(lambda e: e["event"] == "phase" and e["phase"] == phase, timeout_s)
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(5)
+        if not self._out.closed:
+            self._out.close()
+
+
+@pytest.fixture
+def cleanup():
+    things: list = []
+    yield things
+    for thing in reversed(things):
+        (thing.close if hasattr(thing, "close") else thing.stop)()
+
+
+def sitl_kinds(sitl) -> list[str]:
+    return [e.kind for e in sitl.sim.px4.events]
+
+
+def pilot_client(sitl) -> MavClient:
+    """A second MAVLink peer (a pilot's ground station) talking to the SITL's own port."""
+    client = MavClient(free_udp_port(), system_id=250)
+    client.vehicle = ("127.0.0.1", sitl.sim.mav_link.local_address[1])
+    return client
+
+
+class CloudRelay:
+    """A UDP middlebox between the SITL's cloud publisher and the flight process: it forwards every
+    datagram, except during an outage (`cut(seconds)`), as a sensor that stops would."""
+
+    def __init__(self, listen_port: int, to_port: int):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
+        self.sock.bind(("127.0.0.1", listen_port))
+        self.sock.settimeout(0.05)
+        self.to = ("127.0.0.1", to_port)
+        self.cut_until = 0.0
+        self.dropped = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def cut(self, seconds: float) -> None:
+        self.cut_until = time.monotonic() + seconds
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data, _ = self.sock.recvfrom(65535)
+            except TimeoutError:
+                continue
+            if time.monotonic() < self.cut_until:
+                self.dropped += 1
+                continue
+            self.sock.sendto(data, self.to)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        self.sock.close()
+
+
+def garbage_datagrams(rng: np.random.Generator) -> list[bytes]:
+    """Datagrams the reassembler must refuse: random bytes, a truncated header, a scan with a bad CRC."""
+    real = encode_scan(Cloud(rng.normal(size=(50, 3)).astype(np.float32), 1.0, scan_id=7))[0]
+    flipped = bytearray(real)
+    flipped[80] ^= 0xFF
+    return [rng.bytes(int(rng.integers(1, 1400))), real[:40], bytes(flipped), b"DTLC" + rng.bytes(200)]
+
+
+# ---------------------------------------------------------------------------------------------------
+# The loop's parts
+
+
+async def test_ticker_keeps_its_schedule_and_skips_what_an_overrun_missed():
+    ticker = FixedRateTicker(0.02)
+    ticks = [await ticker.tick()]
+    for k in range(1, 12):
+        if k == 5:
+            time.sleep(0.07)  # an overrun after tick 4: deadlines 5 and 6 (and maybe 7) pass during it
+        ticks.append(await ticker.tick())
+    t0 = ticks[0].deadline_s
+    for t in ticks:
+        assert t.deadline_s == pytest.approx(t0 + t.index * 0.02, abs=1e-9)  # computed, never accumulated
+        assert 0.0 <= t.lateness_s < 0.02
+    for before, t in zip(ticks, ticks[1:], strict=False):  # whatever else this busy machine adds
+        assert t.skipped == t.index - before.index - 1  # every passed deadline is counted, none run twice
+    assert ticks[5].skipped >= 2  # the forced overrun: one late tick at the latest deadline, no burst
+    assert ticker.skipped_total == sum(t.skipped for t in ticks)
+
+
+def test_vehicle_clock_takes_the_least_delayed_stamp():
+    clock = VehicleClock(window_s=2.0)
+    assert math.isnan(clock.now(1.0))
+    for k, delay in enumerate([0.030, 0.004, 0.020, 0.012]):
+        clock.observe(5.0 + 0.02 * k, 100.0 + 0.02 * k + delay)
+    assert clock.now(100.5) == pytest.approx(5.5 - 0.004)
+    clock.observe(0.1, 101.0)  # the vehicle rebooted: its clock started again
+    assert clock.now(101.2) == pytest.approx(0.3)
+
+
+def test_the_log_gives_back_exactly_what_the_brain_was_given(tmp_path):
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(300, 3)).astype(np.float32)
+    points[5] = np.nan
+    points[9, 1] = np.inf
+    mount = SensorMount((0.1, 0.0, -0.05), (0.9998477, 0.0, 0.0174524, 0.0))
+    clouds = [Cloud(points, 12.345678, 41, mount), Cloud(points[:0], 12.445678, 42)]
+    log = FlightLog.open(tmp_path, {"test": True})
+    observations = []
+    for k, cloud in enumerate([clouds[0], clouds[0], clouds[1]]):
+        position = np.array([1.0, 2.0, -2.0]) + rng.normal(size=3)
+        obs = Observation(12.4 + 0.04 * k, 0.04 * k, position, np.full(3, np.nan), np.eye(4)[0], cloud)
+        observations.append(obs)
+        decision = Decision(np.array([0.1, 1 / 3, 0.0]), 0.0, "trt", 0.5)
+        log.log_tick(obs, decision, {"index": k}, brain="reset+step" if k == 0 else "step")
+    log.close()
+    back = read_clouds(tmp_path / "clouds.bin")
+    assert len(back) == 2  # each cloud once, however many ticks used it
+    for a, b in zip(back, clouds, strict=True):
+        assert a.points_sensor.dtype == np.float32
+        assert a.points_sensor.tobytes() == b.points_sensor.tobytes()  # NaN and inf bit for bit
+        assert (a.capture_time_s, a.scan_id, a.mount) == (b.capture_time_s, b.scan_id, b.mount)
+    steps = read_flight_log(tmp_path)
+    assert [s.reset_before for s in steps] == [True, False, False]
+    for step, obs in zip(steps, observations, strict=True):
+        o = step.observation
+        assert (o.t_s, o.reference_time_s) == (obs.t_s, obs.reference_time_s)
+        for field in ("position_ned", "velocity_ned", "quaternion_wxyz"):
+            assert np.array_equal(getattr(o, field), getattr(obs, field), equal_nan=True)
+        assert o.cloud.points_sensor.tobytes() == obs.cloud.points_sensor.tobytes()
+        assert step.velocity_ned.tolist() == [0.1, 1 / 3, 0.0]
+
+
+# ---------------------------------------------------------------------------------------------------
+# Flights
+
+
+def test_flies_to_the_goal_lands_and_ignores_garbage_on_the_cloud_port(tmp_path, models, cleanup):
+    sitl = start_sitl(MISSION, "simple")
+    cleanup.append(sitl)
+    flight = FlightProcess(tmp_path, sitl.mavlink_port, sitl.cloud_port, models)
+    cleanup.append(flight)
+
+    flight.wait_event(lambda e: e["event"] == "cloud_listening", 20.0)
+    sent = 0
+    stop = threading.Event()
+
+    def spray() -> None:  # garbage from another sender, mixed into the real stream, until the goal
+        nonlocal sent
+        rng = np.random.default_rng(0)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            while not stop.wait(0.02):
+                for d in garbage_datagrams(rng):
+                    s.sendto(d, ("127.0.0.1", sitl.cloud_port))
+                    sent += 1
+
+    sprayer = threading.Thread(target=spray, daemon=True)
+    sprayer.start()
+    flight.wait_phase("hold_goal", 45.0)
+    stop.set()
+    sprayer.join(2)
+    rc = flight.wait(40.0)
+    assert rc == 0, flight.output
+
+    # Ground truth: at the goal (the hold and the landing keep it within the goal radius), on the ground,
+    # disarmed by PX4 after the landing; no failsafe, no crash.
+    mission = load_mission(MISSION_FILE)
+    px4 = sitl.sim.px4
+    position = px4.state.position_ned
+    assert np.linalg.norm(position[:2] - mission.goal_ned[:2]) < mission.goal_radius_m
+    assert position[2] > -0.05 and px4.landed == px4.landed.ON_GROUND and not px4.armed and not px4.crashed
+    kinds = sitl_kinds(sitl)
+    assert "failsafe" not in kinds and kinds[-1] == "disarmed" and "landed" in kinds
+    assert [e.text for e in px4.events if e.kind == "mode"] == ["OFFBOARD", "AUTO.LAND"]
+
+    # Every garbage datagram was counted as malformed, and nothing else was.
+    events = read_events(flight.log_dir)
+    final = next(e for e in events if e["event"] == "exit")
+    assert final["code"] == 0
+    stats = final["cloud_stats"]
+    assert sent > 500 and stats["malformed"] == sent
+    assert stats["scans_completed"] > 100 and stats["duplicates"] == stats["late"] == 0
+
+    # The loop kept its 25 Hz schedule: deadlines t0 + k x 40 ms, period p50 40 ms.
+    ticks = list(read_ticks(flight.log_dir))
+    t0 = ticks[0]["timing"]["deadline_s"]
+    assert all(abs(t["timing"]["deadline_s"] - t0 - 0.04 * t["timing"]["index"]) < 1e-6 for t in ticks)
+    summary = next(e for e in events if e["event"] == "loop_summary")
+    assert summary["period_ms_p50"] == pytest.approx(40.0, abs=1.0)
+    assert any(e["event"] == "first_setpoint" for e in events)
+
+    # Replay: the logged inputs through a fresh Brain give the same decisions, bit for bit.
+    steps = read_flight_log(flight.log_dir)
+    assert len(steps) > 100 and steps[0].reset_before
+    config = dataclasses.replace(BrainConfig(), max_speed_mps=mission.vehicle.max_speed_mps)
+    brain = load_agent("dual", Reference.from_mission(mission), models, config)
+    for step in steps:
+        if step.reset_before:
+            brain.reset()
+        decision = brain.step(step.observation)
+        assert decision.acting == step.acting
+        assert np.array_equal(decision.velocity_ned, step.velocity_ned)
+
+
+def test_bad_input_exits_2_before_anything_arms(tmp_path, models, cleanup):
+    sitl = start_sitl(MISSION, "simple")
+    cleanup.append(sitl)
+    empty_models = tmp_path / "no_models"
+    empty_models.mkdir()
+    (tmp_path / "bad.yaml").write_text("mission: x\nstall_ms: 200\n")
+    cases = {
+        "mission": ([], BROKEN_DIR / "frame_not_ned.yaml", "invalid mission"),
+        "models": (["--models", str(empty_models)], None, "invalid policy"),  # the last --models wins
+        "config": (["--config", str(tmp_path / "bad.yaml")], None, "stall_ms"),
+        "address": (["--mavlink", "tcp://somewhere"], None, "udpin://HOST:PORT"),
+    }
+    for name, (extra, mission, expected) in cases.items():
+        run_dir = tmp_path / name
+        run_dir.mkdir()
+        flight = FlightProcess(run_dir, sitl.mavlink_port, sitl.cloud_port, models, *extra, mission=mission)
+        cleanup.append(flight)
+        assert flight.wait(30.0) == 2, flight.output
+        assert expected in flight.output
+        assert not flight.log_dir.exists()  # nothing was started, not even the log
+    assert "armed" not in sitl_kinds(sitl) and not sitl.sim.px4.armed
+
+
+def test_no_cloud_no_arming(tmp_path, models, cleanup):
+    sitl = start_sitl(MISSION, "simple")  # its cloud goes to sitl.cloud_port; the flight listens elsewhere
+    cleanup.append(sitl)
+    config = tmp_path / "flight.yaml"
+    config.write_text("cloud_timeout_s: 1.5\n")
+    flight = FlightProcess(tmp_path, sitl.mavlink_port, free_udp_port(), models, "--config", str(config))
+    cleanup.append(flight)
+    assert flight.wait(30.0) == 1, flight.output
+    assert "no cloud: not arming" in flight.output
+    assert "armed" not in sitl_kinds(sitl)
+
+
+def test_link_loss_ends_the_flight_within_seconds(tmp_path, models, cleanup):
+    mavlink_port, cloud_port = free_udp_port(), free_udp_port()
+    sitl = subprocess.Popen(
+        [
+            str(DUALTRACK),
+            "sitl",
+            str(MISSION_FILE),
+            "--fdm",
+            "simple",
+            "--mavlink",
+            f"udpout://127.0.0.1:{mavlink_port}",
+            "--cloud",
+            f"udpout://127.0.0.1:{cloud_port}",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        flight = FlightProcess(tmp_path, mavlink_port, cloud_port, models)
+        cleanup.append(flight)
+        flight.wait_phase("track", 40.0)
+        time.sleep(1.0)
+        sitl.kill()  # the vehicle is gone mid-flight: no heartbeat, no telemetry, no cloud
+        killed = time.monotonic()
+        rc = flight.wait(15.0)
+        took = time.monotonic() - killed
+    finally:
+        if sitl.poll() is None:
+            sitl.kill()
+        sitl.wait(5)
+    assert rc == 1, flight.output
+    assert took < 6.0, f"took {took:.1f} s"
+    assert "link to the vehicle lost" in flight.output
+    checks = [e.get("check") for e in read_events(flight.log_dir) if e["event"] == "watchdog"]
+    assert "telemetry_stale" in checks and "cloud_stale" in checks  # it braked before it gave up
+
+
+def test_a_stalled_loop_hands_the_vehicle_to_px4s_offboard_failsafe(tmp_path, models, cleanup):
+    """The event loop blocks for 1 s (the hidden --debug-stall-at hook). Without the watchdog, MAVSDK would
+    go on re-sending the last setpoint at 20 Hz and PX4 would never notice; with it, the stream stops
+    200 ms into the stall, and PX4's offboard-loss failsafe (COM_OBL_RC_ACT = 0: position hold) takes
+    over COM_OF_LOSS_T (1 s) later. The flight process then exits 1 without commanding anything."""
+    sitl = start_sitl(MISSION, "simple")
+    cleanup.append(sitl)
+    flight = FlightProcess(tmp_path, sitl.mavlink_port, sitl.cloud_port, models, "--debug-stall-at", "1.0")
+    cleanup.append(flight)
+    rc = flight.wait(60.0)
+    assert rc == 1, flight.output
+    assert "offboard-loss failsafe took over (POSCTL)" in flight.output
+
+    px4 = sitl.sim.px4
+    failsafes = [e for e in px4.events if e.kind == "failsafe"]
+    assert len(failsafes) == 1 and "offboard signal lost" in failsafes[0].text
+    modes = [e.text for e in px4.events if e.kind == "mode"]
+    assert modes == ["OFFBOARD", "POSCTL (offboard lost)"]  # not fought for: no OFFBOARD again
+    assert px4.armed and not px4.crashed and px4.landed != px4.landed.ON_GROUND  # holding in the air
+
+    events = read_events(flight.log_dir)
+    stall = next(e for e in events if e["event"] == "debug_stall")
+    trip = next(e for e in events if e["event"] == "watchdog" and e["check"] == "stall")
+    cut = next(e for e in events if e["event"] == "setpoint_stream_cut")
+    assert trip["stream_cut"] and 200.0 < trip["age_ms"] < 260.0
+    assert 0.1 < cut["t_s"] - stall["t_s"] < 0.3  # cut during the stall, 200 ms after the last tick
+    px4_said = next(e for e in events if e["event"] == "statustext" and "offboard signal lost" in e["text"])
+    assert px4_said["t_s"] - cut["t_s"] > 0.9  # the failsafe came COM_OF_LOSS_T after the cut: nothing was sent
+
+
+def test_the_pilot_takes_over_and_is_not_fought(tmp_path, models, cleanup):
+    sitl = start_sitl(MISSION, "simple")
+    cleanup.append(sitl)
+    flight = FlightProcess(tmp_path, sitl.mavlink_port, sitl.cloud_port, models)
+    cleanup.append(flight)
+    flight.wait_phase("track", 40.0)
+    time.sleep(1.0)
+    pilot = pilot_client(sitl)
+    cleanup.append(pilot)
+    main, sub = sitl.sim.px4.mode.LOITER.value
+    ack, _ = pilot.command(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
+    assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
+    switched = time.monotonic()
+    rc = flight.wait(15.0)
+    assert rc == 1, flight.output
+    assert time.monotonic() - switched < 4.0  # heartbeats come at 1 Hz
+    assert "left OFFBOARD for HOLD" in flight.output
+    time.sleep(1.5)  # MAVSDK would have been re-sending setpoints meanwhile, had the stream not been cut
+    px4 = sitl.sim.px4
+    assert [e.text for e in px4.events if e.kind == "mode"] == ["OFFBOARD", "AUTO.LOITER"]
+    assert px4.mode.label == "AUTO.LOITER" and px4.armed and not px4.crashed  # the pilot's, still flying
+
+
+def test_stale_cloud_and_stale_telemetry_brake_then_the_flight_goes_on(tmp_path, models, cleanup):
+    """A 1.5 s cloud outage (through a relay), then a 1.2 s gap in LOCAL_POSITION_NED (a ground station
+    turns the stream off): each time the vehicle is commanded zero velocity and brakes to a hover, then
+    the flight resumes and reaches the goal."""
+    sitl = start_sitl(MISSION, "simple", log_dir=str(tmp_path / "truth"))
+    cleanup.append(sitl)
+    flight_cloud_port = free_udp_port()
+    relay = CloudRelay(sitl.cloud_port, flight_cloud_port)
+    cleanup.append(relay)
+    flight = FlightProcess(tmp_path, sitl.mavlink_port, flight_cloud_port, models)
+    cleanup.append(flight)
+    flight.wait_phase("track", 40.0)
+    time.sleep(1.0)
+    relay.cut(1.5)
+    time.sleep(1.5 + 1.5)  # the outage, then time to get going again
+    pilot = pilot_client(sitl)
+    cleanup.append(pilot)
+    msg_id = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    ack, _ = pilot.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1)
+    assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
+    time.sleep(1.2)
+    ack, _ = pilot.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 0)  # back to its default rate
+    assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
+    rc = flight.wait(60.0)
+    assert rc == 0, flight.output
+    sitl.stop()
+
+    truth = read_truth(tmp_path / "truth")
+    speed = np.linalg.norm(truth.velocity_ned, axis=1)
+
+    def speed_at(t_s: float) -> float:
+        return float(speed[np.searchsorted(truth.t_s, t_s)])
+
+    ticks = [t for t in read_ticks(flight.log_dir) if t["phase"] == "track"]
+    cloud_hold = [t for t in ticks if t["decision"] and t["decision"]["reason"].startswith("stale cloud")]
+    telemetry_hold = [t for t in ticks if t["command"].get("why") == "telemetry stale"]
+    for held, duration_s in ((cloud_hold, 1.5 - 0.3), (telemetry_hold, 1.2 - 0.5)):
+        assert held and all(t["command"]["ned"] == [0.0, 0.0, 0.0] for t in held)  # zero is what was sent
+        times = [t["obs"]["t_s"] for t in held]  # the vehicle's clock: the SITL's
+        assert max(times) - min(times) > duration_s - 0.3
+        assert speed_at(min(times)) > 0.5  # it was flying when the input went stale ...
+        assert speed_at(max(times)) < 0.25  # ... and hovering by the end of the outage
+    checks = [e.get("check") for e in read_events(flight.log_dir) if e["event"] == "watchdog"]
+    assert checks == ["cloud_stale", "cloud_fresh", "telemetry_stale", "telemetry_fresh"]
+    assert not truth.crashed and not any(e["kind"] == "failsafe" for e in truth.events)
+
+
+def test_sigint_holds_and_lands(tmp_path, models, cleanup):
+    sitl = start_sitl(MISSION, "simple")
+    cleanup.append(sitl)
+    flight = FlightProcess(tmp_path, sitl.mavlink_port, sitl.cloud_port, models)
+    cleanup.append(flight)
+    flight.wait_phase("track", 40.0)
+    time.sleep(1.0)
+    flight.proc.send_signal(signal.SIGINT)
+    rc = flight.wait(40.0)
+    assert rc == 1, flight.output
+    assert "SIGINT received: holding and landing" in flight.output and "landed and disarmed" in flight.output
+    px4 = sitl.sim.px4
+    assert [e.text for e in px4.events if e.kind == "mode"] == ["OFFBOARD", "AUTO.LOITER", "AUTO.LAND"]
+    assert px4.landed == px4.landed.ON_GROUND and not px4.armed and not px4.crashed
