@@ -1,0 +1,81 @@
+"""Benchmark of training throughput: environment transitions per second of each kind and stage (random
+actions, 4 vehicles, the flight LiDAR and perception for cva and single), and one TD3 update per
+second for each shipped network size, on one core. Not a test:
+
+    OMP_NUM_THREADS=1 .venv/bin/python tests/benchmarks/bench_training.py
+
+A training run's own throughput (environment steps, updates, evaluations and checkpoints together) is
+in its progress.json and its model card.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO))
+
+from policies.envs import DualtrackVecEnv, EnvConfig  # noqa: E402
+from policies.td3 import Actor, QNetwork  # noqa: E402
+
+
+def env_rate(kind: str, stage: int, steps: int) -> float:
+    env = DualtrackVecEnv(EnvConfig(kind=kind, num_envs=4, stage=stage), seed=1)
+    env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    t = time.perf_counter()
+    for _ in range(steps):
+        env.step(np.clip(rng.normal(0, 0.3, (4, 3)), -1, 1))
+    return 4 * steps / (time.perf_counter() - t)
+
+
+def update_rate(obs_dim: int, hidden: tuple[int, ...], updates: int = 200, batch: int = 256) -> float:
+    """Critic + (every other step) actor updates per second, as policies/td3.py makes them."""
+    actor, q1, q2 = Actor(obs_dim, 3, hidden), QNetwork(obs_dim, 3, hidden), QNetwork(obs_dim, 3, hidden)
+    q_opt = torch.optim.Adam(list(q1.parameters()) + list(q2.parameters()), lr=3e-4)
+    a_opt = torch.optim.Adam(actor.parameters(), lr=3e-4)
+    obs, act = torch.randn(batch, obs_dim), torch.rand(batch, 3) * 2 - 1
+    reward = torch.randn(batch, 1)
+    t = time.perf_counter()
+    for k in range(updates):
+        with torch.no_grad():
+            nxt = actor(obs)
+            target_q = torch.min(q1(obs, nxt), q2(obs, nxt))
+            y = reward + 0.98 * target_q
+        loss = ((q1(obs, act) - y) ** 2).mean() + ((q2(obs, act) - y) ** 2).mean()
+        q_opt.zero_grad()
+        loss.backward()
+        q_opt.step()
+        if k % 2 == 0:
+            a_loss = -q1(obs, actor(obs)).mean()
+            a_opt.zero_grad()
+            a_loss.backward()
+            a_opt.step()
+    return updates / (time.perf_counter() - t)
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    print(f"Machine: {platform.platform()}, {platform.machine()}, os.cpu_count() = {os.cpu_count()}, one thread\n")
+    print("| environment | transitions/s (4 vehicles, random actions) |\n| --- | ---: |")
+    for kind, stage, steps in [("trt", 1, 600), ("trt", 2, 600), ("cva", 1, 150), ("cva", 3, 150), ("single", 2, 150)]:
+        print(f"| {kind} stage {stage} | {env_rate(kind, stage, steps):.0f} |")
+    print("\n| network | TD3 updates/s (batch 256) |\n| --- | ---: |")
+    for name, obs_dim, hidden in [
+        ("trt 24 -> 128 x 128", 24, (128, 128)),
+        ("cva 189 -> 128 x 128", 189, (128, 128)),
+        ("cva 189 -> 256 x 256", 189, (256, 256)),
+        ("single 204 -> 256 x 256", 204, (256, 256)),
+    ]:
+        print(f"| {name} | {update_rate(obs_dim, hidden):.0f} |")
+
+
+if __name__ == "__main__":
+    main()
