@@ -65,6 +65,30 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
     return run_sitl(mission, config)
 
 
+def _cmd_fly(args: argparse.Namespace) -> int:
+    from flight.fly import fly_command
+
+    return fly_command(args)
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from flight.replay import replay_command
+
+    return replay_command(args)
+
+
+def _add_sitl_faults(parser: argparse.ArgumentParser) -> None:
+    """The SITL's seed and fault options (`dualtrack sitl`, and `dualtrack fly`, which passes them on)."""
+    parser.add_argument("--seed", type=int, default=0, help="seed of sensor noise and link faults")
+    faults = parser.add_argument_group("faults")
+    faults.add_argument("--mavlink-loss", type=float, default=0.0, metavar="P", help="drop MAVLink datagrams, 0..1")
+    faults.add_argument("--mavlink-delay-ms", type=float, default=0.0, metavar="D", help="delay MAVLink datagrams")
+    faults.add_argument("--cloud-loss", type=float, default=0.0, metavar="P", help="drop cloud datagrams, 0..1")
+    faults.add_argument("--cloud-delay-ms", type=float, default=0.0, metavar="D", help="delay cloud datagrams")
+    faults.add_argument("--wind-mps", metavar="N,E,D", help="steady wind, m/s (NED)")
+    faults.add_argument("--gusts", action="store_true", help="turbulence on")
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from sitl.bench import bench_command
 
@@ -105,15 +129,34 @@ def build_parser() -> argparse.ArgumentParser:
         "--fdm", choices=("jsbsim", "simple"), default="jsbsim", help="vehicle model (default %(default)s)"
     )
     sitl.add_argument("--log", metavar="DIR", help="write the ground truth (state, clearance, events) to DIR")
-    sitl.add_argument("--seed", type=int, default=0, help="seed of sensor noise and link faults")
-    faults = sitl.add_argument_group("faults")
-    faults.add_argument("--mavlink-loss", type=float, default=0.0, metavar="P", help="drop MAVLink datagrams, 0..1")
-    faults.add_argument("--mavlink-delay-ms", type=float, default=0.0, metavar="D", help="delay MAVLink datagrams")
-    faults.add_argument("--cloud-loss", type=float, default=0.0, metavar="P", help="drop cloud datagrams, 0..1")
-    faults.add_argument("--cloud-delay-ms", type=float, default=0.0, metavar="D", help="delay cloud datagrams")
-    faults.add_argument("--wind-mps", metavar="N,E,D", help="steady wind, m/s (NED)")
-    faults.add_argument("--gusts", action="store_true", help="turbulence on")
+    _add_sitl_faults(sitl)
     sitl.set_defaults(func=_cmd_sitl)
+
+    fly = sub.add_parser(
+        "fly", help="fly a mission end to end: the SITL and the flight process over MAVLink; log, plot, metrics"
+    )
+    fly.add_argument("mission", help="mission file (YAML)")
+    fly.add_argument("--out", metavar="DIR", help="output folder, new (default runs/fly/NAME-<timestamp>)")
+    fly.add_argument(
+        "--fdm", choices=("jsbsim", "simple"), default="jsbsim", help="vehicle model (default %(default)s)"
+    )
+    fly.add_argument("--models", metavar="DIR", help="folder of trt.onnx and cva.onnx (default the shipped ones)")
+    _add_sitl_faults(fly)
+    fly.set_defaults(func=_cmd_fly)
+
+    replay = sub.add_parser(
+        "replay", help="re-run the decision core on a flight log's inputs; fail on any change of behaviour"
+    )
+    replay.add_argument("log", metavar="LOG", help="a flight.mcap, or the folder that holds it")
+    replay.add_argument("--models", metavar="DIR", help="replay with DIR's trt.onnx and cva.onnx (default the log's)")
+    replay.add_argument(
+        "--tolerance",
+        type=float,
+        default=1e-6,
+        metavar="T",
+        help="largest setpoint difference accepted, m/s and rad (default %(default)g); the policy must match",
+    )
+    replay.set_defaults(func=_cmd_replay)
 
     bench = sub.add_parser(
         "bench", help="fly agents on many missions in one process, faster than real time, and report metrics"

@@ -22,12 +22,13 @@ The sequence:
    status 1 and no further command. SIGINT or SIGTERM: hold, land, exit 1 (a second signal exits at
    once, leaving the vehicle in LAND).
 
-The log (flight/flightlog.py) goes to --log DIR (default runs/flights/<timestamp>).
+The log (flight/flightlog.py) goes to --log DIR/flight.mcap (default runs/flights/<timestamp>).
 
---config FILE is a YAML mapping of any of: mission, mavlink, cloud, log, models (paths relative to the
-file's folder), connect_timeout_s, ready_timeout_s, cloud_timeout_s, land_timeout_s, and `limits`
-(flight.loop.LoopLimits' fields: stall_s, telemetry_stale_s, link_lost_s, offboard_loss_wait_s,
-goal_hold_s). Options on the command line win over the file.
+--config FILE is a YAML mapping of any of: mission, mavlink (udpin://, udpout:// or serial://DEVICE:BAUD, e.g.
+serial:///dev/ttyAMA0:921600), cloud, log (`{timestamp}` in it is replaced by the start time), models (paths
+relative to the file's folder), connect_timeout_s, ready_timeout_s, cloud_timeout_s, land_timeout_s, and
+`limits` (flight.loop.LoopLimits' fields: stall_s, telemetry_stale_s, link_lost_s, offboard_loss_wait_s,
+goal_hold_s). Options on the command line win over the file. deploy/companion.yaml is an example.
 
 The process ends with os._exit once its log is closed and MAVSDK released, so that a MAVSDK call still
 blocked in a worker thread on a dead link can never keep it alive.
@@ -160,10 +161,10 @@ def resolve_settings(args: argparse.Namespace) -> FlightSettings:
         raise ConfigError("no mission: give --mission M (or `mission:` in --config)")
     mavlink = args.mavlink or cfg.mavlink or DEFAULT_MAVLINK
     cloud = args.cloud or cfg.cloud or DEFAULT_CLOUD
-    parse_udp_url(mavlink)
+    check_mavlink_url(mavlink)
     if not parse_udp_url(cloud).listens:
         raise UrlError(f"--cloud {cloud!r}: the flight process listens for the cloud; expected udpin://HOST:PORT")
-    log_dir = Path(args.log) if args.log else from_file(cfg.log) or default_log_dir()
+    log_dir = expand_log_dir(Path(args.log) if args.log else from_file(cfg.log) or default_log_dir())
     models = Path(args.models) if args.models else from_file(cfg.models)
     if args.debug_stall_at is not None and not math.isfinite(args.debug_stall_at):
         raise ConfigError("--debug-stall-at: expected a finite time in seconds")
@@ -180,6 +181,38 @@ def resolve_settings(args: argparse.Namespace) -> FlightSettings:
         limits=LoopLimits(**cfg.limits.model_dump()),
         debug_stall_at_s=args.debug_stall_at,
     )
+
+
+SERIAL_SCHEMES = ("serial", "serial_flowcontrol")
+
+
+def check_mavlink_url(url: str) -> None:
+    """A MAVLink address MAVSDK can open: udpin://HOST:PORT, udpout://HOST:PORT, or a serial port as
+    serial://DEVICE:BAUD (serial_flowcontrol://DEVICE:BAUD with RTS/CTS), e.g. serial:///dev/ttyAMA0:921600.
+    Raises UrlError."""
+    scheme, sep, rest = url.partition("://")
+    if sep and scheme in SERIAL_SCHEMES:
+        device, colon, baud = rest.rpartition(":")
+        if not colon or not device.startswith("/") or not baud.isdigit() or int(baud) <= 0:
+            raise UrlError(f"{url!r}: expected {scheme}://DEVICE:BAUD, e.g. serial:///dev/ttyAMA0:921600")
+        return
+    try:
+        parse_udp_url(url)
+    except UrlError as exc:
+        raise UrlError(f"{exc}; or serial://DEVICE:BAUD for a serial port") from None
+
+
+def expand_log_dir(path: Path) -> Path:
+    """A log folder with `{timestamp}` in it (e.g. `log: /var/lib/dualtrack/flights/{timestamp}` in a config
+    file, so that every flight of a service gets a new folder) gets the time of this start there."""
+    if "{timestamp}" not in str(path):
+        return path
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    candidate, n = Path(str(path).replace("{timestamp}", stamp)), 1
+    while candidate.exists():
+        n += 1
+        candidate = Path(str(path).replace("{timestamp}", f"{stamp}-{n}"))
+    return candidate
 
 
 def default_log_dir() -> Path:
@@ -554,7 +587,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"flight: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
-        log = FlightLog.open(settings.log_dir, meta)
+        log = FlightLog.open(settings.log_dir, meta, mission)
     except OSError as exc:
         print(f"flight: error: cannot write the log to {settings.log_dir}: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -11,7 +11,7 @@ A few fast tests of the loop's parts (the fixed-rate ticker, the vehicle clock, 
 from __future__ import annotations
 
 import dataclasses
-import json
+import hashlib
 import math
 import signal
 import socket
@@ -26,7 +26,16 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from flight.cloud_wire import encode_scan
-from flight.flightlog import FlightLog, read_clouds, read_events, read_flight_log, read_ticks
+from flight.flightlog import (
+    TOPICS,
+    FlightLog,
+    LogReadError,
+    read_clouds,
+    read_events,
+    read_flight_log,
+    read_log,
+    read_ticks,
+)
 from flight.link import VehicleClock
 from flight.loop import FixedRateTicker
 from flight.mission import load_mission
@@ -97,11 +106,14 @@ class FlightProcess:
             self._out.close()
 
     def events(self) -> list[dict]:
-        path = self.log_dir / "events.jsonl"
+        """The events so far, read from the flight.mcap being written (up to its last flushed chunk)."""
+        path = self.log_dir / "flight.mcap"
         if not path.exists():
             return []
-        lines = path.read_text().splitlines()
-        return [json.loads(line) for line in lines if line.endswith("}")]
+        try:
+            return read_events(path)
+        except LogReadError:  # created, its magic not written yet
+            return []
 
     def wait_event(self, predicate, timeout_s: float) -> dict:
         end = time.monotonic() + timeout_s
@@ -111,7 +123,7 @@ class FlightProcess:
                     return e
             if self.proc.poll() is not None:
                 pytest.fail(f"the flight process exited with {self.proc.returncode}:\n{self.output}")
-            time.sleep(0.05)
+            time.sleep(0.1)
         pytest.fail(f"no such event within {timeout_s} s:\n{self.output}")
 
     def wait_phase(self, phase: str, timeout_s: float = 30.0) -> dict:
@@ -234,8 +246,26 @@ def test_the_log_gives_back_exactly_what_the_brain_was_given(tmp_path):
         observations.append(obs)
         decision = Decision(np.array([0.1, 1 / 3, 0.0]), 0.0, "trt", 0.5)
         log.log_tick(obs, decision, {"index": k}, brain="reset+step" if k == 0 else "step")
+    log.log_event("marker")  # an event writes out the chunk in progress: a killed process leaves it readable
+    alive = read_log(tmp_path)
+    assert not alive.complete and alive.problem is not None  # no footer yet: read up to the last chunk
+    assert [s.tick for s in read_flight_log(tmp_path)] == [0, 1, 2]
     log.close()
-    back = read_clouds(tmp_path / "clouds.bin")
+    whole = read_log(tmp_path)
+    assert whole.complete and whole.problem is None
+    assert set(whole.messages) == {"/tf", "/vehicle/pose", "/lidar/points", "/telemetry", "/loop/timing"} | {
+        "/brain/input",
+        "/brain/decision",
+        "/events",
+    }
+    assert set(TOPICS) - set(whole.messages) == {"/scene"}  # no mission given, no scene
+    assert len(whole.messages["/lidar/points"]) == 2 and "git_revision" in whole.dualtrack
+    cut = tmp_path / "cut" / "flight.mcap"  # a file cut short anywhere reads up to its last whole record
+    cut.parent.mkdir()
+    data = (tmp_path / "flight.mcap").read_bytes()
+    cut.write_bytes(data[: len(data) // 2])
+    assert read_log(cut).problem is not None
+    back = read_clouds(tmp_path)
     assert len(back) == 2  # each cloud once, however many ticks used it
     for a, b in zip(back, clouds, strict=True):
         assert a.points_sensor.dtype == np.float32
@@ -321,6 +351,15 @@ def test_flies_to_the_goal_lands_and_ignores_garbage_on_the_cloud_port(tmp_path,
         decision = brain.step(step.observation)
         assert decision.acting == step.acting
         assert np.array_equal(decision.velocity_ned, step.velocity_ned)
+
+    # The MCAP file: closed cleanly, every channel, and what replay needs to rebuild the Brain.
+    log = read_log(flight.log_dir)
+    assert log.complete and log.problem is None and set(log.messages) == set(TOPICS)
+    assert log.dualtrack["mission_yaml"] == MISSION_FILE.read_text(encoding="utf-8")
+    for kind in ("trt", "cva"):
+        data = (models / f"{kind}.onnx").read_bytes()
+        assert log.models[kind]["sha256"] == hashlib.sha256(data).hexdigest()
+        assert log.attachments[f"models/{kind}.onnx"] == data
 
 
 def test_bad_input_exits_2_before_anything_arms(tmp_path, models, cleanup):

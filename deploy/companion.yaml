@@ -1,0 +1,42 @@
+# dualtrack flight process on a companion computer (Raspberry Pi 5, Jetson):
+#     /opt/dualtrack/.venv/bin/python /opt/dualtrack/flight/main.py --config /opt/dualtrack/deploy/companion.yaml
+# (or the systemd unit deploy/dualtrack-flight.service). Every key is optional; options on the command
+# line win over this file. Relative paths are relative to this file's folder. The keys are those of
+# flight/main.py's config loader (see its docstring); an unknown key is refused with exit status 2.
+
+# The mission to fly (the reference, the goal, the vehicle limits; its obstacles are what the SITL
+# simulates: on a real vehicle the LiDAR sees the real ones).
+mission: ../missions/five_obstacles.yaml
+
+# The link to PX4, as MAVSDK writes addresses. A serial port: the flight controller's TELEM2 wired to
+# the companion's UART (Raspberry Pi 5: /dev/ttyAMA0 on GPIO 14/15 with `dtparam=uart0=on`; a USB-serial
+# adapter: /dev/ttyUSB0; Jetson Orin: /dev/ttyTHS1). The baud rate must equal PX4's SER_TEL2_BAUD.
+mavlink: serial:///dev/ttyAMA0:921600
+# A flight controller on Ethernet (Pixhawk 6X, ...) with a MAVLink instance sending to this computer:
+# mavlink: udpin://0.0.0.0:14540
+
+# Where the LiDAR bridge (deploy/cloud_sender_example.py, or your driver's) sends the cloud stream
+# (docs/cloud-stream.md). Loopback: the bridge runs on this computer.
+cloud: udpin://127.0.0.1:15000
+
+# One folder per flight: flight.mcap (Foxglove opens it; `dualtrack replay` checks it).
+log: /var/lib/dualtrack/flights/{timestamp}
+
+# trt.onnx and cva.onnx; leave out for the shipped ones (policies/models).
+models: ../policies/models
+
+# Seconds to wait for: the autopilot's first heartbeat, its health (local position, home: GPS or an
+# external position source must be good), the first LiDAR cloud, the landing and disarm.
+connect_timeout_s: 20
+ready_timeout_s: 60
+cloud_timeout_s: 10
+land_timeout_s: 90
+
+# The watchdogs (flight/loop.py LoopLimits; DESIGN.md's safety behaviour). Keep stall_s well under
+# PX4's COM_OF_LOSS_T, so that PX4's offboard-loss failsafe is what takes over from a stalled loop.
+limits:
+  stall_s: 0.2               # no completed control tick for this long: the setpoint stream is cut
+  telemetry_stale_s: 0.5     # no position for this long: command zero velocity (brake and hover)
+  link_lost_s: 3.0           # no telemetry at all for this long: the flight ends, nothing more is sent
+  offboard_loss_wait_s: 3.0  # after a cut, PX4 should have left OFFBOARD by now; else HOLD is commanded
+  goal_hold_s: 1.0           # hold at the goal this long before landing

@@ -1,0 +1,221 @@
+"""`dualtrack fly` and `dualtrack replay` as real processes over loopback, no mocks: a short mission flown end
+to end (the SITL and the flight process as two children) gives the metrics, the MCAP log and the plot;
+its log replays exactly, a perturbed model diverges, and bad input is refused with status 2 before
+anything starts.
+
+The policies are the analytic stand-ins of tests/policy_standins.py (the shipped files may change); the
+mission is curriculum_trt_lines (a 6.7 m line at 1 m/s from a 2 m start, empty world), on the fast
+`simple` vehicle model.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from flight.flightlog import read_log
+from policies.export import export_actor
+from policies.observations import ObservationConfig
+from sitl.metrics import RUN_KEYS
+from tests.conftest import BROKEN_DIR, DUALTRACK, MISSIONS_DIR, REPO
+from tests.policy_standins import Sidestep, TrackAhead, standin_policies
+
+MISSION_FILE = MISSIONS_DIR / "curriculum_trt_lines.yaml"
+
+
+def dualtrack(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
+    cmd = [str(DUALTRACK)] if DUALTRACK.exists() else [sys.executable, "-m", "flight.cli"]
+    return subprocess.run([*cmd, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
+
+
+def processes_mentioning(text: str) -> list[str]:
+    """Command lines of the live processes (other than this one) that mention `text`."""
+    found = []
+    try:
+        import psutil
+    except ImportError:
+        psutil = None
+    if psutil is not None:
+        for p in psutil.process_iter(["pid", "cmdline", "status"]):
+            cmd = " ".join(p.info["cmdline"] or [])
+            if p.info["pid"] != os.getpid() and text in cmd and p.info["status"] != psutil.STATUS_ZOMBIE:
+                found.append(f"{p.info['pid']}: {cmd}")
+        return found
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit() and int(proc.name) != os.getpid():
+            try:
+                cmd = (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if text in cmd:
+                found.append(f"{proc.name}: {cmd}")
+    return found
+
+
+class ScaledTrackAhead(TrackAhead):
+    """The trt stand-in with its action scaled by 0.9: a slightly different policy."""
+
+    def forward(self, obs):
+        return 0.9 * super().forward(obs)
+
+
+@pytest.fixture(scope="module")
+def standins(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("standins")
+    standin_policies(folder, ObservationConfig())
+    return folder
+
+
+@pytest.fixture(scope="module")
+def perturbed(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("perturbed")
+    config = ObservationConfig()
+    export_actor(ScaledTrackAhead(), folder / "trt.onnx", "trt", config, {"test": "analytic x 0.9"})
+    export_actor(Sidestep(), folder / "cva.onnx", "cva", config, {"test": "analytic"})
+    return folder
+
+
+@pytest.fixture(scope="module")
+def flown(tmp_path_factory, standins):
+    """One `dualtrack fly` of the mission: (the finished process, its output folder)."""
+    out = tmp_path_factory.mktemp("fly") / "run"
+    result = dualtrack(
+        "fly", str(MISSION_FILE), "--fdm", "simple", "--models", str(standins), "--out", str(out), timeout_s=150.0
+    )
+    return result, out
+
+
+def test_fly_flies_the_mission_and_writes_log_plot_and_metrics(flown):
+    result, out = flown
+    assert result.returncode == 0, result.stdout + result.stderr
+    metrics = json.loads((out / "metrics.json").read_text(encoding="utf-8"))
+    assert set(metrics) == set(RUN_KEYS)  # DESIGN.md's metrics plus mission, agent and seed: exactly
+    assert metrics["success"] is True and metrics["collided"] is False
+    assert metrics["mission"] == "curriculum_trt_lines" and metrics["agent"] == "dual" and metrics["seed"] == 0
+    assert 6.0 < metrics["L_traj_m"] < 8.0 and 5.0 < metrics["T_exec_s"] < 30.0 and metrics["M_dev_m"] < 0.5
+    assert metrics["min_clearance_m"] is None  # an empty world
+    assert metrics["step_ms_p50"] > 0.0 and metrics["step_ms_p99"] >= metrics["step_ms_p50"]
+    assert (out / "trajectory.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "sitl" / "truth.csv").exists()
+    log = read_log(out / "flight.mcap")
+    assert log.complete and log.messages["/brain/decision"] and log.dualtrack["git_revision"]
+    for name in ("flight.mcap", "trajectory.png", "metrics.json"):
+        assert str(out / name) in result.stdout  # the summary says where everything is
+    assert "SUCCESS" in result.stdout and "L_traj" in result.stdout and "min clearance" in result.stdout
+    assert processes_mentioning(str(out)) == []  # both children ended
+
+
+def test_its_log_replays_exactly(flown):
+    _, out = flown
+    result = dualtrack("replay", str(out / "flight.mcap"))
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "every step agrees" in result.stdout
+
+
+def test_a_log_cut_short_replays_up_to_its_last_chunk(flown, tmp_path):
+    """What a process killed mid-flight leaves: the file without its end (no footer, a torn record)."""
+    _, out = flown
+    data = (out / "flight.mcap").read_bytes()
+    cut = tmp_path / "flight.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    result = dualtrack("replay", str(cut))
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "cut short" in result.stdout and "every step agrees" in result.stdout
+
+
+def test_a_perturbed_model_diverges(flown, perturbed):
+    _, out = flown
+    result = dualtrack("replay", str(out), "--models", str(perturbed))
+    assert result.returncode == 1, result.stdout + result.stderr
+    text = result.stdout
+    assert "first divergence at Brain step 0" in text and "logged:" in text and "replayed:" in text
+    assert "steps differ" in text  # the summary of how many
+
+
+def test_replay_tolerance_admits_small_differences(flown, perturbed):
+    _, out = flown
+    result = dualtrack("replay", str(out), "--models", str(perturbed), "--tolerance", "10")
+    assert result.returncode == 0, result.stdout + result.stderr  # same acting policy, setpoints within 10 m/s
+
+
+def test_a_bad_mission_exits_2_before_anything_starts(tmp_path, standins):
+    out = tmp_path / "never"
+    for args, expected in (
+        ([str(BROKEN_DIR / "frame_not_ned.yaml")], "invalid mission"),
+        ([str(MISSION_FILE), "--mavlink-loss", "1.5"], "loss must be in [0, 1)"),
+        ([str(MISSION_FILE), "--models", str(tmp_path)], "invalid policy"),
+    ):
+        result = dualtrack("fly", *args, "--fdm", "simple", "--out", str(out), timeout_s=60.0)
+        assert result.returncode == 2, result.stdout + result.stderr
+        assert expected in result.stderr
+        assert not out.exists()  # nothing was started, not even the output folder
+        assert processes_mentioning(str(out)) == []
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "flight.mcap").write_bytes(b"")
+    result = dualtrack("fly", str(MISSION_FILE), "--models", str(standins), "--out", str(busy))
+    assert result.returncode == 2 and "already holds a flight" in result.stderr
+    assert processes_mentioning(str(busy)) == []
+
+
+def test_replay_of_garbage_exits_2(tmp_path):
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(os.urandom(4096))
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    for path in (garbage, empty, tmp_path / "missing.mcap", tmp_path):
+        result = dualtrack("replay", str(path))
+        assert result.returncode == 2, (path, result.stdout, result.stderr)
+        assert "dualtrack replay: error" in result.stderr
+
+
+def test_replay_refuses_an_mcap_that_is_not_a_flight_log(tmp_path):
+    from mcap.writer import Writer
+
+    path = tmp_path / "other.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        cid = w.register_channel("/x", "json", w.register_schema("x", "jsonschema", b"{}"))
+        w.add_message(cid, log_time=1, data=b"{}", publish_time=1)
+        w.finish()
+    result = dualtrack("replay", str(path))
+    assert result.returncode == 2 and "not a dualtrack flight log" in result.stderr
+
+
+def test_the_example_companion_config_is_accepted_by_the_flight_process():
+    from flight.main import build_parser, resolve_settings
+
+    settings = resolve_settings(build_parser().parse_args(["--config", str(REPO / "deploy" / "companion.yaml")]))
+    assert settings.mavlink == "serial:///dev/ttyAMA0:921600" and settings.cloud == "udpin://127.0.0.1:15000"
+    assert settings.mission.resolve() == (MISSIONS_DIR / "five_obstacles.yaml").resolve()
+    assert settings.log_dir.parent == Path("/var/lib/dualtrack/flights") and "{" not in settings.log_dir.name
+    assert settings.limits.stall_s == 0.2 and settings.land_timeout_s == 90.0
+
+
+def test_the_example_cloud_sender_speaks_the_cloud_stream(tmp_path):
+    from flight.cloud_wire import Reassembler
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
+        sock.bind(("127.0.0.1", 0))
+        sock.settimeout(10.0)
+        port = sock.getsockname()[1]
+        cmd = [sys.executable, str(REPO / "deploy" / "cloud_sender_example.py"), "--source", "stub", "--count", "3"]
+        cmd += ["--rate", "20", "--boot-offset-s", "0", "--mount-translation", "0.1,0,-0.05"]
+        proc = subprocess.Popen([*cmd, "--to", f"udpout://127.0.0.1:{port}"], stdout=subprocess.DEVNULL)
+        try:
+            reassembler, clouds = Reassembler(), []
+            while len(clouds) < 3:
+                clouds += reassembler.feed(sock.recv(65535))
+        finally:
+            assert proc.wait(20) == 0
+    assert [c.scan_id for c in clouds] == [0, 1, 2] and all(len(c.points_sensor) > 1000 for c in clouds)
+    assert clouds[0].mount.translation_m == pytest.approx((0.1, 0.0, -0.05))
+    assert reassembler.stats.malformed == 0
