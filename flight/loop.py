@@ -200,8 +200,8 @@ class StallWatchdog:
 
 @dataclass(frozen=True)
 class Outcome:
-    """How the loop ended. kind: "goal", "timeout", "offboard_left", "stalled", "stalled_no_failsafe",
-    "link_lost" or "interrupted"; message: one line for the pilot."""
+    """How the loop ended. kind: "goal", "timeout", "offboard_left", "disarmed", "stalled",
+    "stalled_no_failsafe", "link_lost" or "interrupted"; message: one line for the pilot."""
 
     kind: str
     message: str
@@ -335,6 +335,11 @@ class FlightLoop:
                     f"the control loop stalled and PX4 stayed in OFFBOARD {limits.offboard_loss_wait_s:g} s later",
                 )
             return None
+
+        if tel.armed is False:  # a crash (PX4 disarms a crashed vehicle) or the pilot's kill switch
+            link.cut_setpoint_stream("vehicle disarmed")
+            self.log.log_event("watchdog", check="disarmed", phase=self.phase)
+            return Outcome("disarmed", "the vehicle disarmed in flight (a crash, or the pilot's kill switch): stopping")
 
         if tel.flight_mode is not None and tel.flight_mode != FlightMode.OFFBOARD:
             link.cut_setpoint_stream(f"vehicle left OFFBOARD for {tel.flight_mode.name}")

@@ -458,7 +458,7 @@ class Flight:
 
         kind = outcome.kind
         link = self.link
-        if kind in ("link_lost", "offboard_left", "stalled"):
+        if kind in ("link_lost", "offboard_left", "stalled", "disarmed"):
             self.warn(f"failed: {outcome.message}", outcome=kind)
             return EXIT_FAILED
         zero = np.zeros(3)
