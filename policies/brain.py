@@ -122,6 +122,8 @@ class BrainConfig:
     """The decision core's parameters.
 
     lookahead_w: the switch's horizon w, in control steps (0 with `naive`: the paper's eq. a_simple).
+    25 (1 s), chosen on 60 generated worlds (`policies.evaluate_worlds --worlds 60 --lookahead-w W`):
+    success 65 % naive, 77 % at w = 5, 83 % at 10, 92 % at 25 and 92 % at 50 (whose p99 step is 6 ms).
     naive_switch: switch on the current state only (the ablation baseline).
     stale_cloud_s: a cloud older than this makes the vehicle brake to a hover (DESIGN.md: 0.3 s).
     max_speed_mps: the mission's vehicle limit; every command is clamped to it.
@@ -132,7 +134,7 @@ class BrainConfig:
     level: LevelConfig = field(default_factory=LevelConfig)
     heuristic: HeuristicConfig = field(default_factory=HeuristicConfig)
     response: VelocityResponse = field(default_factory=VelocityResponse)
-    lookahead_w: int = 10
+    lookahead_w: int = 25
     naive_switch: bool = False
     stale_cloud_s: float = 0.3
     max_speed_mps: float = 1.5

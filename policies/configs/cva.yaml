@@ -1,16 +1,18 @@
-# pi_cva: the collision avoider (paper, "Collision Avoidance"; curriculum worlds in "Simulation setup").
+# pi_cva (the shipped one, run C): TD3 from 60k transitions of apf demonstrations; see policies/models/cva.md.
 td3:
-  seed: 2
-  total_timesteps: 640000
-  gamma: 0.98
+  seed: 4
+  total_timesteps: 500000
+  gamma: 0.99                      # a 4 s horizon: going round a cuboid takes 3-4 s
   learning_starts: 5000
-  updates_per_transition: 0.5
-  hidden_sizes: [256, 256]
+  updates_per_transition: 1.0
+  hidden_sizes: [128, 128]
+  exploration_noise: 0.3           # the action is a change of the command: 0.1 explores too little velocity
   torch_threads: 1
   checkpoint_every: 10000
   eval_every: 20000
   eval_episodes: 24
-  stage_starts: [100000, 220000]   # 0.25 m cylinders from 100k, cuboids from 220k transitions
+  demo_transitions: 60000          # apf demonstrations prefill the replay buffer (policies/td3.py)
+  stage_starts: [60000, 140000]    # 0.25 m cylinders from 60k, cuboids from 140k transitions
 env:
   num_envs: 4
   stage: 1
@@ -24,3 +26,6 @@ env:
   reward:
     error_clip_m: 3.0
     scale: 0.1
+    beyond_goal_m: 0.5              # c(t) ignores obstacles beyond the goal (see RewardConfig)
+    step_penalty: 1.0               # arrive soon (see RewardConfig)
+    alpha_7: 0.3                    # c(t)'s weight (paper 3): at 3, -27 |v| heading into a region outweighed the progress

@@ -1,7 +1,7 @@
-# pi_cva, run C: run B with 60k transitions of apf demonstrations in the replay buffer before learning.
+# The encoding ablation: run C (cva.yaml) with the paper's 200 nearest points instead of the range image.
 td3:
   seed: 4
-  total_timesteps: 500000
+  total_timesteps: 100000
   gamma: 0.99                      # a 4 s horizon: going round a cuboid takes 3-4 s
   learning_starts: 5000
   updates_per_transition: 1.0
@@ -29,3 +29,7 @@ env:
     beyond_goal_m: 0.5              # c(t) ignores obstacles beyond the goal (see RewardConfig)
     step_penalty: 1.0               # arrive soon (see RewardConfig)
     alpha_7: 0.3                    # c(t)'s weight (paper 3): at 3, -27 |v| heading into a region outweighed the progress
+  observation:
+    encoding:
+      representation: raw_points   # 200 points x 3, nearest first, / 4 m (perception/encoding.py)
+      n_points: 200
