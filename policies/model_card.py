@@ -80,7 +80,7 @@ def card(onnx_path: Path, run: Path, worlds: Path | None, status: str, config_fi
         f"{' (with uncommitted changes)' if meta.get('git_dirty') == 'true' else ''} |",
         f"| curves | `{onnx_path.stem}_curves.png` |",
         "",
-        "## Held-out evaluations during training",
+        "## Evaluation: held-out episodes during training",
         "Episodes of the training curriculum from a seed range training never uses (`td3.eval_seed`), the",
         "deterministic actor, every 20k transitions (the last five):",
         "",
@@ -98,7 +98,7 @@ def card(onnx_path: Path, run: Path, worlds: Path | None, status: str, config_fi
         args = data.get("args", {})
         lines += [
             "",
-            "## Generated worlds",
+            "## Evaluation: generated worlds",
             f"`python -m policies.evaluate_worlds --worlds {args.get('worlds')} --agents {args.get('agents')}"
             f" --first-seed {args.get('first_seed')} --switch {args.get('switch')}"
             f" --lookahead-w {args.get('lookahead_w')}` on the `{args.get('fdm')}` model:",
