@@ -127,8 +127,8 @@ import numpy as np
 
 from flight.reference import Reference
 from perception.heuristic import collision_heuristic
-from perception.level import preprocess, voxel_downsample
-from policies.brain import BrainConfig, Decision, Observation, StepTimings
+from perception.level import voxel_downsample
+from policies.brain import BrainConfig, Decision, Observation, StepTimings, refuse_or_perceive
 from policies.observations import clip_norm
 
 BASELINES: tuple[str, ...] = ("apf", "optim")
@@ -280,20 +280,9 @@ class _Baseline:
     def step(self, obs: Observation) -> Decision:
         start = self._timer()
         cfg = self.config
-        state = (obs.position_ned, obs.velocity_ned, obs.quaternion_wxyz)
-        if not all(np.all(np.isfinite(np.asarray(x, dtype=float))) for x in state) or not (
-            math.isfinite(obs.t_s) and math.isfinite(obs.reference_time_s)
-        ):
-            return self._hold("non-finite state", start)
-        if obs.cloud is None:
-            return self._hold("no cloud yet", start)
-        age_s = obs.t_s - obs.cloud.capture_time_s
-        if age_s > cfg.stale_cloud_s:
-            return self._hold(f"stale cloud ({age_s:.2f} s old)", start, age_s)
-        try:
-            level = preprocess(obs.cloud, obs.quaternion_wxyz, obs.velocity_ned, obs.t_s, cfg.level)
-        except ValueError as exc:  # a malformed cloud: nothing to decide on
-            return self._hold(f"bad cloud: {exc}", start, age_s)
+        reason, age_s, level = refuse_or_perceive(obs, cfg)
+        if level is None:
+            return self._hold(reason, start, age_s)
         position = np.asarray(obs.position_ned, dtype=float).reshape(3)
         velocity = np.asarray(obs.velocity_ned, dtype=float).reshape(3)
         heuristic = collision_heuristic(level.points, velocity, cfg.heuristic)

@@ -32,7 +32,7 @@ from flight.reference import Reference
 from perception.cloud import Cloud
 from perception.encoding import encode
 from perception.heuristic import HeuristicConfig, blocked_along, collision_heuristic
-from perception.level import LevelConfig, preprocess
+from perception.level import LevelCloud, LevelConfig, preprocess
 from policies.observations import (
     ObservationConfig,
     apply_action,
@@ -141,6 +141,29 @@ class BrainConfig:
     yaw_rad: float = 0.0
 
 
+def refuse_or_perceive(obs: Observation, config: BrainConfig) -> tuple[str, float, LevelCloud | None]:
+    """The refusals and the perception every agent shares (DESIGN.md's safety behaviour):
+    (reason, cloud age s, level cloud). A non-empty reason means hold, and then the level cloud is None:
+    a non-finite state, no cloud yet, a cloud older than `config.stale_cloud_s`, or a cloud that
+    `preprocess` refuses. Otherwise the reason is "" and the level cloud is the scan in the level frame,
+    motion compensated, cropped and voxel filtered (its non-finite points dropped and counted)."""
+    state = (obs.position_ned, obs.velocity_ned, obs.quaternion_wxyz)
+    if not all(np.all(np.isfinite(np.asarray(x, dtype=float))) for x in state) or not (
+        math.isfinite(obs.t_s) and math.isfinite(obs.reference_time_s)
+    ):
+        return "non-finite state", math.nan, None
+    if obs.cloud is None:
+        return "no cloud yet", math.nan, None
+    age_s = obs.t_s - obs.cloud.capture_time_s
+    if age_s > config.stale_cloud_s:
+        return f"stale cloud ({age_s:.2f} s old)", age_s, None
+    try:
+        level = preprocess(obs.cloud, obs.quaternion_wxyz, obs.velocity_ned, obs.t_s, config.level)
+    except ValueError as exc:  # a malformed cloud: nothing to decide on
+        return f"bad cloud: {exc}", age_s, None
+    return "", age_s, level
+
+
 class Brain:
     """The dual-agent decision core for one mission's reference.
 
@@ -179,22 +202,10 @@ class Brain:
     def step(self, obs: Observation) -> Decision:
         start = self._timer()
         cfg = self.config
-        state = (obs.position_ned, obs.velocity_ned, obs.quaternion_wxyz)
-        if not all(np.all(np.isfinite(np.asarray(x, dtype=float))) for x in state) or not (
-            math.isfinite(obs.t_s) and math.isfinite(obs.reference_time_s)
-        ):
-            return self._hold("non-finite state", start)
-        if obs.cloud is None:
-            return self._hold("no cloud yet", start)
-        age_s = obs.t_s - obs.cloud.capture_time_s
-        if age_s > cfg.stale_cloud_s:
-            return self._hold(f"stale cloud ({age_s:.2f} s old)", start, age_s)
-
-        # Perception: the cloud in the level frame, and what the policies see of it.
-        try:
-            level = preprocess(obs.cloud, obs.quaternion_wxyz, obs.velocity_ned, obs.t_s, cfg.level)
-        except ValueError as exc:  # a malformed cloud: nothing to decide on
-            return self._hold(f"bad cloud: {exc}", start, age_s)
+        # Refusals, then perception: the cloud in the level frame, and what the policies see of it.
+        reason, age_s, level = refuse_or_perceive(obs, cfg)
+        if level is None:
+            return self._hold(reason, start, age_s)
         points = level.points
         position = np.asarray(obs.position_ned, dtype=float)
         velocity = np.asarray(obs.velocity_ned, dtype=float)
@@ -309,20 +320,9 @@ class SingleAgent:
     def step(self, obs: Observation) -> Decision:
         start = self._timer()
         cfg = self.config
-        state = (obs.position_ned, obs.velocity_ned, obs.quaternion_wxyz)
-        if not all(np.all(np.isfinite(np.asarray(x, dtype=float))) for x in state) or not (
-            math.isfinite(obs.t_s) and math.isfinite(obs.reference_time_s)
-        ):
-            return self._hold("non-finite state", start)
-        if obs.cloud is None:
-            return self._hold("no cloud yet", start)
-        age_s = obs.t_s - obs.cloud.capture_time_s
-        if age_s > cfg.stale_cloud_s:
-            return self._hold(f"stale cloud ({age_s:.2f} s old)", start, age_s)
-        try:
-            level = preprocess(obs.cloud, obs.quaternion_wxyz, obs.velocity_ned, obs.t_s, cfg.level)
-        except ValueError as exc:
-            return self._hold(f"bad cloud: {exc}", start, age_s)
+        reason, age_s, level = refuse_or_perceive(obs, cfg)
+        if level is None:
+            return self._hold(reason, start, age_s)
         position = np.asarray(obs.position_ned, dtype=float)
         velocity = np.asarray(obs.velocity_ned, dtype=float)
         heuristic = collision_heuristic(level.points, velocity, cfg.heuristic)
