@@ -128,7 +128,7 @@ import numpy as np
 from flight.reference import Reference
 from perception.heuristic import collision_heuristic
 from perception.level import voxel_downsample
-from policies.brain import BrainConfig, Decision, Observation, StepTimings, refuse_or_perceive
+from policies.brain import BrainConfig, Decision, Observation, StepTimings, hold_decision, refuse_or_perceive
 from policies.observations import clip_norm
 
 BASELINES: tuple[str, ...] = ("apf", "optim")
@@ -315,10 +315,7 @@ class _Baseline:
         """Brake to a hover: a zero velocity command (PX4 brakes within its acceleration limit)."""
         self._command = np.zeros(3)
         self._on_hold()
-        total = (self._timer() - start) * 1e3
-        return Decision(
-            np.zeros(3), self.config.yaw_rad, "hold", math.nan, reason, 0, age_s, StepTimings(total_ms=total)
-        )
+        return hold_decision(reason, self.config.yaw_rad, (self._timer() - start) * 1e3, age_s)
 
 
 class PotentialFieldAgent(_Baseline):

@@ -164,6 +164,11 @@ def refuse_or_perceive(obs: Observation, config: BrainConfig) -> tuple[str, floa
     return "", age_s, level
 
 
+def hold_decision(reason: str, yaw_rad: float, elapsed_ms: float, age_s: float = math.nan) -> Decision:
+    """Brake to a hover: a zero velocity command (PX4 brakes within its acceleration limit), and why."""
+    return Decision(np.zeros(3), yaw_rad, "hold", math.nan, reason, 0, age_s, StepTimings(total_ms=elapsed_ms))
+
+
 class Brain:
     """The dual-agent decision core for one mission's reference.
 
@@ -284,10 +289,7 @@ class Brain:
         """Brake to a hover: a zero velocity command (PX4 brakes within its acceleration limit)."""
         self._command = np.zeros(3)
         self._last = "hold"
-        total = (self._timer() - start) * 1e3
-        return Decision(
-            np.zeros(3), self.config.yaw_rad, "hold", math.nan, reason, 0, age_s, StepTimings(total_ms=total)
-        )
+        return hold_decision(reason, self.config.yaw_rad, (self._timer() - start) * 1e3, age_s)
 
 
 class SingleAgent:
@@ -344,10 +346,7 @@ class SingleAgent:
 
     def _hold(self, reason: str, start: float, age_s: float = math.nan) -> Decision:
         self._command = np.zeros(3)
-        total = (self._timer() - start) * 1e3
-        return Decision(
-            np.zeros(3), self.config.yaw_rad, "hold", math.nan, reason, 0, age_s, StepTimings(total_ms=total)
-        )
+        return hold_decision(reason, self.config.yaw_rad, (self._timer() - start) * 1e3, age_s)
 
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"

@@ -327,8 +327,7 @@ class DualtrackVecEnv:
         out = np.zeros((self.num_envs, ACT_DIM))
         for i, (ep, expert) in enumerate(zip(self._episodes, experts, strict=True)):
             state = ep.model.state
-            cloud = ep.cloud if ep.cloud is not None else None
-            obs = Observation(ep.t_s, ep.t_s, state.position_ned, ep.velocity_meas_ned, state.quaternion_wxyz, cloud)
+            obs = Observation(ep.t_s, ep.t_s, state.position_ned, ep.velocity_meas_ned, state.quaternion_wxyz, ep.cloud)
             want = expert.step(obs).velocity_ned
             out[i] = np.clip((want - ep.cmd_ned) / self.obs_config.action_scale_mps, -1.0, 1.0)
         return out

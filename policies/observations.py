@@ -124,14 +124,6 @@ def scaled_error(error_ned: np.ndarray, config: ObservationConfig) -> np.ndarray
     return clip_norm(error_ned, config.error_clip_m) / config.error_clip_m
 
 
-def lookahead_errors(
-    reference: Reference, t_s: float, position_ned: np.ndarray, config: ObservationConfig
-) -> np.ndarray:
-    """e(t + k) = q_u(t) - q(t + k step) for k = 0..m (the paper's S), raw, metres: (m + 1, 3)."""
-    points = reference.lookahead(t_s, config.lookahead_steps, config.lookahead_step_s)
-    return np.asarray(position_ned, dtype=float)[None, :] - points
-
-
 def trt_observation(
     reference: Reference,
     t_s: float,
