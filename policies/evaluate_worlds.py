@@ -20,7 +20,6 @@ writes every run's metrics to --json. Exit status 2 on bad input (an unknown age
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import sys
@@ -30,8 +29,9 @@ from pathlib import Path
 import numpy as np
 
 from flight.reference import Reference
-from policies.brain import BrainConfig, load_agent
+from policies.brain import BrainConfig
 from policies.runtime import PolicyLoadError
+from sitl.bench import AgentMaker
 from sitl.episode import fly
 from sitl.generate import generate
 from sitl.world import World
@@ -109,14 +109,15 @@ def evaluate_worlds(
     config = config or BrainConfig()
     records: list[dict] = []
     t0 = time.perf_counter()
+    maker = None  # the policy files are loaded once, with the first world
     for i in range(worlds):
         kind, params = world_spec(i, first_seed)
         mission = generate(kind, params)
         world = World.from_mission(mission)
         reference = Reference.from_mission(mission)
+        maker = maker or AgentMaker(agents, models_dir, mission, config)
         for name in agents:
-            limits = dataclasses.replace(config, max_speed_mps=min(config.max_speed_mps, mission.vehicle.max_speed_mps))
-            agent = load_agent(name, reference, models_dir, limits)
+            agent = maker.make(name, mission, reference)
             result = fly(mission, agent, fdm=fdm, seed=i, agent_name=name, world=world)
             records.append({**result.metrics.to_dict(), "end_reason": result.end_reason, "world": i, "kind": kind})
         if progress:

@@ -291,16 +291,21 @@ class AgentMaker:
     corrupt or mismatched one), through `load_agent`, so that a bench refuses a bad model folder before
     it flies anything."""
 
-    def __init__(self, agents: Sequence[str], models_dir: str | Path | None, probe: Mission):
+    def __init__(
+        self, agents: Sequence[str], models_dir: str | Path | None, probe: Mission, base: BrainConfig | None = None
+    ):
         self.agents = list(agents)
+        self.base = base
         reference = Reference.from_mission(probe)
         self._loaded = {
-            name: load_agent(name, reference, models_dir, config_for(probe)) for name in agents if name in POLICY_AGENTS
+            name: load_agent(name, reference, models_dir, config_for(probe, base))
+            for name in agents
+            if name in POLICY_AGENTS
         }
 
     def make(self, name: str, mission: Mission, reference: Reference) -> Agent:
-        """A fresh agent `name` for one mission's reference and speed limit."""
-        config = config_for(mission)
+        """A fresh agent `name` for one mission's reference and speed limit (`base` otherwise)."""
+        config = config_for(mission, self.base)
         loaded = self._loaded.get(name)
         if isinstance(loaded, Brain):
             return Brain(reference, loaded.trt, loaded.cva, config)
