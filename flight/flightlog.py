@@ -68,6 +68,7 @@ from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from flight.frames import quat_multiply
 from perception.cloud import Cloud, SensorMount
 from policies.brain import Decision, Observation
 
@@ -325,20 +326,6 @@ _CHANNELS = (
 
 def _stamp(ns: int) -> dict:
     return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
-
-
-def _quat_mul(a, b) -> np.ndarray:
-    """Hamilton product a * b of (w, x, y, z) quaternions."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
 
 
 def _fox_pose(position, q_wxyz) -> dict:
@@ -720,7 +707,7 @@ class FlightLog:
         if pose_ok:
             r = _quat_to_matrix(obs.quaternion_wxyz)
             position = np.asarray(obs.position_ned, dtype=float) + r @ np.asarray(m.translation_m, dtype=float)
-            q = _quat_mul(np.asarray(obs.quaternion_wxyz, dtype=float), np.asarray(m.quaternion_wxyz, dtype=float))
+            q = quat_multiply(np.asarray(obs.quaternion_wxyz, dtype=float), np.asarray(m.quaternion_wxyz, dtype=float))
             frame, pose = NED_FRAME, _fox_pose(position, q / np.linalg.norm(q))
         else:
             frame, pose = LIDAR_FRAME, _IDENTITY_POSE

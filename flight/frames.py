@@ -57,6 +57,20 @@ def ned_to_plot_side(points_ned: np.ndarray, horizontal_axis: int) -> np.ndarray
 # ATTITUDE_QUATERNION does: v_ned = R(q) @ v_body.
 
 
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b of quaternions (w, x, y, z)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
+
+
 def quat_wxyz_to_matrix(q_wxyz) -> np.ndarray:
     """Rotation matrix (3, 3) of a unit quaternion (w, x, y, z); normalised first."""
     w, x, y, z = np.asarray(q_wxyz, dtype=float) / np.linalg.norm(q_wxyz)

@@ -25,7 +25,7 @@ from functools import cached_property
 
 import numpy as np
 
-from flight.frames import quat_wxyz_to_matrix, wrap_pi
+from flight.frames import quat_multiply, quat_wxyz_to_matrix, wrap_pi
 from sitl.vehicle import Limits, Setpoint
 
 GRAVITY_MPS2 = 9.80665  # standard gravity, as JSBSim and PX4 (CONSTANTS_ONE_G)
@@ -346,20 +346,6 @@ def matrix_to_quat_wxyz(r: np.ndarray) -> np.ndarray:
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b of two 3-vectors (np.cross is ten times slower on one pair, and this runs at 250 Hz)."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a * b of quaternions (w, x, y, z)."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
