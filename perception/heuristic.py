@@ -170,23 +170,50 @@ def blocked_along(
     if offsets.shape != velocities.shape or not (np.all(np.isfinite(offsets)) and np.all(np.isfinite(velocities))):
         raise ValueError("blocked_along: offsets_ned and velocities_ned must be finite and of the same shape (K, 3)")
     points = points[np.all(np.isfinite(points), axis=1)]
-    occupied = _occupancy(points[None, :, :] - offsets[:, None, :], config)
+    out = np.zeros(len(offsets), dtype=bool)
+    if points.shape[0] == 0 or offsets.shape[0] == 0:
+        return out
+    # A cheap cut before the K x M pass: a point outside the states' bounding box, grown by the trigger
+    # range horizontally and the band vertically, is out of every state's reach.
+    grow = np.array([config.trigger_range_m, config.trigger_range_m, config.vertical_band_m])
+    low, high = offsets.min(axis=0) - grow, offsets.max(axis=0) + grow
+    points = points[np.all((points >= low) & (points <= high), axis=1)]
     n = config.n_azimuth_bins
     bin_width_rad = _TWO_PI / n
-    out = np.zeros(len(offsets), dtype=bool)
+    # Per state: the heading's bin j, and whether the heading lies on its lower or upper edge (then a
+    # region that ends or starts there holds it too: Region.contains includes the edges).
+    candidates = np.zeros((len(offsets), 3), dtype=np.int64)  # bins j - 1, j, j + 1
+    on_edge = np.zeros((len(offsets), 3), dtype=bool)  # [on the lower edge, True, on the upper edge]
+    moving = np.zeros(len(offsets), dtype=bool)
     for k, (v_north, v_east, _) in enumerate(velocities):
-        if math.hypot(v_north, v_east) < config.min_speed_mps or not occupied[k].any():
+        if math.hypot(v_north, v_east) < config.min_speed_mps:
             continue
         heading_rad = math.atan2(v_east, v_north)
         j = int((heading_rad + math.pi) // bin_width_rad) % n
-        # A region holds the heading only if it holds the heading's bin or ends on one of its edges.
-        if occupied[k, (j - 1) % n] or occupied[k, j] or occupied[k, (j + 1) % n]:
-            out[k] = any(region.contains(heading_rad) for region in _runs(occupied[k], bin_width_rad))
-    return out
+        lower_edge_rad = -math.pi + j * bin_width_rad
+        moving[k] = True
+        candidates[k] = ((j - 1) % n, j, (j + 1) % n)
+        on_edge[k] = (
+            heading_rad - lower_edge_rad <= _EDGE_EPS_RAD,
+            True,
+            lower_edge_rad + bin_width_rad - heading_rad <= _EDGE_EPS_RAD,
+        )
+    if not moving.any() or points.shape[0] == 0:
+        return out
+    set_index, first, last, whole = _cone_spans(points[None, :, :] - offsets[:, None, :], config)
+    # Bin b is in span [first, last] (fewer than n bins, any wrap) when (b - first) mod n <= last - first.
+    covered = whole[:, None] | ((candidates[set_index] - first[:, None]) % n <= (last - first)[:, None])
+    # The candidate bins of each state that some cone covers: a count per (state, candidate).
+    slots = (set_index[:, None] * 3 + np.arange(3))[covered]
+    occupied = np.bincount(slots, minlength=3 * len(offsets)).reshape(-1, 3) > 0
+    return moving & np.any(occupied & on_edge, axis=1)
 
 
-def _occupancy(points: np.ndarray, config: HeuristicConfig) -> np.ndarray:
-    """The occupied azimuth bins (K, n) of K finite point sets (K, M, 3) in the level frame."""
+def _cone_spans(points: np.ndarray, config: HeuristicConfig) -> tuple[np.ndarray, ...]:
+    """The collision cones of K finite point sets (K, M, 3) in the level frame, as spans of azimuth bins:
+    (set_index, first, last, whole), one entry per point within the trigger range and the vertical band.
+    A cone occupies bins first .. last modulo n (first >= -n, last < 2n); `whole` marks a cone as wide
+    as the circle (the point within vehicle_radius_m)."""
     k_sets = points.shape[0]
     n = config.n_azimuth_bins
     north, east, down = points[..., 0], points[..., 1], points[..., 2]
@@ -196,9 +223,6 @@ def _occupancy(points: np.ndarray, config: HeuristicConfig) -> np.ndarray:
         & (np.abs(down) <= config.vertical_band_m)
         & (horizontal_m >= _MIN_HORIZONTAL_M)
     )
-    occupied = np.zeros((k_sets, n), dtype=bool)
-    if not np.any(near):
-        return occupied
     set_index = np.broadcast_to(np.arange(k_sets)[:, None], near.shape)[near]
     horizontal_m = horizontal_m[near]
     bearing_rad = np.arctan2(east[near], north[near])
@@ -214,7 +238,17 @@ def _occupancy(points: np.ndarray, config: HeuristicConfig) -> np.ndarray:
     reach_bins = (cone_half_rad + 0.5 * bin_width_rad + _EDGE_EPS_RAD) / bin_width_rad
     first = np.ceil(centre_index - reach_bins).astype(np.int64)
     last = np.floor(centre_index + reach_bins).astype(np.int64)
-    whole = last - first + 1 >= n
+    return set_index, first, last, last - first + 1 >= n
+
+
+def _occupancy(points: np.ndarray, config: HeuristicConfig) -> np.ndarray:
+    """The occupied azimuth bins (K, n) of K finite point sets (K, M, 3) in the level frame."""
+    k_sets = points.shape[0]
+    n = config.n_azimuth_bins
+    occupied = np.zeros((k_sets, n), dtype=bool)
+    set_index, first, last, whole = _cone_spans(points, config)
+    if set_index.shape[0] == 0:
+        return occupied
     if np.any(whole):  # a cone as wide as the circle: every bin of that set
         occupied[np.unique(set_index[whole])] = True
         keep = ~whole

@@ -148,8 +148,9 @@ def preprocess(
     age_s = max(0.0, float(now_s) - float(cloud.capture_time_s))
 
     raw_count = int(points_sensor.shape[0])
-    finite = np.all(np.isfinite(points_sensor), axis=1)
-    points_sensor = points_sensor[finite].astype(np.float64)
+    if not np.isfinite(points_sensor).all():  # the row mask only when there is something to drop
+        points_sensor = points_sensor[np.all(np.isfinite(points_sensor), axis=1)]
+    points_sensor = points_sensor.astype(np.float64)
     dropped_nonfinite = raw_count - int(points_sensor.shape[0])
 
     a, b = sensor_to_level_transform(quaternion, velocity, age_s, mount_translation, mount_quaternion)
@@ -203,7 +204,18 @@ def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
         keys = np.sort(_pack_bits(voxels + (1 << (voxel_bits - 1)), voxel_bits, residual, residual_bits))
         keys = keys[_first_of_runs(keys)]
         voxel_keys = keys >> (3 * residual_bits)
-        quantised = _unpack_bits(keys, voxel_bits, residual_bits, voxel_quanta, 1 << (voxel_bits - 1))
+        starts = np.flatnonzero(_first_of_runs(voxel_keys))
+        count = np.diff(np.append(starts, voxel_keys.shape[0]))
+        # A voxel's points are voxel * voxel_quanta + residual: their integer sum is count * voxel *
+        # voxel_quanta plus the residuals' sum, so only the residuals are unpacked for every point.
+        r_mask = (1 << residual_bits) - 1
+        residuals = (keys[:, None] >> (residual_bits * np.arange(2, -1, -1))) & r_mask
+        v_mask = (1 << voxel_bits) - 1
+        voxel_index = ((voxel_keys[starts][:, None] >> (voxel_bits * np.arange(2, -1, -1))) & v_mask) - (
+            1 << (voxel_bits - 1)
+        )
+        total = count[:, None] * voxel_index * voxel_quanta + np.add.reduceat(residuals, starts, axis=0)
+        return (total / count[:, None] * _QUANTUM_M).astype(np.float32)
     else:
         # Far points: sort and compare neighbours rather than np.unique (the same, several times faster).
         point_keys = np.sort(_pack(quantised))
@@ -242,15 +254,6 @@ def _pack_bits(voxels: np.ndarray, voxel_bits: int, residual: np.ndarray, residu
     for column in (residual[:, 0], residual[:, 1], residual[:, 2]):
         key = (key << residual_bits) | column
     return key
-
-
-def _unpack_bits(keys: np.ndarray, voxel_bits: int, residual_bits: int, voxel_quanta: int, offset: int) -> np.ndarray:
-    """The quantised points (N, 3) of `_pack_bits` keys."""
-    r_mask, v_mask = (1 << residual_bits) - 1, (1 << voxel_bits) - 1
-    residual = np.stack([(keys >> (residual_bits * (2 - i))) & r_mask for i in range(3)], axis=1)
-    high = keys >> (3 * residual_bits)
-    voxels = np.stack([(high >> (voxel_bits * (2 - i))) & v_mask for i in range(3)], axis=1) - offset
-    return voxels * voxel_quanta + residual
 
 
 def _pack(index: np.ndarray) -> np.ndarray:

@@ -117,6 +117,17 @@ class VelocityResponse:
         return velocity_ned + clip_norm(dv, self.max_accel_mps2 * dt_s)
 
 
+# The switch's collision cone, metres: a heading is in S_col when it brings the vehicle's centre within
+# this of a point. The bare collision distance (0.25 m) puts the trigger too late: after pi_cva hands
+# back, pi_trt grazes past the edge of a cone on a path that curves into it, and by the time the heading
+# enters the cone the 2 m/s^2 a policy may command cannot pull the vehicle out (10 of the 12 collisions
+# on the 200 test worlds at 0.25 m). Chosen on 200 validation worlds (seeds 3000-3099, used neither in
+# training nor for the figures): success 90 % at 0.25 m (first 60 worlds), 99.0 % at 0.35 and 0.40 m,
+# 99.5 % at 0.45 m (docs/BENCHMARKS.md, "The switch's collision cone").
+SWITCH_RADIUS_M = 0.45
+SWITCH_HEURISTIC = HeuristicConfig(vehicle_radius_m=SWITCH_RADIUS_M)
+
+
 @dataclass(frozen=True)
 class BrainConfig:
     """The decision core's parameters.
@@ -128,11 +139,14 @@ class BrainConfig:
     stale_cloud_s: a cloud older than this makes the vehicle brake to a hover (DESIGN.md: 0.3 s).
     max_speed_mps: the mission's vehicle limit; every command is clamped to it.
     yaw_rad: the heading held throughout (the LiDAR sees all around; turning would only smear it).
+    heuristic: the switch's collision heuristic, SWITCH_HEURISTIC: Algorithm 1 with a collision cone of
+    SWITCH_RADIUS_M, the 0.25 m collision distance plus a margin (see there). pi_cva's reward keeps the
+    plain 0.25 m cone (policies.envs).
     """
 
     observation: ObservationConfig = field(default_factory=ObservationConfig)
     level: LevelConfig = field(default_factory=LevelConfig)
-    heuristic: HeuristicConfig = field(default_factory=HeuristicConfig)
+    heuristic: HeuristicConfig = field(default_factory=lambda: SWITCH_HEURISTIC)
     response: VelocityResponse = field(default_factory=VelocityResponse)
     lookahead_w: int = 25
     naive_switch: bool = False

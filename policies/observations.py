@@ -115,7 +115,7 @@ def clip_norm(vectors: np.ndarray, max_norm: float) -> np.ndarray:
     if v.ndim == 1:  # one vector: the same arithmetic without the array machinery (the look-ahead's hot path)
         norm = math.sqrt(float(np.dot(v, v)))
         return v * min(1.0, max_norm / max(norm, 1e-12))
-    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    norm = np.sqrt(np.einsum("...i,...i->...", v, v))[..., None]
     return v * np.minimum(1.0, max_norm / np.maximum(norm, 1e-12))
 
 
@@ -150,7 +150,10 @@ def trt_observation_from_points(
     already evaluated: the switch's look-ahead evaluates those of all its rollout steps at once."""
     raw = np.asarray(position_ned, dtype=float)[None, :] - reference_points_ned
     errors = scaled_error(raw, config)
-    return np.concatenate([errors.ravel(), _velocities(velocity_ned, command_ned, config)]).astype(np.float32)
+    out = np.empty(errors.size + 6, dtype=np.float32)
+    out[: errors.size] = errors.ravel()
+    out[errors.size :] = _velocities(velocity_ned, command_ned, config)
+    return out
 
 
 def _velocities(velocity_ned: np.ndarray, command_ned: np.ndarray, config: ObservationConfig) -> np.ndarray:
@@ -213,10 +216,15 @@ def apply_action(prev_cmd_ned: np.ndarray, action: np.ndarray, config: Observati
     """The next velocity command (3,) m/s NED: prev_cmd + clip(action, -1, 1) * action_scale_mps, its
     norm then clamped to max_speed_mps. A non-finite action is refused (ValueError)."""
     a = np.asarray(action, dtype=float).reshape(-1)
-    if a.shape != (ACT_DIM,) or not np.all(np.isfinite(a)):
+    if a.shape != (ACT_DIM,) or not np.isfinite(a).all():
         raise ValueError(f"apply_action: action must be 3 finite numbers, got {action!r}")
-    cmd = np.asarray(prev_cmd_ned, dtype=float).reshape(3) + np.clip(a, -1.0, 1.0) * config.action_scale_mps
-    return clip_norm(cmd, config.max_speed_mps)
+    # On three Python floats: the same arithmetic as numpy's elementwise operations, without their
+    # per-call overhead (the look-ahead calls this w times per step).
+    scale = config.action_scale_mps
+    cmd = [c + min(max(x, -1.0), 1.0) * scale for c, x in zip(np.asarray(prev_cmd_ned, dtype=float).reshape(3).tolist(), a.tolist())]
+    norm = math.sqrt(cmd[0] * cmd[0] + cmd[1] * cmd[1] + cmd[2] * cmd[2])
+    k = min(1.0, config.max_speed_mps / max(norm, 1e-12))
+    return np.array([cmd[0] * k, cmd[1] * k, cmd[2] * k])
 
 
 def _checked_encoding(encoding: np.ndarray, config: ObservationConfig) -> np.ndarray:

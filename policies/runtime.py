@@ -112,12 +112,12 @@ class PolicyModel:
         x = np.asarray(obs, dtype=np.float32)
         if x.shape != (self.info.obs_dim,):
             raise ValueError(f"{self.path.name}: observation must have shape ({self.info.obs_dim},), got {x.shape}")
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():
             raise ValueError(
                 f"{self.path.name}: observation has NaN or infinite values at {np.flatnonzero(~np.isfinite(x))}"
             )
         (action,) = self._session.run([self._output], {self._input: x[None, :]})
-        return np.clip(np.asarray(action, dtype=np.float32).reshape(ACT_DIM), -1.0, 1.0)
+        return np.minimum(np.maximum(np.asarray(action, dtype=np.float32).reshape(ACT_DIM), -1.0), 1.0)
 
 
 def _read_info(path: Path, meta: dict[str, str]) -> PolicyInfo:
