@@ -177,6 +177,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--json", metavar="OUT", help='write {"runs": [...], "extra": [...]} to OUT')
     bench.add_argument("--report", metavar="DIR", help="write DIR/results.md and a figure per mission")
+    bench.add_argument(
+        "--report-figures",
+        choices=("all", "failures"),
+        default="all",
+        help="generated worlds' figures: every world, or only those where some agent failed (default all)",
+    )
     bench.add_argument("--models", metavar="DIR", help="folder of trt.onnx, cva.onnx, single.onnx (default shipped)")
     bench.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     bench.set_defaults(func=_cmd_bench)

@@ -169,7 +169,8 @@ def blocked_along(
         raise ValueError(f"blocked_along: points_level must have shape (M, 3), got {points.shape}")
     if offsets.shape != velocities.shape or not (np.all(np.isfinite(offsets)) and np.all(np.isfinite(velocities))):
         raise ValueError("blocked_along: offsets_ned and velocities_ned must be finite and of the same shape (K, 3)")
-    points = points[np.all(np.isfinite(points), axis=1)]
+    if not np.isfinite(points).all():
+        points = points[np.all(np.isfinite(points), axis=1)]
     out = np.zeros(len(offsets), dtype=bool)
     if points.shape[0] == 0 or offsets.shape[0] == 0:
         return out
@@ -182,22 +183,20 @@ def blocked_along(
     bin_width_rad = _TWO_PI / n
     # Per state: the heading's bin j, and whether the heading lies on its lower or upper edge (then a
     # region that ends or starts there holds it too: Region.contains includes the edges).
-    candidates = np.zeros((len(offsets), 3), dtype=np.int64)  # bins j - 1, j, j + 1
-    on_edge = np.zeros((len(offsets), 3), dtype=bool)  # [on the lower edge, True, on the upper edge]
-    moving = np.zeros(len(offsets), dtype=bool)
-    for k, (v_north, v_east, _) in enumerate(velocities):
-        if math.hypot(v_north, v_east) < config.min_speed_mps:
-            continue
-        heading_rad = math.atan2(v_east, v_north)
-        j = int((heading_rad + math.pi) // bin_width_rad) % n
-        lower_edge_rad = -math.pi + j * bin_width_rad
-        moving[k] = True
-        candidates[k] = ((j - 1) % n, j, (j + 1) % n)
-        on_edge[k] = (
+    v_north, v_east = velocities[:, 0], velocities[:, 1]
+    moving = np.hypot(v_north, v_east) >= config.min_speed_mps
+    heading_rad = np.arctan2(v_east, v_north)
+    j = np.floor_divide(heading_rad + math.pi, bin_width_rad).astype(np.int64) % n
+    lower_edge_rad = -math.pi + j * bin_width_rad
+    candidates = np.stack([(j - 1) % n, j, (j + 1) % n], axis=1)  # bins j - 1, j, j + 1
+    on_edge = np.stack(  # [on the lower edge, True, on the upper edge]
+        [
             heading_rad - lower_edge_rad <= _EDGE_EPS_RAD,
-            True,
+            np.ones(len(offsets), dtype=bool),
             lower_edge_rad + bin_width_rad - heading_rad <= _EDGE_EPS_RAD,
-        )
+        ],
+        axis=1,
+    )
     if not moving.any() or points.shape[0] == 0:
         return out
     set_index, first, last, whole = _cone_spans(points[None, :, :] - offsets[:, None, :], config)

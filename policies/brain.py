@@ -125,6 +125,8 @@ class VelocityResponse:
 # training nor for the figures): success 90 % at 0.25 m (first 60 worlds), 99.0 % at 0.35 and 0.40 m,
 # 99.5 % at 0.45 m (docs/BENCHMARKS.md, "The switch's collision cone").
 SWITCH_RADIUS_M = 0.45
+# After how many rollout states the look-ahead tests the new ones for S_col (and the last, w).
+LOOKAHEAD_CHECKS = (5, 12)
 SWITCH_HEURISTIC = HeuristicConfig(vehicle_radius_m=SWITCH_RADIUS_M)
 
 
@@ -270,7 +272,9 @@ class Brain:
 
         The obstacles stay where the cloud saw them while the vehicle moves. The reference points of all
         w observations are evaluated at once (their times do not depend on the rollout), and S_col is
-        tested for all w states in one pass (perception.heuristic.blocked_along)."""
+        tested a chunk of states at a time in one pass (perception.heuristic.blocked_along): after
+        states 1-5, 6-12 and 13-w, so that a rollout that runs into S_col early (most of those made while
+        pi_cva holds control) stops there. The answer is the same as testing all w at the end."""
         cfg = self.config
         oc = cfg.observation
         dt = oc.period_s
@@ -291,13 +295,18 @@ class Brain:
         command = self._command.copy()
         offsets = np.empty((w, 3))
         velocities = np.empty((w, 3))
+        tested = 0
         for k in range(w):
             x = trt_observation_from_points(reference_points[k], p, v, command, oc)
             command = clip_norm(apply_action(command, self.trt.act(x), oc), cfg.max_speed_mps)
             v = cfg.response.step(v, command, dt)
             p = p + v * dt
             offsets[k], velocities[k] = p - p0, v
-        return not bool(blocked_along(near, offsets, velocities, cfg.heuristic).any())
+            if k + 1 in LOOKAHEAD_CHECKS or k + 1 == w:
+                if blocked_along(near, offsets[tested : k + 1], velocities[tested : k + 1], cfg.heuristic).any():
+                    return False
+                tested = k + 1
+        return True
 
     def _hold(self, reason: str, start: float, age_s: float = math.nan) -> Decision:
         """Brake to a hover: a zero velocity command (PX4 brakes within its acceleration limit)."""

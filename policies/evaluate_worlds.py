@@ -20,6 +20,7 @@ writes every run's metrics to --json. Exit status 2 on bad input (an unknown age
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
@@ -29,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from flight.reference import Reference
-from policies.brain import BrainConfig
+from policies.brain import SWITCH_HEURISTIC, SWITCH_RADIUS_M, BrainConfig
 from policies.runtime import PolicyLoadError
 from sitl.bench import AgentMaker
 from sitl.episode import fly
@@ -141,15 +142,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fdm", choices=("simple", "jsbsim"), default="simple")
     parser.add_argument("--switch", choices=("lookahead", "naive"), default="lookahead")
     parser.add_argument("--lookahead-w", type=int, default=BrainConfig().lookahead_w)
+    parser.add_argument(
+        "--switch-radius",
+        type=float,
+        default=SWITCH_RADIUS_M,
+        help="the switch's collision cone, metres (policies.brain.SWITCH_RADIUS_M)",
+    )
     parser.add_argument("--json", default=None, help="write every run's metrics and the summaries here")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     agents = [a.strip() for a in args.agents.split(",") if a.strip()]
     bad = [a for a in agents if a not in AGENTS]
-    if bad or not agents or args.worlds < 1 or args.lookahead_w < 0:
-        print(f"error: agents must be among {', '.join(AGENTS)}, --worlds >= 1, --lookahead-w >= 0", file=sys.stderr)
+    if bad or not agents or args.worlds < 1 or args.lookahead_w < 0 or not (0.0 < args.switch_radius < 5.0):
+        print(
+            f"error: agents must be among {', '.join(AGENTS)}, --worlds >= 1, --lookahead-w >= 0, "
+            "0 < --switch-radius < 5",
+            file=sys.stderr,
+        )
         return 2
-    config = BrainConfig(lookahead_w=args.lookahead_w, naive_switch=args.switch == "naive")
+    config = BrainConfig(
+        lookahead_w=args.lookahead_w,
+        naive_switch=args.switch == "naive",
+        heuristic=dataclasses.replace(SWITCH_HEURISTIC, vehicle_radius_m=args.switch_radius),
+    )
     try:
         summaries, records = evaluate_worlds(
             agents, args.worlds, args.first_seed, args.models, args.fdm, config, not args.no_progress

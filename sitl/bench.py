@@ -29,7 +29,8 @@ keys of DESIGN.md plus mission, agent and seed (`sitl.metrics.RUN_KEYS`); `extra
 `runs` and holds what the contract does not (end_reason, the source, the vehicle model, wall seconds,
 simulated seconds and the realtime factor). The same command gives the same file, byte for byte, but
 for the timings: step_ms_p50/p99 in runs and wall_s/realtime_factor in extra. `--report DIR` writes
-`DIR/results.md` and a figure per mission (`sitl.report`). stdout gets a line per mission and agent
+`DIR/results.md` and a figure per mission (`sitl.report`; with `--report-figures failures`, a generated
+world gets one only when some agent failed it). stdout gets a line per mission and agent
 and the bench's realtime factor (simulated seconds of all runs, climbs included, over the wall seconds
 of the flying, from the first World built to the last run's end).
 """
@@ -467,5 +468,6 @@ def bench_command(args: argparse.Namespace) -> int:
     if args.report is not None:
         from sitl.report import write_report
 
-        print(f"wrote {write_report(result, args.report)}")
+        figures = getattr(args, "report_figures", "all")
+        print(f"wrote {write_report(result, args.report, generated_figures=figures)}")
     return EXIT_OK

@@ -15,11 +15,18 @@ one stage per class or function:
 The simple model uses only the first two stages (it tracks the velocity setpoint with a first-order lag);
 the JSBSim model flies the whole cascade. All vectors are PX4 local NED (m, m/s, m/s^2), body frame FRD,
 quaternions Hamilton (w, x, y, z) body-to-NED, as in `flight/frames.py`.
+
+The first stages also come as `*_xyz` functions on plain floats (a vector is a tuple of its components),
+for the simple model, which steps them a few thousand times a simulated minute and where numpy's cost
+per call on a 3-vector was most of its time. The array functions are these float functions applied to
+an array's elements, so both give the same numbers bit for bit: the same IEEE operations in the same
+order, and the norms through numpy's dot (`vector_norm`), as np.linalg.norm computes them.
 """
 
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -30,6 +37,42 @@ from sitl.vehicle import Limits, Setpoint
 
 GRAVITY_MPS2 = 9.80665  # standard gravity, as JSBSim and PX4 (CONSTANTS_ONE_G)
 GRAVITY_NED = np.array([0.0, 0.0, GRAVITY_MPS2])
+
+Vec3 = tuple[float, float, float]  # a vector of the float path: its three components
+_NO_SETPOINT = Setpoint()  # what a missing setpoint means: nothing commanded
+
+
+# ---- float helpers ------------------------------------------------------------------------------------
+
+
+def vector_norm(*components: float) -> float:
+    """Euclidean norm of the vector with these components: the same number as np.linalg.norm of it.
+
+    np.linalg.norm takes the square root of numpy's dot, which BLAS may compute with fused multiply-adds,
+    so a sum of squares in Python can differ from it in the last bit; this goes through the same dot."""
+    v = np.array(components, dtype=float)
+    return math.sqrt(v.dot(v))
+
+
+def nan_to_num(x: float) -> float:
+    """np.nan_to_num of one float: NaN is 0, +-inf the largest finite float of that sign."""
+    if math.isfinite(x):
+        return x
+    if math.isnan(x):
+        return 0.0
+    return sys.float_info.max if x > 0.0 else -sys.float_info.max
+
+
+def clip(x: float, lo: float, hi: float) -> float:
+    """np.clip of one number, as numpy's clip does it (a NaN stays NaN; on ties the bound is returned), but
+    without its cost for a Python float; other types (numpy scalars: their precision) go to np.clip."""
+    if type(x) is not float:
+        return float(np.clip(x, lo, hi))
+    if x == x:
+        x = x if x > lo else lo
+        if x == x:
+            x = x if x < hi else hi
+    return float(x)
 
 
 # ---- parameters ------------------------------------------------------------------------------------
@@ -183,36 +226,50 @@ class SetpointTracker:
         self.ground_z_m = ground_z_m
 
     def update(self, setpoint: Setpoint | None, position_ned: np.ndarray, dt_s: float) -> Targets:
-        sp = setpoint or Setpoint()
+        target, velocity, yaw_rate = self.update_xyz(setpoint, position_ned, dt_s)
+        return Targets(
+            None if target is None else np.array(target), np.array(velocity), self.yaw_setpoint_rad, yaw_rate
+        )
+
+    def update_xyz(
+        self, setpoint: Setpoint | None, position_ned: np.ndarray | Vec3, dt_s: float
+    ) -> tuple[Vec3 | None, Vec3, float]:
+        """`update` on floats: (position target or None, velocity, yaw rate feed-forward rad/s) of this step,
+        the vectors as (x, y, z) tuples; the yaw is `yaw_setpoint_rad`."""
+        sp = setpoint or _NO_SETPOINT
         yaw_rate = self._update_yaw(sp, dt_s)
-        position = None if sp.position_ned is None else np.asarray(sp.position_ned, dtype=float)
-        if position is not None and np.isnan(position).all():
+        position = None if sp.position_ned is None else np.asarray(sp.position_ned, dtype=float).tolist()
+        if position is not None and math.isnan(position[0]) and math.isnan(position[1]) and math.isnan(position[2]):
             position = None
         if position is None and sp.velocity_ned is None:
             if self.hold_position_ned is None:
                 self.hold_position_ned = np.array(position_ned, dtype=float)
-            target = self._land_if_on_ground(self.hold_position_ned)
-            return Targets(target, np.zeros(3), self.yaw_setpoint_rad, yaw_rate)
+            return self._land_if_on_ground(self.hold_position_ned.tolist()), (0.0, 0.0, 0.0), yaw_rate
         self.hold_position_ned = None
-        velocity = np.zeros(3) if sp.velocity_ned is None else np.nan_to_num(np.asarray(sp.velocity_ned, float))
+        if sp.velocity_ned is None:
+            velocity = (0.0, 0.0, 0.0)
+        else:
+            vx, vy, vz = np.asarray(sp.velocity_ned, dtype=float).tolist()
+            velocity = (nan_to_num(vx), nan_to_num(vy), nan_to_num(vz))
         target = None if position is None else self._land_if_on_ground(position)
-        return Targets(target, velocity, self.yaw_setpoint_rad, yaw_rate)
+        return target, velocity, yaw_rate
 
-    def _land_if_on_ground(self, position_ned: np.ndarray) -> np.ndarray:
+    def _land_if_on_ground(self, position_ned: list[float]) -> Vec3:
         # 5 cm: a target that close to the ground means "land", not "hover at 5 cm". (NaN >= x is False.)
-        if position_ned[2] >= self.ground_z_m - 0.05:
-            return np.array([position_ned[0], position_ned[1], self.ground_z_m + self.land_depth_m])
-        return position_ned
+        x, y, z = position_ned
+        if z >= self.ground_z_m - 0.05:
+            return x, y, self.ground_z_m + self.land_depth_m
+        return x, y, z
 
     def _update_yaw(self, sp: Setpoint, dt_s: float) -> float:
         """Moves the yaw setpoint one step; returns the yaw rate feed-forward (rad/s)."""
         rate_max = self.limits.yaw_rate_max_rad_s
         if sp.yaw_rad is not None and math.isfinite(sp.yaw_rad):
-            step = float(np.clip(wrap_pi(sp.yaw_rad - self.yaw_setpoint_rad), -rate_max * dt_s, rate_max * dt_s))
+            step = clip(wrap_pi(sp.yaw_rad - self.yaw_setpoint_rad), -rate_max * dt_s, rate_max * dt_s)
             self.yaw_setpoint_rad = wrap_pi(self.yaw_setpoint_rad + step)
             return step / dt_s if dt_s > 0 else 0.0
         if sp.yaw_rate_rad_s is not None and math.isfinite(sp.yaw_rate_rad_s):
-            rate = float(np.clip(sp.yaw_rate_rad_s, -rate_max, rate_max))
+            rate = clip(sp.yaw_rate_rad_s, -rate_max, rate_max)
             self.yaw_setpoint_rad = wrap_pi(self.yaw_setpoint_rad + rate * dt_s)
             return rate
         return 0.0
@@ -223,12 +280,17 @@ class SetpointTracker:
 
 def limit_velocity(velocity_ned: np.ndarray, limits: Limits) -> np.ndarray:
     """The velocity (3,) m/s within MPC_XY_VEL_MAX (horizontal norm) and MPC_Z_VEL_MAX_UP/_DN."""
-    v = np.array(velocity_ned, dtype=float)
-    speed_xy = math.hypot(v[0], v[1])
+    v = np.asarray(velocity_ned, dtype=float)
+    return np.array(limit_velocity_xyz(v[0], v[1], v[2], limits))
+
+
+def limit_velocity_xyz(vx: float, vy: float, vz: float, limits: Limits) -> Vec3:
+    """`limit_velocity` of the velocity (vx, vy, vz) m/s."""
+    speed_xy = math.hypot(vx, vy)
     if speed_xy > limits.xy_vel_max_mps:
-        v[:2] *= limits.xy_vel_max_mps / speed_xy
-    v[2] = min(max(v[2], -limits.z_vel_max_up_mps), limits.z_vel_max_dn_mps)  # up is -z
-    return v
+        scale = limits.xy_vel_max_mps / speed_xy
+        vx, vy = vx * scale, vy * scale
+    return vx, vy, min(max(vz, -limits.z_vel_max_up_mps), limits.z_vel_max_dn_mps)  # up is -z
 
 
 def position_to_velocity(
@@ -236,11 +298,32 @@ def position_to_velocity(
 ) -> np.ndarray:
     """Velocity setpoint (3,) m/s: P on the position error plus the feed-forward, limited; or the
     velocity setpoint alone (limited) when there is no position target (or on the axes where it is NaN)."""
-    if targets.position_ned is None:
-        return limit_velocity(targets.velocity_ned, limits)
-    error = np.nan_to_num(targets.position_ned - position_ned)  # NaN: that axis is not position-controlled
-    v = targets.velocity_ned + np.array([gains.xy_p * error[0], gains.xy_p * error[1], gains.z_p * error[2]])
-    return limit_velocity(v, limits)
+    target = None if targets.position_ned is None else np.asarray(targets.position_ned, dtype=float)
+    velocity = np.asarray(targets.velocity_ned, dtype=float)
+    return np.array(position_to_velocity_xyz(target, velocity, np.asarray(position_ned, dtype=float), limits, gains))
+
+
+def position_to_velocity_xyz(
+    target_ned: Vec3 | None,
+    velocity_ned: Vec3,
+    position_ned: Vec3,
+    limits: Limits,
+    gains: PositionGains = PositionGains(),
+) -> Vec3:
+    """`position_to_velocity` on floats: the targets' position (m, or None) and velocity (m/s), the
+    vehicle's position (m), each a sequence (x, y, z); returns the velocity setpoint (m/s)."""
+    if target_ned is None:
+        return limit_velocity_xyz(velocity_ned[0], velocity_ned[1], velocity_ned[2], limits)
+    # NaN: that axis is not position-controlled (its error is 0).
+    error_x = nan_to_num(target_ned[0] - position_ned[0])
+    error_y = nan_to_num(target_ned[1] - position_ned[1])
+    error_z = nan_to_num(target_ned[2] - position_ned[2])
+    return limit_velocity_xyz(
+        velocity_ned[0] + gains.xy_p * error_x,
+        velocity_ned[1] + gains.xy_p * error_y,
+        velocity_ned[2] + gains.z_p * error_z,
+        limits,
+    )
 
 
 # ---- stage 2: velocity -> acceleration --------------------------------------------------------------
@@ -248,12 +331,17 @@ def position_to_velocity(
 
 def limit_acceleration(acceleration_ned: np.ndarray, limits: Limits) -> np.ndarray:
     """The acceleration (3,) m/s^2 within MPC_ACC_HOR (horizontal norm), MPC_ACC_UP_MAX, MPC_ACC_DOWN_MAX."""
-    a = np.array(acceleration_ned, dtype=float)
-    acc_xy = math.hypot(a[0], a[1])
+    a = np.asarray(acceleration_ned, dtype=float)
+    return np.array(limit_acceleration_xyz(a[0], a[1], a[2], limits))
+
+
+def limit_acceleration_xyz(ax: float, ay: float, az: float, limits: Limits) -> Vec3:
+    """`limit_acceleration` of the acceleration (ax, ay, az) m/s^2."""
+    acc_xy = math.hypot(ax, ay)
     if acc_xy > limits.acc_hor_mps2:
-        a[:2] *= limits.acc_hor_mps2 / acc_xy
-    a[2] = min(max(a[2], -limits.acc_up_mps2), limits.acc_down_mps2)
-    return a
+        scale = limits.acc_hor_mps2 / acc_xy
+        ax, ay = ax * scale, ay * scale
+    return ax, ay, min(max(az, -limits.acc_up_mps2), limits.acc_down_mps2)
 
 
 @dataclass
@@ -299,45 +387,77 @@ def acceleration_to_thrust(acceleration_sp_ned: np.ndarray, tilt_max_rad: float)
     limited to tilt_max_rad by shortening its horizontal part, keeping the vertical part, as PX4 does (it
     gives altitude priority over horizontal acceleration). It never points down (a minimum of 10 % of g
     up), so that the attitude setpoint stays defined."""
-    f = np.asarray(acceleration_sp_ned, dtype=float) - GRAVITY_NED
-    f[2] = min(f[2], -0.1 * GRAVITY_MPS2)
-    f_xy = math.hypot(f[0], f[1])
-    f_xy_max = -f[2] * math.tan(tilt_max_rad)
+    a = np.asarray(acceleration_sp_ned, dtype=float)
+    return np.array(acceleration_to_thrust_xyz(a[0], a[1], a[2], tilt_max_rad))
+
+
+def acceleration_to_thrust_xyz(ax: float, ay: float, az: float, tilt_max_rad: float) -> Vec3:
+    """`acceleration_to_thrust` of the acceleration setpoint (ax, ay, az) m/s^2."""
+    fx, fy, fz = ax, ay, az - GRAVITY_MPS2  # a - g; g has no horizontal part (x - 0.0 is x, bit for bit)
+    fz = min(fz, -0.1 * GRAVITY_MPS2)
+    f_xy = math.hypot(fx, fy)
+    f_xy_max = -fz * math.tan(tilt_max_rad)
     if f_xy > f_xy_max:
-        f[:2] *= f_xy_max / f_xy
-    return f
+        scale = f_xy_max / f_xy
+        fx, fy = fx * scale, fy * scale
+    return fx, fy, fz
 
 
 def body_z_to_quaternion(body_z_ned: np.ndarray, yaw_rad: float) -> np.ndarray:
     """Attitude (w, x, y, z) whose body z axis is body_z_ned (unit, NED) with heading yaw_rad, as PX4's
     ControlMath::bodyzToAttitude: body y is perpendicular to the heading's direction and body z."""
-    z_b = np.asarray(body_z_ned, dtype=float) / np.linalg.norm(body_z_ned)
-    y_c = np.array([-math.sin(yaw_rad), math.cos(yaw_rad), 0.0])
-    x_b = cross3(y_c, z_b)
-    if abs(z_b[2]) < 1e-6:  # thrust horizontal: keep any x perpendicular to z
-        x_b = np.array([0.0, 0.0, 1.0])
-    x_b /= np.linalg.norm(x_b)
-    y_b = cross3(z_b, x_b)
-    return matrix_to_quat_wxyz(np.column_stack([x_b, y_b, z_b]))
+    z = np.asarray(body_z_ned, dtype=float)
+    return np.array(body_z_to_quaternion_xyz(z[0], z[1], z[2], yaw_rad))
+
+
+def body_z_to_quaternion_xyz(
+    body_z_x: float, body_z_y: float, body_z_z: float, yaw_rad: float
+) -> tuple[float, float, float, float]:
+    """`body_z_to_quaternion` of the body z axis (body_z_x, body_z_y, body_z_z) (NED, any length > 0):
+    the attitude as (w, x, y, z).
+
+    Called with numpy scalars (as `body_z_to_quaternion` does) a zero axis gives NaN, as numpy divides;
+    with Python floats it raises ZeroDivisionError."""
+    norm = vector_norm(body_z_x, body_z_y, body_z_z)
+    zx, zy, zz = body_z_x / norm, body_z_y / norm, body_z_z / norm
+    # x_b = y_c x z_b, y_c = (-sin(yaw), cos(yaw), 0): every product kept, as cross3 computes it, so that
+    # the signs of zeros (and so the quaternion's bits) do not change.
+    cx, cy, cz = -math.sin(yaw_rad), math.cos(yaw_rad), 0.0
+    xx, xy, xz = cy * zz - cz * zy, cz * zx - cx * zz, cx * zy - cy * zx
+    if abs(zz) < 1e-6:  # thrust horizontal: keep any x perpendicular to z
+        xx, xy, xz = 0.0, 0.0, 1.0
+    norm = vector_norm(xx, xy, xz)
+    xx, xy, xz = xx / norm, xy / norm, xz / norm
+    yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx  # y_b = z_b x x_b
+    # The rotation matrix has the columns x_b, y_b, z_b.
+    return _matrix_to_quat(xx, yx, zx, xy, yy, zy, xz, yz, zz)
 
 
 def matrix_to_quat_wxyz(r: np.ndarray) -> np.ndarray:
     """Unit quaternion (w, x, y, z), w >= 0, of a rotation matrix (3, 3) (Shepperd's method)."""
-    trace = r[0, 0] + r[1, 1] + r[2, 2]
+    return np.array(_matrix_to_quat(*np.asarray(r, dtype=float).reshape(9)))
+
+
+def _matrix_to_quat(
+    r00: float, r01: float, r02: float, r10: float, r11: float, r12: float, r20: float, r21: float, r22: float
+) -> tuple[float, float, float, float]:
+    """`matrix_to_quat_wxyz` of the matrix given row by row, as (w, x, y, z)."""
+    trace = r00 + r11 + r22
     if trace > 0.0:
         s = 2.0 * math.sqrt(trace + 1.0)
-        q = np.array([0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s])
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
-        q = np.array([(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s])
-    elif r[1, 1] > r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
-        q = np.array([(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s])
+        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
     else:
-        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
-        q = np.array([(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s])
-    q /= np.linalg.norm(q)
-    return q if q[0] >= 0.0 else -q
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+    norm = vector_norm(w, x, y, z)
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    return (w, x, y, z) if w >= 0.0 else (-w, -x, -y, -z)
 
 
 # ---- quaternion helpers (Hamilton, w first) --------------------------------------------------------

@@ -15,6 +15,10 @@ converges to the drag and the vehicle holds its position against it.
 The attitude is what a multicopter needs to make that acceleration: its thrust points along
 a - a_drag - g (tilt limited to MPC_TILTMAX_AIR), with the yaw setpoint slewed at MPC_YAWRAUTO_MAX.
 The ground is the plane z = ground_z (the z of the reset position, normally 0).
+
+The state is kept as Python floats and stepped with the float functions of `sitl.control`: numpy's
+overhead per call on a 3-vector was most of this model's cost. The numbers are those of the same
+equations on numpy arrays, bit for bit (see `sitl.control`); the `VehicleState` it returns holds arrays.
 """
 
 from __future__ import annotations
@@ -25,19 +29,20 @@ import numpy as np
 
 from flight.frames import euler_to_quat_wxyz
 from sitl.control import (
-    GRAVITY_NED,
+    GRAVITY_MPS2,
     PositionGains,
     SetpointTracker,
-    acceleration_to_thrust,
-    body_z_to_quaternion,
-    limit_acceleration,
-    position_to_velocity,
-    quat_conjugate,
-    quat_multiply,
+    Vec3,
+    acceleration_to_thrust_xyz,
+    body_z_to_quaternion_xyz,
+    limit_acceleration_xyz,
+    position_to_velocity_xyz,
+    vector_norm,
 )
 from sitl.vehicle import Limits, Setpoint, VehicleState
 
 AIR_DENSITY_KG_M3 = 1.225  # ISA sea level
+_ZERO: Vec3 = (0.0, 0.0, 0.0)
 
 
 class SimpleQuadModel:
@@ -73,9 +78,10 @@ class SimpleQuadModel:
         self.turbulence_time_constant_s = turbulence_time_constant_s
         self._rng = np.random.default_rng(seed)
         self._tracker = SetpointTracker(self.limits)
-        self._wind_ned = np.zeros(3)
+        # The state, as floats: vectors (x, y, z) NED, the attitude (w, x, y, z).
+        self._wind_ned: Vec3 = _ZERO  # m/s
         self._turbulence = False
-        self._gust_ned = np.zeros(3)
+        self._gust_ned: Vec3 = _ZERO  # m/s
         self.reset(np.zeros(3), 0.0)
 
     # ---- the VehicleModel interface ----------------------------------------------------------------
@@ -94,17 +100,18 @@ class SimpleQuadModel:
     def reset(self, position_ned: np.ndarray, yaw_rad: float = 0.0) -> VehicleState:
         """At rest on the ground at position_ned (its z is the ground's), heading yaw_rad."""
         self._t_s = 0.0
-        self._p = np.array(position_ned, dtype=float)
-        self._ground_z_m = float(self._p[2])
-        self._v = np.zeros(3)
-        self._a = np.zeros(3)
-        self._drag_estimate = np.zeros(3)
-        self._gust_ned = np.zeros(3)
+        x, y, z = np.array(position_ned, dtype=float).tolist()
+        self._p: Vec3 = (x, y, z)  # m
+        self._ground_z_m = z
+        self._v: Vec3 = _ZERO  # m/s
+        self._a: Vec3 = _ZERO  # m/s^2
+        self._drag_estimate: Vec3 = _ZERO  # m/s^2
+        self._gust_ned = _ZERO
         self._yaw_rad = float(yaw_rad)
-        self._q = euler_to_quat_wxyz(0.0, 0.0, yaw_rad)
+        self._q = _level(yaw_rad)
         self._on_ground = True
         self._tracker.reset(yaw_rad, self._ground_z_m)
-        self._state = self._make_state(np.zeros(3))
+        self._state = self._make_state(_ZERO)
         return self._state
 
     def step(self, dt_s: float, setpoint: Setpoint | None, armed: bool) -> VehicleState:
@@ -120,10 +127,11 @@ class SimpleQuadModel:
 
     def set_wind(self, wind_ned_mps: np.ndarray, turbulence: bool = False) -> None:
         """Steady wind (NED, m/s, the direction the air moves towards), plus gusts if turbulence."""
-        self._wind_ned = np.array(wind_ned_mps, dtype=float)
+        x, y, z = np.array(wind_ned_mps, dtype=float).tolist()
+        self._wind_ned = (x, y, z)
         self._turbulence = bool(turbulence)
         if not turbulence:
-            self._gust_ned = np.zeros(3)
+            self._gust_ned = _ZERO
 
     @property
     def state(self) -> VehicleState:
@@ -136,70 +144,100 @@ class SimpleQuadModel:
         if not armed:
             self._motors_off(drag)
         else:
-            targets = self._tracker.update(setpoint, self._p, h)
-            velocity_sp = position_to_velocity(targets, self._p, self.limits, self.position_gains)
+            target, velocity, _ = self._tracker.update_xyz(setpoint, self._p, h)
+            velocity_sp = position_to_velocity_xyz(target, velocity, self._p, self.limits, self.position_gains)
             if self._on_ground and velocity_sp[2] >= 0.0:
                 self._idle_on_ground()  # landed and not asked to climb: motors idle, nothing moves
             else:
                 self._fly(h, velocity_sp, drag)
         self._integrate(h)
 
-    def _drag_acceleration(self, h: float) -> np.ndarray:
+    def _drag_acceleration(self, h: float) -> Vec3:
         """Quadratic drag of the air-relative velocity (m/s^2); advances the gusts by h."""
+        gx, gy, gz = self._gust_ned
         if self._turbulence:
-            tc, sigma = self.turbulence_time_constant_s, self.turbulence_sigma_mps
-            self._gust_ned += -self._gust_ned * h / tc + sigma * math.sqrt(2.0 * h / tc) * self._rng.standard_normal(3)
-        air = self._v - self._wind_ned - self._gust_ned
-        return -self.drag_per_mass * float(np.linalg.norm(air)) * air
+            tc = self.turbulence_time_constant_s
+            kick = self.turbulence_sigma_mps * math.sqrt(2.0 * h / tc)
+            nx, ny, nz = self._rng.standard_normal(3).tolist()
+            gx += -gx * h / tc + kick * nx
+            gy += -gy * h / tc + kick * ny
+            gz += -gz * h / tc + kick * nz
+            self._gust_ned = (gx, gy, gz)
+        vx, vy, vz = self._v
+        wx, wy, wz = self._wind_ned
+        air_x, air_y, air_z = vx - wx - gx, vy - wy - gy, vz - wz - gz
+        scale = -self.drag_per_mass * vector_norm(air_x, air_y, air_z)
+        return scale * air_x, scale * air_y, scale * air_z
 
-    def _motors_off(self, drag: np.ndarray) -> None:
-        self._drag_estimate = np.zeros(3)
+    def _motors_off(self, drag: Vec3) -> None:
+        self._drag_estimate = _ZERO
         self._tracker.reset(self._yaw_rad, self._ground_z_m)
-        self._a = np.zeros(3) if self._on_ground else GRAVITY_NED + drag  # it falls
+        # In the air it falls: g + drag (0.0 + x, not x: the sign of a zero drag is that of the sum).
+        self._a = _ZERO if self._on_ground else (0.0 + drag[0], 0.0 + drag[1], GRAVITY_MPS2 + drag[2])
 
     def _idle_on_ground(self) -> None:
-        self._drag_estimate = np.zeros(3)
+        self._drag_estimate = _ZERO
         self._tracker.yaw_setpoint_rad = self._yaw_rad
-        self._a = np.zeros(3)
+        self._a = _ZERO
 
-    def _fly(self, h: float, velocity_sp: np.ndarray, drag: np.ndarray) -> None:
-        wanted = (velocity_sp - self._v) / self.time_constant_s + drag - self._drag_estimate
-        self._a = limit_acceleration(wanted, self.limits)
-        self._drag_estimate += (drag - self._drag_estimate) * (h / self.drag_estimate_time_constant_s)
+    def _fly(self, h: float, velocity_sp: Vec3, drag: Vec3) -> None:
+        tau = self.time_constant_s
+        (vx, vy, vz), (dx, dy, dz), (ex, ey, ez) = self._v, drag, self._drag_estimate
+        ax, ay, az = limit_acceleration_xyz(
+            (velocity_sp[0] - vx) / tau + dx - ex,
+            (velocity_sp[1] - vy) / tau + dy - ey,
+            (velocity_sp[2] - vz) / tau + dz - ez,
+            self.limits,
+        )
+        self._a = (ax, ay, az)
+        k = h / self.drag_estimate_time_constant_s
+        self._drag_estimate = (ex + (dx - ex) * k, ey + (dy - ey) * k, ez + (dz - ez) * k)
         self._yaw_rad = self._tracker.yaw_setpoint_rad  # the tracker already slews it at MPC_YAWRAUTO_MAX
         # The rotors make what is left after drag; a multicopter tilts to point them along it.
-        specific_force = acceleration_to_thrust(self._a - drag, self.limits.tilt_max_rad)
-        self._q = body_z_to_quaternion(-specific_force, self._yaw_rad)
+        fx, fy, fz = acceleration_to_thrust_xyz(ax - dx, ay - dy, az - dz, self.limits.tilt_max_rad)
+        self._q = body_z_to_quaternion_xyz(-fx, -fy, -fz, self._yaw_rad)
 
     def _integrate(self, h: float) -> None:
-        v_next = self._v + self._a * h
-        self._p = self._p + 0.5 * (self._v + v_next) * h
-        self._v = v_next
-        if self._p[2] >= self._ground_z_m:  # on or through the ground: it stops there, level
+        (vx, vy, vz), (ax, ay, az), (px, py, pz) = self._v, self._a, self._p
+        nx, ny, nz = vx + ax * h, vy + ay * h, vz + az * h
+        px, py, pz = px + 0.5 * (vx + nx) * h, py + 0.5 * (vy + ny) * h, pz + 0.5 * (vz + nz) * h
+        if pz >= self._ground_z_m:  # on or through the ground: it stops there, level
             if not self._on_ground:
-                self._q = euler_to_quat_wxyz(0.0, 0.0, self._yaw_rad)
-            self._p[2] = self._ground_z_m
-            self._v = np.zeros(3)
-            self._a = np.zeros(3)
+                self._q = _level(self._yaw_rad)
+            self._p = (px, py, self._ground_z_m)
+            self._v = self._a = _ZERO
             self._on_ground = True
         else:
+            self._p, self._v = (px, py, pz), (nx, ny, nz)
             self._on_ground = False
 
-    def _make_state(self, rate_frd: np.ndarray) -> VehicleState:
+    def _make_state(self, rate_frd: Vec3) -> VehicleState:
         return VehicleState(
             t_s=self._t_s,
-            position_ned=self._p.copy(),
-            velocity_ned=self._v.copy(),
-            quaternion_wxyz=self._q.copy(),
-            angular_velocity_frd=rate_frd,
-            acceleration_ned=self._a.copy(),
+            position_ned=np.array(self._p),
+            velocity_ned=np.array(self._v),
+            quaternion_wxyz=np.array(self._q),
+            angular_velocity_frd=np.array(rate_frd),
+            acceleration_ned=np.array(self._a),
             on_ground=self._on_ground,
         )
 
 
-def _body_rate_between(q_from: np.ndarray, q_to: np.ndarray, dt_s: float) -> np.ndarray:
-    """Mean body rate (3,) rad/s FRD that turns attitude q_from into q_to in dt_s."""
-    dq = quat_multiply(quat_conjugate(q_from), q_to)
-    if dq[0] < 0.0:
-        dq = -dq
-    return 2.0 * dq[1:] / dt_s if dt_s > 0.0 else np.zeros(3)
+def _level(yaw_rad: float) -> tuple[float, float, float, float]:
+    """Attitude (w, x, y, z) of a level vehicle heading yaw_rad."""
+    w, x, y, z = euler_to_quat_wxyz(0.0, 0.0, yaw_rad).tolist()
+    return w, x, y, z
+
+
+def _body_rate_between(q_from: tuple[float, ...], q_to: tuple[float, ...], dt_s: float) -> Vec3:
+    """Mean body rate (x, y, z) rad/s FRD that turns attitude q_from into q_to (w, x, y, z) in dt_s:
+    2 * the vector part of conj(q_from) * q_to (Hamilton, as flight.frames.quat_multiply), w >= 0."""
+    aw, ax, ay, az = q_from[0], -q_from[1], -q_from[2], -q_from[3]
+    bw, bx, by, bz = q_to
+    dw = aw * bw - ax * bx - ay * by - az * bz
+    dx = aw * bx + ax * bw + ay * bz - az * by
+    dy = aw * by - ax * bz + ay * bw + az * bx
+    dz = aw * bz + ax * by - ay * bx + az * bw
+    if dw < 0.0:
+        dx, dy, dz = -dx, -dy, -dz
+    return (2.0 * dx / dt_s, 2.0 * dy / dt_s, 2.0 * dz / dt_s) if dt_s > 0.0 else _ZERO

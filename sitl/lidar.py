@@ -156,6 +156,14 @@ class LidarSimulator:
         cfg = self.config
         origin, r_sensor_to_ned = self.sensor_pose_ned(position_ned, quaternion_wxyz)
         directions_ned = self._directions_sensor @ r_sensor_to_ned.T
+        if not (cfg.range_noise_m > 0.0 or cfg.dropout > 0.0):
+            # Exact ranges, nothing drawn: a ray returns its true range when that is within the limits (the
+            # same numbers as below, without gathering the hits first). No hit beyond max_range_m can
+            # return, so the world need not find those (it skips the obstacles that are all out of range).
+            true_m = self.world.cast_rays(origin, directions_ned, t_s, ground=True, max_range_m=cfg.max_range_m)
+            keep = (true_m >= cfg.min_range_m) & (true_m <= cfg.max_range_m)
+            return np.where(keep, true_m, np.inf).astype(float, copy=False)
+        # With noise, every hit counts: the draws are one per hit, and noise can bring a far one in range.
         true_m = self.world.cast_rays(origin, directions_ned, t_s, ground=True)
         hit = np.flatnonzero(np.isfinite(true_m))
         measured_m = true_m[hit]
@@ -176,6 +184,10 @@ class LidarSimulator:
         Returns the returned points (N, 3) float32 in the SENSOR frame, in ray order, with
         capture_time_s = t_s, the given scan_id and this simulator's mount."""
         range_m = self.measure_ranges(position_ned, quaternion_wxyz, t_s)
-        returned = np.isfinite(range_m)
-        points = (self._directions_sensor[returned] * range_m[returned, None]).astype(np.float32)
+        returned = np.flatnonzero(np.isfinite(range_m))
+        # direction * range in float64, rounded once to float32 (the multiply writes into the float32 array);
+        # take() gathers the rows much faster than a boolean mask does.
+        directions = self._directions_sensor.take(returned, axis=0)
+        points = np.empty((len(returned), 3), dtype=np.float32)
+        np.multiply(directions, range_m.take(returned)[:, None], out=points, casting="same_kind")
         return Cloud(points_sensor=points, capture_time_s=float(t_s), scan_id=int(scan_id), mount=self.mount)

@@ -127,8 +127,13 @@ def generated_summary(result: BenchResult) -> str:
     return "\n".join(lines)
 
 
-def generated_worlds_table(result: BenchResult) -> str:
-    """A line per generated world: its spec, each agent's successes n/N, its figure."""
+def _all_succeeded(result: BenchResult, mission: str) -> bool:
+    return all(bool(r["success"]) for r in _runs(result, mission))
+
+
+def generated_worlds_table(result: BenchResult, figures: str = "all") -> str:
+    """A line per generated world: its spec, each agent's successes n/N, its figure ("-" when `figures`
+    is "failures" and every run of the world succeeded: none was drawn)."""
     lines = [
         "| world | spec | " + " | ".join(result.agents) + " | figure |",
         "| --- | --- | " + " | ".join("---:" for _ in result.agents) + " | --- |",
@@ -138,7 +143,9 @@ def generated_worlds_table(result: BenchResult) -> str:
         for agent in result.agents:
             runs = _runs(result, item.name, agent)
             cells.append(f"{sum(bool(r['success']) for r in runs)}/{len(runs)}")
-        lines.append(f"| {item.name} | `{item.source}` | " + " | ".join(cells) + f" | [png]({item.name}.png) |")
+        drawn = figures == "all" or not _all_succeeded(result, item.name)
+        figure = f"[png]({item.name}.png)" if drawn else DASH
+        lines.append(f"| {item.name} | `{item.source}` | " + " | ".join(cells) + f" | {figure} |")
     return "\n".join(lines)
 
 
@@ -209,9 +216,15 @@ def plot_tracks(
 # The report
 
 
-def write_report(result: BenchResult, out_dir: str | Path, paper: dict | None = None) -> Path:
+def write_report(
+    result: BenchResult, out_dir: str | Path, paper: dict | None = None, generated_figures: str = "all"
+) -> Path:
     """Write out_dir/results.md and out_dir/<mission>.png for every mission; returns results.md's path.
-    paper: the paper's table (default: paper_table() of missions/data/paper-worlds.yaml)."""
+    paper: the paper's table (default: paper_table() of missions/data/paper-worlds.yaml).
+    generated_figures: "all", or "failures": a generated world gets a figure only when some run of it
+    did not succeed (a hundred worlds' figures are a lot to commit)."""
+    if generated_figures not in ("all", "failures"):
+        raise ValueError(f"generated_figures must be 'all' or 'failures', got {generated_figures!r}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paper = paper_table() if paper is None else paper
@@ -229,9 +242,11 @@ def write_report(result: BenchResult, out_dir: str | Path, paper: dict | None = 
     ]
     for item in result.missions:
         tracks = {a: result.tracks[(item.name, a)] for a in result.agents if (item.name, a) in result.tracks}
-        plot_tracks(item.mission, tracks, out_dir / f"{item.name}.png")
         if item.generated:
+            if generated_figures == "all" or not _all_succeeded(result, item.name):
+                plot_tracks(item.mission, tracks, out_dir / f"{item.name}.png")
             continue
+        plot_tracks(item.mission, tracks, out_dir / f"{item.name}.png")
         scenario = (paper.get(item.name) or {}) if item.name in PAPER_SCENARIOS else None
         about = f"`{item.source}`" + (f": {item.mission.description}" if item.mission.description else "")
         lines += ["", f"## {item.name}", "", about, "", mission_table(result, item.name, scenario)]
@@ -250,7 +265,7 @@ def write_report(result: BenchResult, out_dir: str | Path, paper: dict | None = 
         lines += [
             "Stuck: timed out, neither at the goal nor collided. M_dev and T_exec: means over the successful runs.",
             "",
-            generated_worlds_table(result),
+            generated_worlds_table(result, generated_figures),
         ]
     step = paper.get("compute_time_per_step_s") or {}
     if step:

@@ -170,3 +170,24 @@ def test_generate_count_flies_several_worlds(tmp_path, capsys):
         "forest:density=4.0,length=8.0,radius=0.3,width=8.0,seed=6",
     ]
     assert "2/2" in err  # the progress bar, on stderr
+
+
+def test_report_figures_failures_draws_only_failed_generated_worlds(tmp_path, capsys):
+    """`--report-figures failures`: a generated world that every agent flew gets no figure and a "-" in
+    the table; the `--report-figures all` default draws every world."""
+    spec = "forest:count=2,seed=5,length=8"
+    for figures, expect_png in (("failures", False), ("all", True)):
+        report = tmp_path / figures
+        code, _, _ = bench(
+            capsys, "--generate", spec, "--agents", "apf", "--report", report, "--report-figures", figures, "--no-progress"
+        )
+        assert code == 0
+        text = (report / "results.md").read_text()
+        doc_rows = [line for line in text.splitlines() if line.startswith("| forest_length8_seed")]
+        assert len(doc_rows) == 2
+        for row in doc_rows:
+            name = row.split("|")[1].strip()
+            succeeded = "| 1/1 |" in row
+            drawn = expect_png or not succeeded
+            assert (report / f"{name}.png").exists() == drawn
+            assert row.rstrip().endswith(f"[png]({name}.png) |" if drawn else "| - |")

@@ -148,3 +148,23 @@ def test_empty_world():
     assert not world.has_obstacles
     assert world.clearance(np.array([1.0, 2.0, -3.0])) == math.inf
     assert world.cast_rays(np.zeros(3) - [0, 0, 1], np.array([[0, 0, 1.0]]))[0] == pytest.approx(1.0)
+
+
+def test_max_range_leaves_every_hit_within_it():
+    world = world_of(
+        "[{kind: box, center: [3, 0, -2], size: [1, 1, 4]}, {kind: sphere, center: [0, -12, -2], radius_m: 1,"
+        " velocity_mps: [0, 1, 0]}]"
+    )
+    d = rng.normal(size=(2000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    for origin, t in (([0.0, 0.0, -2.0], 0.0), ([0.0, 0.0, -2.0], 9.0), ([-9.0, 0.0, -1.0], 0.0)):
+        origin = np.array(origin)
+        exact = world.cast_rays(origin, d, t)
+        for max_range in (1.0, 4.0, 20.0):
+            ranged = world.cast_rays(origin, d, t, max_range_m=max_range)
+            near = exact <= max_range
+            np.testing.assert_array_equal(ranged[near], exact[near])
+            assert np.all(ranged[~near] > max_range)  # farther, or inf where a far obstacle was not cast
+    # From x = -9 the box is 11.5 m away: out of a 4 m range it is not cast, but the ground still is.
+    ranged = world.cast_rays(np.array([-9.0, 0, -1]), np.array([[1.0, 0, 0], [0, 0, 1.0]]), max_range_m=4.0)
+    assert ranged[0] == math.inf and ranged[1] == pytest.approx(1.0)

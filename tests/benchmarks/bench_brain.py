@@ -5,9 +5,15 @@ The policies are the shipped ONNX files (policies/models/trt.onnx, cva.onnx), or
 of the shipped architecture (trt 128 x 128, cva 256 x 256) with random weights; both run on onnxruntime
 with one thread, as in flight. A last row times the look-ahead rollout alone (pi_trt w times, the
 velocity response, S_col of all w states), the most a step can add to perception and a policy when
-pi_cva holds control. Not a test:
+pi_cva holds control.
 
-    .venv/bin/python tests/benchmarks/bench_brain.py [--steps 1000] [--random]
+Those steps are a stress test: the scans are taken at fixed points along the reference, and the vehicle's
+state does not follow the commands, so pi_cva holds control in about a third of them and the look-ahead
+runs in most of those. `--worlds N` measures the steps of real flights instead: the dual agent flies the
+first N of the generated worlds of `policies.evaluate_worlds` (seeds 1000 on, the `simple` model, in
+this process), and the timings of all their steps are pooled. Not a test:
+
+    .venv/bin/python tests/benchmarks/bench_brain.py [--steps 1000] [--random] [--worlds 0]
 """
 
 from __future__ import annotations
@@ -78,6 +84,7 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--random", action="store_true", help="random-weight actors instead of the shipped files")
+    parser.add_argument("--worlds", type=int, default=0, help="also pool the steps of N flown generated worlds")
     args = parser.parse_args()
     mission = load_mission(REPO / "missions" / "random_obstacles.yaml")
     world = World.from_mission(mission)
@@ -119,6 +126,32 @@ def main() -> None:
             f"{r['policy'][1]:.3f} | {r['cva_share'][0]:.0%} |"
         )
     print(f"\nLook-ahead rollout alone (w = 25): p50 {lookahead_ms[0]:.2f} ms, p99 {lookahead_ms[1]:.2f} ms")
+    if args.worlds > 0:
+        flown(args.worlds)
+
+
+def flown(worlds: int) -> None:
+    """Pool the decision timings of every step of the dual agent's flights on `worlds` generated worlds."""
+    from policies.evaluate_worlds import world_spec
+    from sitl.bench import AgentMaker
+    from sitl.episode import fly
+    from sitl.generate import generate
+
+    steps, acting, maker = [], [], None
+    for i in range(worlds):
+        kind, params = world_spec(i, 1000)
+        mission = generate(kind, params)
+        maker = maker or AgentMaker(["dual"], None, mission, BrainConfig())
+        result = fly(mission, maker.make("dual", mission, Reference.from_mission(mission)), seed=i, agent_name="dual")
+        steps.append(result.step_ms)
+        acting += list(result.policy)
+    ms = np.concatenate(steps)
+    p50, p90, p99, worst = np.percentile(ms, [50, 90, 99, 100])
+    print(
+        f"\nFlown: {worlds} generated worlds (seeds from 1000), {len(ms)} steps, pi_cva in "
+        f"{np.mean([a == 'cva' for a in acting]):.0%} of them: total p50 {p50:.2f} ms, p90 {p90:.2f} ms, "
+        f"p99 {p99:.2f} ms, worst {worst:.2f} ms"
+    )
 
 
 def lookahead_alone(brain: Brain, scans, positions, steps: int) -> np.ndarray:
