@@ -123,7 +123,7 @@ class VelocityResponse:
 # enters the cone the 2 m/s^2 a policy may command cannot pull the vehicle out (10 of the 12 collisions
 # on the 200 test worlds at 0.25 m). Chosen on 200 validation worlds (seeds 3000-3099, used neither in
 # training nor for the figures): success 90 % at 0.25 m (first 60 worlds), 99.0 % at 0.35 and 0.40 m,
-# 99.5 % at 0.45 m (docs/BENCHMARKS.md, "The switch's collision cone").
+# 99.5 % at 0.45 m, all with w = 25 (docs/BENCHMARKS.md, "The switch's collision cone").
 SWITCH_RADIUS_M = 0.45
 # After how many rollout states the look-ahead tests the new ones for S_col (and the last, w).
 LOOKAHEAD_CHECKS = (5, 12)
@@ -135,8 +135,11 @@ class BrainConfig:
     """The decision core's parameters.
 
     lookahead_w: the switch's horizon w, in control steps (0 with `naive`: the paper's eq. a_simple).
-    25 (1 s), chosen on 60 generated worlds (`policies.evaluate_worlds --worlds 60 --lookahead-w W`):
-    success 65 % naive, 77 % at w = 5, 83 % at 10, 92 % at 25 and 92 % at 50 (whose p99 step is 6 ms).
+    15 (0.6 s), chosen on the 200 validation worlds (seeds 3000-3099) with the 0.45 m switch cone:
+    naive switching and w = 5, 10 and 15 all reached 99.0 %, w = 25 99.5 % (one world more); hand-overs
+    per run fell from 16.9 (naive) to 7.8, 5.2, 3.8 and 2.8. w = 15 is the longest horizon whose steps
+    stay under the 3 ms p99 budget in flown worlds (2.8 ms; 3.6 ms at w = 25; docs/BENCHMARKS.md).
+    With the bare 0.25 m cone the horizon mattered far more (65 % naive, 92 % at w = 25, 60 worlds).
     naive_switch: switch on the current state only (the ablation baseline).
     stale_cloud_s: a cloud older than this makes the vehicle brake to a hover (DESIGN.md: 0.3 s).
     max_speed_mps: the mission's vehicle limit; every command is clamped to it.
@@ -150,7 +153,7 @@ class BrainConfig:
     level: LevelConfig = field(default_factory=LevelConfig)
     heuristic: HeuristicConfig = field(default_factory=lambda: SWITCH_HEURISTIC)
     response: VelocityResponse = field(default_factory=VelocityResponse)
-    lookahead_w: int = 25
+    lookahead_w: int = 15
     naive_switch: bool = False
     stale_cloud_s: float = 0.3
     max_speed_mps: float = 1.5

@@ -27,7 +27,7 @@ def test_one_world_writes_every_metric_of_every_run(tmp_path, capsys):
     assert METRIC_KEYS <= set(run) and run["agent"] == "dual" and run["kind"] == "forest"
     assert run["end_reason"] in ("goal", "collision", "timeout")
     assert data["summaries"]["dual"]["runs"] == 1
-    assert "| dual (look-ahead w = 25) | 1 |" in capsys.readouterr().out
+    assert "| dual (look-ahead w = 15) | 1 |" in capsys.readouterr().out
 
 
 def test_bad_input_exits_2(tmp_path):

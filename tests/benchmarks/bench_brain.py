@@ -99,7 +99,7 @@ def main() -> None:
         trt, cva = policies(Path(folder), config) if args.random else shipped(config)
         rows = [
             (
-                "look-ahead switch (w = 25)",
+                f"look-ahead switch (w = {BrainConfig().lookahead_w})",
                 run(Brain(reference, trt, cva, BrainConfig()), scans, positions, args.steps),
             ),
             (
@@ -125,7 +125,7 @@ def main() -> None:
             f"{r['perception'][1]:.2f} | {r['switch'][0]:.2f} / {r['switch'][1]:.2f} | {r['policy'][0]:.3f} / "
             f"{r['policy'][1]:.3f} | {r['cva_share'][0]:.0%} |"
         )
-    print(f"\nLook-ahead rollout alone (w = 25): p50 {lookahead_ms[0]:.2f} ms, p99 {lookahead_ms[1]:.2f} ms")
+    print(f"\nLook-ahead rollout alone (w = {BrainConfig().lookahead_w}): p50 {lookahead_ms[0]:.2f} ms, p99 {lookahead_ms[1]:.2f} ms")
     if args.worlds > 0:
         flown(args.worlds)
 
