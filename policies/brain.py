@@ -137,7 +137,7 @@ class BrainConfig:
     lookahead_w: the switch's horizon w, in control steps (0 with `naive`: the paper's eq. a_simple).
     15 (0.6 s), chosen on the 200 validation worlds (seeds 3000-3099) with the 0.45 m switch cone:
     naive switching and w = 5, 10 and 15 all reached 99.0 %, w = 25 99.5 % (one world more); hand-overs
-    per run fell from 16.9 (naive) to 7.8, 5.2, 3.8 and 2.8. w = 15 is the longest horizon whose steps
+    per run fell from 17.0 (naive) to 7.8, 5.2, 3.8 and 2.8. w = 15 is the longest horizon whose steps
     stay under the 3 ms p99 budget in flown worlds (2.8 ms; 3.6 ms at w = 25; docs/BENCHMARKS.md).
     With the bare 0.25 m cone the horizon mattered far more (65 % naive, 92 % at w = 25, 60 worlds).
     naive_switch: switch on the current state only (the ablation baseline).
