@@ -123,9 +123,7 @@ def evaluate_worlds(
             records.append({**result.metrics.to_dict(), "end_reason": result.end_reason, "world": i, "kind": kind})
         if progress:
             done = [r for r in records if r["world"] <= i]
-            rates = ", ".join(
-                f"{a} {np.mean([r['success'] for r in done if r['agent'] == a]):.0%}" for a in agents
-            )
+            rates = ", ".join(f"{a} {np.mean([r['success'] for r in done if r['agent'] == a]):.0%}" for a in agents)
             elapsed_s = time.perf_counter() - t0
             print(f"\rworld {i + 1}/{worlds} ({elapsed_s:.0f} s): success {rates}", end="", file=sys.stderr)
     if progress:

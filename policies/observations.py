@@ -221,7 +221,8 @@ def apply_action(prev_cmd_ned: np.ndarray, action: np.ndarray, config: Observati
     # On three Python floats: the same arithmetic as numpy's elementwise operations, without their
     # per-call overhead (the look-ahead calls this w times per step).
     scale = config.action_scale_mps
-    cmd = [c + min(max(x, -1.0), 1.0) * scale for c, x in zip(np.asarray(prev_cmd_ned, dtype=float).reshape(3).tolist(), a.tolist())]
+    prev = np.asarray(prev_cmd_ned, dtype=float).reshape(3).tolist()
+    cmd = [c + min(max(x, -1.0), 1.0) * scale for c, x in zip(prev, a.tolist(), strict=True)]
     norm = math.sqrt(cmd[0] * cmd[0] + cmd[1] * cmd[1] + cmd[2] * cmd[2])
     k = min(1.0, config.max_speed_mps / max(norm, 1e-12))
     return np.array([cmd[0] * k, cmd[1] * k, cmd[2] * k])

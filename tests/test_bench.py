@@ -178,9 +178,8 @@ def test_report_figures_failures_draws_only_failed_generated_worlds(tmp_path, ca
     spec = "forest:count=2,seed=5,length=8"
     for figures, expect_png in (("failures", False), ("all", True)):
         report = tmp_path / figures
-        code, _, _ = bench(
-            capsys, "--generate", spec, "--agents", "apf", "--report", report, "--report-figures", figures, "--no-progress"
-        )
+        args = ("--agents", "apf", "--report", report, "--report-figures", figures, "--no-progress")
+        code, _, _ = bench(capsys, "--generate", spec, *args)
         assert code == 0
         text = (report / "results.md").read_text()
         doc_rows = [line for line in text.splitlines() if line.startswith("| forest_length8_seed")]

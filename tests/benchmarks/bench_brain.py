@@ -125,7 +125,8 @@ def main() -> None:
             f"{r['perception'][1]:.2f} | {r['switch'][0]:.2f} / {r['switch'][1]:.2f} | {r['policy'][0]:.3f} / "
             f"{r['policy'][1]:.3f} | {r['cva_share'][0]:.0%} |"
         )
-    print(f"\nLook-ahead rollout alone (w = {BrainConfig().lookahead_w}): p50 {lookahead_ms[0]:.2f} ms, p99 {lookahead_ms[1]:.2f} ms")
+    w = BrainConfig().lookahead_w
+    print(f"\nLook-ahead rollout alone (w = {w}): p50 {lookahead_ms[0]:.2f} ms, p99 {lookahead_ms[1]:.2f} ms")
     if args.worlds > 0:
         flown(args.worlds)
 
