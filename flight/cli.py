@@ -181,7 +181,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--report-figures",
         choices=("all", "failures"),
         default="all",
-        help="generated worlds' figures: every world, or only those where some agent failed (default all)",
+        help="generated worlds' figures: every world, or only those the first agent failed (default all)",
     )
     bench.add_argument("--models", metavar="DIR", help="folder of trt.onnx, cva.onnx, single.onnx (default shipped)")
     bench.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")

@@ -30,7 +30,7 @@ keys of DESIGN.md plus mission, agent and seed (`sitl.metrics.RUN_KEYS`); `extra
 simulated seconds and the realtime factor). The same command gives the same file, byte for byte, but
 for the timings: step_ms_p50/p99 in runs and wall_s/realtime_factor in extra. `--report DIR` writes
 `DIR/results.md` and a figure per mission (`sitl.report`; with `--report-figures failures`, a generated
-world gets one only when some agent failed it). stdout gets a line per mission and agent
+world gets one only when the first agent listed failed it). stdout gets a line per mission and agent
 and the bench's realtime factor (simulated seconds of all runs, climbs included, over the wall seconds
 of the flying, from the first World built to the last run's end).
 """

@@ -127,13 +127,14 @@ def generated_summary(result: BenchResult) -> str:
     return "\n".join(lines)
 
 
-def _all_succeeded(result: BenchResult, mission: str) -> bool:
-    return all(bool(r["success"]) for r in _runs(result, mission))
+def _first_agent_succeeded(result: BenchResult, mission: str) -> bool:
+    """Whether every run of the first agent listed (the one under evaluation) succeeded in `mission`."""
+    return all(bool(r["success"]) for r in _runs(result, mission, result.agents[0]))
 
 
 def generated_worlds_table(result: BenchResult, figures: str = "all") -> str:
     """A line per generated world: its spec, each agent's successes n/N, its figure ("-" when `figures`
-    is "failures" and every run of the world succeeded: none was drawn)."""
+    is "failures" and the first agent succeeded there: none was drawn)."""
     lines = [
         "| world | spec | " + " | ".join(result.agents) + " | figure |",
         "| --- | --- | " + " | ".join("---:" for _ in result.agents) + " | --- |",
@@ -143,7 +144,7 @@ def generated_worlds_table(result: BenchResult, figures: str = "all") -> str:
         for agent in result.agents:
             runs = _runs(result, item.name, agent)
             cells.append(f"{sum(bool(r['success']) for r in runs)}/{len(runs)}")
-        drawn = figures == "all" or not _all_succeeded(result, item.name)
+        drawn = figures == "all" or not _first_agent_succeeded(result, item.name)
         figure = f"[png]({item.name}.png)" if drawn else DASH
         lines.append(f"| {item.name} | `{item.source}` | " + " | ".join(cells) + f" | {figure} |")
     return "\n".join(lines)
@@ -221,8 +222,9 @@ def write_report(
 ) -> Path:
     """Write out_dir/results.md and out_dir/<mission>.png for every mission; returns results.md's path.
     paper: the paper's table (default: paper_table() of missions/data/paper-worlds.yaml).
-    generated_figures: "all", or "failures": a generated world gets a figure only when some run of it
-    did not succeed (a hundred worlds' figures are a lot to commit)."""
+    generated_figures: "all", or "failures": a generated world gets a figure only when a run of the
+    first agent listed (the one under evaluation) failed there (a hundred worlds' figures are a lot to
+    commit)."""
     if generated_figures not in ("all", "failures"):
         raise ValueError(f"generated_figures must be 'all' or 'failures', got {generated_figures!r}")
     out_dir = Path(out_dir)
@@ -243,7 +245,7 @@ def write_report(
     for item in result.missions:
         tracks = {a: result.tracks[(item.name, a)] for a in result.agents if (item.name, a) in result.tracks}
         if item.generated:
-            if generated_figures == "all" or not _all_succeeded(result, item.name):
+            if generated_figures == "all" or not _first_agent_succeeded(result, item.name):
                 plot_tracks(item.mission, tracks, out_dir / f"{item.name}.png")
             continue
         plot_tracks(item.mission, tracks, out_dir / f"{item.name}.png")

@@ -173,8 +173,8 @@ def test_generate_count_flies_several_worlds(tmp_path, capsys):
 
 
 def test_report_figures_failures_draws_only_failed_generated_worlds(tmp_path, capsys):
-    """`--report-figures failures`: a generated world that every agent flew gets no figure and a "-" in
-    the table; the `--report-figures all` default draws every world."""
+    """`--report-figures failures`: a generated world that the first agent flew gets no figure and a "-"
+    in the table; the `--report-figures all` default draws every world."""
     spec = "forest:count=2,seed=5,length=8"
     for figures, expect_png in (("failures", False), ("all", True)):
         report = tmp_path / figures
