@@ -13,7 +13,7 @@ runs in most of those. `--worlds N` measures the steps of real flights instead: 
 first N of the generated worlds of `policies.evaluate_worlds` (seeds 1000 on, the `simple` model, in
 this process), and the timings of all their steps are pooled. Not a test:
 
-    .venv/bin/python tests/benchmarks/bench_brain.py [--steps 1000] [--random] [--worlds 0]
+    .venv/bin/python tests/benchmarks/bench_brain.py [--steps 1000] [--random] [--worlds 0] [--full]
 """
 
 from __future__ import annotations
@@ -85,6 +85,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--random", action="store_true", help="random-weight actors instead of the shipped files")
     parser.add_argument("--worlds", type=int, default=0, help="also pool the steps of N flown generated worlds")
+    parser.add_argument("--full", action="store_true", help="also time clouds in which all 21,600 rays return")
     args = parser.parse_args()
     mission = load_mission(REPO / "missions" / "random_obstacles.yaml")
     world = World.from_mission(mission)
@@ -127,8 +128,35 @@ def main() -> None:
         )
     w = BrainConfig().lookahead_w
     print(f"\nLook-ahead rollout alone (w = {w}): p50 {lookahead_ms[0]:.2f} ms, p99 {lookahead_ms[1]:.2f} ms")
+    if args.full:
+        full(reference, lidar, trt, cva, args.steps)
     if args.worlds > 0:
         flown(args.worlds)
+
+
+def full(reference: Reference, lidar: LidarSimulator, trt, cva, steps: int) -> None:
+    """The worst case for perception: every one of the 21,600 rays returns, at a random range in
+    0.5-3.9 m (a cloud of scattered clutter, which the voxel filter barely thins), naive switch."""
+    from perception.cloud import Cloud
+
+    rng = np.random.default_rng(0)
+    directions = lidar._directions_sensor
+    brain = Brain(reference, trt, cva, BrainConfig(naive_switch=True))
+    perception, total = [], []
+    for k in range(steps):
+        t = k * 0.04
+        points = (directions * rng.uniform(0.5, 3.9, len(directions))[:, None]).astype(np.float32)
+        cloud = Cloud(points_sensor=points, capture_time_s=t - 0.05, scan_id=k, mount=lidar.mount)
+        d = brain.step(
+            Observation(t, t, reference.position(t), np.array([0.8, 0.2, 0.0]), np.array([1.0, 0, 0, 0]), cloud)
+        )
+        perception.append(d.timings.perception_ms)
+        total.append(d.timings.total_ms)
+    (p50, p99), (t50, t99) = np.percentile(perception[20:], [50, 99]), np.percentile(total[20:], [50, 99])
+    print(
+        f"\nAll {len(directions)} rays returning (naive switch): perception p50 {p50:.2f} / p99 {p99:.2f} ms, "
+        f"total p50 {t50:.2f} / p99 {t99:.2f} ms"
+    )
 
 
 def flown(worlds: int) -> None:
