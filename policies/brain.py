@@ -125,9 +125,9 @@ class VelocityResponse:
 # training nor for the figures): success 90 % at 0.25 m (first 60 worlds), 99.0 % at 0.35 and 0.40 m,
 # 99.5 % at 0.45 m, all with w = 25 (docs/BENCHMARKS.md, "The switch's collision cone").
 SWITCH_RADIUS_M = 0.45
+SWITCH_HEURISTIC = HeuristicConfig(vehicle_radius_m=SWITCH_RADIUS_M)
 # After how many rollout states the look-ahead tests the new ones for S_col (and the last, w).
 LOOKAHEAD_CHECKS = (5, 12)
-SWITCH_HEURISTIC = HeuristicConfig(vehicle_radius_m=SWITCH_RADIUS_M)
 
 
 @dataclass(frozen=True)

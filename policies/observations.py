@@ -218,14 +218,12 @@ def apply_action(prev_cmd_ned: np.ndarray, action: np.ndarray, config: Observati
     a = np.asarray(action, dtype=float).reshape(-1)
     if a.shape != (ACT_DIM,) or not np.isfinite(a).all():
         raise ValueError(f"apply_action: action must be 3 finite numbers, got {action!r}")
-    # On three Python floats: the same arithmetic as numpy's elementwise operations, without their
-    # per-call overhead (the look-ahead calls this w times per step).
+    # The sum on three Python floats: numpy's elementwise arithmetic, without its per-call overhead (the
+    # look-ahead calls this w times per step); the norm clamp is clip_norm's.
     scale = config.action_scale_mps
     prev = np.asarray(prev_cmd_ned, dtype=float).reshape(3).tolist()
     cmd = [c + min(max(x, -1.0), 1.0) * scale for c, x in zip(prev, a.tolist(), strict=True)]
-    norm = math.sqrt(cmd[0] * cmd[0] + cmd[1] * cmd[1] + cmd[2] * cmd[2])
-    k = min(1.0, config.max_speed_mps / max(norm, 1e-12))
-    return np.array([cmd[0] * k, cmd[1] * k, cmd[2] * k])
+    return clip_norm(np.array(cmd), config.max_speed_mps)
 
 
 def _checked_encoding(encoding: np.ndarray, config: ObservationConfig) -> np.ndarray:

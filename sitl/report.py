@@ -32,7 +32,7 @@ from flight.frames import ned_to_plot_side, ned_to_plot_top
 from flight.mission import Mission
 from flight.reference import Reference
 from policies.evaluate_worlds import summarize
-from sitl.bench import BenchResult, BenchRun, FlownTrack
+from sitl.bench import BenchMission, BenchResult, BenchRun, FlownTrack
 from sitl.paper_worlds import PAPER_SCENARIOS, paper_table
 from sitl.plot import FlownPath, _draw_obstacles, _draw_path, _side_axis, plt
 from sitl.world import World
@@ -127,9 +127,12 @@ def generated_summary(result: BenchResult) -> str:
     return "\n".join(lines)
 
 
-def _first_agent_succeeded(result: BenchResult, mission: str) -> bool:
-    """Whether every run of the first agent listed (the one under evaluation) succeeded in `mission`."""
-    return all(bool(r["success"]) for r in _runs(result, mission, result.agents[0]))
+def _has_figure(result: BenchResult, item: BenchMission, figures: str) -> bool:
+    """Whether the report draws a mission's figure: always for a mission file; for a generated world
+    with `figures` "all", or when a run of the first agent listed (the one under evaluation) failed it."""
+    if not item.generated or figures == "all":
+        return True
+    return not all(bool(r["success"]) for r in _runs(result, item.name, result.agents[0]))
 
 
 def generated_worlds_table(result: BenchResult, figures: str = "all") -> str:
@@ -144,8 +147,7 @@ def generated_worlds_table(result: BenchResult, figures: str = "all") -> str:
         for agent in result.agents:
             runs = _runs(result, item.name, agent)
             cells.append(f"{sum(bool(r['success']) for r in runs)}/{len(runs)}")
-        drawn = figures == "all" or not _first_agent_succeeded(result, item.name)
-        figure = f"[png]({item.name}.png)" if drawn else DASH
+        figure = f"[png]({item.name}.png)" if _has_figure(result, item, figures) else DASH
         lines.append(f"| {item.name} | `{item.source}` | " + " | ".join(cells) + f" | {figure} |")
     return "\n".join(lines)
 
@@ -244,11 +246,10 @@ def write_report(
     ]
     for item in result.missions:
         tracks = {a: result.tracks[(item.name, a)] for a in result.agents if (item.name, a) in result.tracks}
+        if _has_figure(result, item, generated_figures):
+            plot_tracks(item.mission, tracks, out_dir / f"{item.name}.png")
         if item.generated:
-            if generated_figures == "all" or not _first_agent_succeeded(result, item.name):
-                plot_tracks(item.mission, tracks, out_dir / f"{item.name}.png")
             continue
-        plot_tracks(item.mission, tracks, out_dir / f"{item.name}.png")
         scenario = (paper.get(item.name) or {}) if item.name in PAPER_SCENARIOS else None
         about = f"`{item.source}`" + (f": {item.mission.description}" if item.mission.description else "")
         lines += ["", f"## {item.name}", "", about, "", mission_table(result, item.name, scenario)]
