@@ -19,7 +19,7 @@ reads it as it is, without protobuf):
 - `/loop/timing` (dualtrack.LoopTiming), every tick: deadline, lateness, period, skipped ticks, work time;
 - `/brain/input` (dualtrack.BrainInput), every Brain step: exactly what Brain.step got (below);
 - `/brain/decision` (dualtrack.BrainDecision), every Brain step: velocity, yaw, acting policy, heuristic,
-  reason, dropped points, cloud age, timings;
+  reason, dropped points, cloud age, timings, whether the brake guard lowered the command;
 - `/events` (dualtrack.Event), each event: phases, watchdog trips, PX4's STATUSTEXT, counters, the exit.
 
 Frames: "ned" is PX4's local NED frame (x north, y east, z down, metres), the frame of every position in
@@ -290,6 +290,7 @@ def _own_schemas() -> dict[str, dict]:
             dropped_points=_INTEGER,
             cloud_age_s=_REAL,
             timings_ms=_obj("dualtrack.StepTimings", perception=_REAL, switch=_REAL, policy=_REAL, total=_REAL),
+            guarded=_BOOL,
         ),
         "dualtrack.Telemetry": _obj(
             "dualtrack.Telemetry",
@@ -766,6 +767,7 @@ def _decision_dict(d: Decision) -> dict:
             "policy": t.policy_ms,
             "total": t.total_ms,
         },
+        "guarded": bool(d.guarded),
     }
 
 

@@ -14,7 +14,9 @@ One step (the paper's Fig. 1 and "Mechanism"):
 3. the collision heuristic (Algorithm 1) on the measured velocity: S_col when negative;
 4. the switch (the paper's collision criteria): pi_cva in S_col; once pi_cva has control it keeps it
    until a w-step look-ahead rollout of pi_trt stays out of S_col at every step;
-5. the acting policy's action, a change of the velocity command, clamped to the vehicle's limits.
+5. the acting policy's action, a change of the velocity command, clamped to the vehicle's limits;
+6. the brake guard (policies.guard): the command's speed towards what lies on its path, or on the
+   measured velocity's, is bounded so that the vehicle can stop short of it.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from perception.cloud import Cloud
 from perception.encoding import encode
 from perception.heuristic import HeuristicConfig, blocked_along, collision_heuristic
 from perception.level import LevelCloud, LevelConfig, preprocess
+from policies.guard import GuardConfig, guard_command
 from policies.observations import (
     ObservationConfig,
     apply_action,
@@ -92,6 +95,7 @@ class Decision:
     heuristic: the collision heuristic's value for the measured velocity (nan when not computed).
     reason: why the vehicle holds, or "" when a policy acted.
     dropped_points: non-finite points removed from this step's cloud.
+    guarded: the brake guard lowered the policy's command (policies.guard).
     """
 
     velocity_ned: np.ndarray
@@ -102,6 +106,7 @@ class Decision:
     dropped_points: int = 0
     cloud_age_s: float = math.nan
     timings: StepTimings = field(default_factory=StepTimings)
+    guarded: bool = False
 
 
 @dataclass(frozen=True)
@@ -144,6 +149,8 @@ class BrainConfig:
     stale_cloud_s: a cloud older than this makes the vehicle brake to a hover (DESIGN.md: 0.3 s).
     max_speed_mps: the mission's vehicle limit; every command is clamped to it.
     yaw_rad: the heading held throughout (the LiDAR sees all around; turning would only smear it).
+    guard: the brake guard applied to every policy command (policies.guard), or None to fly the
+    policies' commands as they are (the ablation). The look-ahead rollout flies pi_trt without it.
     heuristic: the switch's collision heuristic, SWITCH_HEURISTIC: Algorithm 1 with a collision cone of
     SWITCH_RADIUS_M, the 0.25 m collision distance plus a margin (see there). pi_cva's reward keeps the
     plain 0.25 m cone (policies.envs).
@@ -158,6 +165,7 @@ class BrainConfig:
     stale_cloud_s: float = 0.3
     max_speed_mps: float = 1.5
     yaw_rad: float = 0.0
+    guard: GuardConfig | None = field(default_factory=GuardConfig)
 
 
 def refuse_or_perceive(obs: Observation, config: BrainConfig) -> tuple[str, float, LevelCloud | None]:
@@ -256,6 +264,9 @@ class Brain:
             x = cva_observation(encoding, position, velocity, self._command, target, cfg.observation)
             action = self.cva.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
+        guarded = False
+        if cfg.guard is not None:
+            command, guarded = guard_command(command, velocity, points, cfg.guard)
         self._command = command
         self._last = acting
         end = self._timer()
@@ -266,7 +277,15 @@ class Brain:
             total_ms=(end - start) * 1e3,
         )
         return Decision(
-            command.copy(), cfg.yaw_rad, acting, float(heuristic.value), "", level.dropped_nonfinite, age_s, timings
+            command.copy(),
+            cfg.yaw_rad,
+            acting,
+            float(heuristic.value),
+            "",
+            level.dropped_nonfinite,
+            age_s,
+            timings,
+            guarded,
         )
 
     def _lookahead_clear(self, obs: Observation, points_level: np.ndarray) -> bool:
@@ -322,7 +341,7 @@ class SingleAgent:
     """The single-agent baseline of the paper's appendix behind the decision core's interface: one
     policy (kind "single") on the cloud encoding and the tracking errors acts at every step. It shares
     everything else with `Brain`: the refusals (non-finite state, no or stale cloud: hold), the perception,
-    the action's meaning and the limits. Its decisions report acting "single"."""
+    the action's meaning, the limits and the brake guard. Its decisions report acting "single"."""
 
     name = "single"
 
@@ -361,13 +380,24 @@ class SingleAgent:
         )
         action = self.policy.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
+        guarded = False
+        if cfg.guard is not None:
+            command, guarded = guard_command(command, velocity, level.points, cfg.guard)
         self._command = command
         end = self._timer()
         timings = StepTimings(
             perception_ms=(perceived - start) * 1e3, policy_ms=(end - perceived) * 1e3, total_ms=(end - start) * 1e3
         )
         return Decision(
-            command.copy(), cfg.yaw_rad, "single", float(heuristic.value), "", level.dropped_nonfinite, age_s, timings
+            command.copy(),
+            cfg.yaw_rad,
+            "single",
+            float(heuristic.value),
+            "",
+            level.dropped_nonfinite,
+            age_s,
+            timings,
+            guarded,
         )
 
     def _hold(self, reason: str, start: float, age_s: float = math.nan) -> Decision:

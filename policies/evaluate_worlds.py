@@ -31,6 +31,7 @@ import numpy as np
 
 from flight.reference import Reference
 from policies.brain import SWITCH_HEURISTIC, SWITCH_RADIUS_M, BrainConfig
+from policies.guard import GuardConfig
 from policies.runtime import PolicyLoadError
 from sitl.bench import AgentMaker
 from sitl.episode import fly
@@ -146,6 +147,9 @@ def main(argv: list[str] | None = None) -> int:
         default=SWITCH_RADIUS_M,
         help="the switch's collision cone, metres (policies.brain.SWITCH_RADIUS_M)",
     )
+    parser.add_argument(
+        "--guard", choices=("on", "off"), default="on", help="the brake guard (policies.guard) on every command"
+    )
     parser.add_argument("--json", default=None, help="write every run's metrics and the summaries here")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -162,6 +166,7 @@ def main(argv: list[str] | None = None) -> int:
         lookahead_w=args.lookahead_w,
         naive_switch=args.switch == "naive",
         heuristic=dataclasses.replace(SWITCH_HEURISTIC, vehicle_radius_m=args.switch_radius),
+        guard=GuardConfig() if args.guard == "on" else None,
     )
     try:
         summaries, records = evaluate_worlds(

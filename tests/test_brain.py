@@ -11,6 +11,7 @@ import pytest
 from flight.reference import Reference
 from perception.cloud import Cloud
 from policies.brain import Brain, BrainConfig, Observation, VelocityResponse
+from policies.guard import GuardConfig, free_distance, speed_bound
 from policies.observations import ObservationConfig
 from tests.policy_standins import standin_policies
 
@@ -95,6 +96,25 @@ def test_obstacle_ahead_hands_over_to_cva_which_keeps_control_until_the_lookahea
         )
     )
     assert d.acting == "trt"
+
+
+def test_the_brake_guard_brakes_a_vehicle_too_fast_for_the_wall_ahead(policies):
+    # 1.4 m/s north with a wall 0.9 m ahead: more than the vehicle can stop from (policies.guard).
+    fast = obs(velocity=(1.4, 0.0, 0.0), points=wall(0.9))
+    guarded = make_brain(policies).step(fast)
+    free = make_brain(policies, guard=None).step(fast)
+    assert guarded.acting == free.acting == "cva"
+    assert guarded.guarded and not free.guarded
+    # pi_cva's sidestep east is kept; northwards the vehicle is commanded below the bound, to brake.
+    # (The bound of the raw wall: the Brain sees its voxel centroids, within a voxel of it.)
+    g = GuardConfig()
+    bound = speed_bound(free_distance(wall(0.9).astype(float), np.array([1.0, 0, 0]), g.radius_m), g)
+    assert guarded.velocity_ned[1] == pytest.approx(free.velocity_ned[1])
+    assert guarded.velocity_ned[0] == pytest.approx(free.velocity_ned[0] - (1.4 - bound), abs=0.05)
+    assert guarded.velocity_ned[0] < 0.0
+    # Slow, the same wall changes nothing.
+    slow = obs(velocity=(0.3, 0.0, 0.0), points=wall(0.9))
+    assert not make_brain(policies).step(slow).guarded
 
 
 def test_same_inputs_same_decisions(policies):

@@ -1,0 +1,100 @@
+"""The brake guard (policies.guard): bounds on hand-built clouds, and the guard inside the decision core."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from policies.guard import GuardConfig, free_distance, guard_command, speed_bound
+
+CFG = GuardConfig()
+
+
+def wall_ahead(distance_m: float, half_width_m: float = 1.0) -> np.ndarray:
+    """A wall of points across the north axis at `distance_m`, 5 cm apart, at the vehicle's altitude."""
+    east = np.arange(-half_width_m, half_width_m + 1e-9, 0.05)
+    return np.column_stack([np.full_like(east, distance_m), east, np.zeros_like(east)])
+
+
+def test_free_distance_of_a_point_dead_ahead_is_its_range_minus_the_radius():
+    points = np.array([[2.0, 0.0, 0.0]])
+    assert free_distance(points, np.array([1.0, 0.0, 0.0]), 0.3) == pytest.approx(1.7)
+
+
+def test_points_beside_or_behind_are_not_on_the_path():
+    points = np.array([[0.0, 0.28, 0.0], [-1.0, 0.0, 0.0], [2.0, 0.5, 0.0]])
+    assert free_distance(points, np.array([1.0, 0.0, 0.0]), 0.3) == math.inf
+
+
+def test_a_point_off_the_axis_is_touched_earlier_than_its_along_track_distance():
+    # Lateral offset 0.18 m: the sphere of 0.3 m touches it 0.24 m before the point's along-track distance.
+    d = free_distance(np.array([[1.0, 0.18, 0.0]]), np.array([1.0, 0.0, 0.0]), 0.3)
+    assert d == pytest.approx(1.0 - math.sqrt(0.3**2 - 0.18**2))
+
+
+def test_speed_bound_stops_within_the_free_distance():
+    for free_m in (0.2, 0.5, 1.0, 2.0):
+        v = speed_bound(free_m, CFG)
+        stop_m = v * CFG.reaction_s + v * v / (2 * CFG.brake_mps2)
+        assert stop_m == pytest.approx(max(free_m - CFG.margin_m, 0.0))
+    assert speed_bound(CFG.margin_m / 2, CFG) == 0.0
+    assert speed_bound(math.inf, CFG) == math.inf
+
+
+def test_fast_towards_a_wall_the_command_comes_down_to_the_bound():
+    command = np.array([1.5, 0.0, 0.0])
+    out, changed = guard_command(command, command, wall_ahead(1.0), CFG)
+    assert changed
+    bound = speed_bound(1.0 - CFG.radius_m, CFG)
+    assert out[0] < bound  # the vehicle flies the full 1.5 m/s: commanded below the bound, to brake harder
+    assert out[0] == pytest.approx(bound - (1.5 - bound))
+    assert out[1] == pytest.approx(0.0) and out[2] == pytest.approx(0.0)
+
+
+def test_slow_enough_or_nothing_ahead_passes_untouched():
+    slow = np.array([0.3, 0.0, 0.0])
+    out, changed = guard_command(slow, slow, wall_ahead(2.0), CFG)
+    assert not changed and np.array_equal(out, slow)
+    fast = np.array([1.5, 0.0, 0.0])
+    out, changed = guard_command(fast, fast, np.zeros((0, 3)), CFG)
+    assert not changed and np.array_equal(out, fast)
+    behind = -wall_ahead(0.6)
+    out, changed = guard_command(fast, fast, behind, CFG)
+    assert not changed and np.array_equal(out, fast)
+
+
+def test_sliding_along_a_wall_is_allowed_and_only_the_component_into_it_is_cut():
+    # A wall along the north axis, 0.4 m to the east: flying north along it is free.
+    north = np.arange(-2.0, 2.0, 0.05)
+    wall = np.column_stack([north, np.full_like(north, 0.4), np.zeros_like(north)])
+    along = np.array([1.5, 0.0, 0.0])
+    out, changed = guard_command(along, along, wall, CFG)
+    assert not changed and np.array_equal(out, along)
+    # A command into the wall's direction keeps its component along the wall.
+    into = np.array([1.0, 1.0, 0.0])
+    out, changed = guard_command(into, along, np.array([[0.8, 0.8, 0.0]]), CFG)
+    assert changed
+    e = into / np.linalg.norm(into)
+    assert np.linalg.norm(out) < np.linalg.norm(into)
+    assert out @ e == pytest.approx(speed_bound(free_distance(np.array([[0.8, 0.8, 0.0]]), e, CFG.radius_m), CFG))
+
+
+def test_a_lagging_vehicle_is_braked_even_when_the_command_turns_away():
+    # The vehicle still flies 1.4 m/s at a wall 0.8 m ahead; the policy already commands a turn to the east.
+    velocity = np.array([1.4, 0.0, 0.0])
+    command = np.array([0.6, 1.0, 0.0])
+    out, changed = guard_command(command, velocity, wall_ahead(0.8, half_width_m=0.3), CFG)
+    assert changed
+    assert out[0] < 0.6  # its northward component is lowered
+    assert out[1] == pytest.approx(1.0)  # the turn is kept
+
+
+def test_guard_config_refuses_nonsense():
+    with pytest.raises(ValueError, match="radius_m"):
+        GuardConfig(radius_m=0.0)
+    with pytest.raises(ValueError, match="reaction_s"):
+        GuardConfig(reaction_s=-0.1)
+    with pytest.raises(ValueError, match="brake_mps2"):
+        GuardConfig(brake_mps2=float("nan"))
