@@ -23,7 +23,12 @@ One tick, in order:
    and slower than 0.2 m/s, as the bench's episodes fly it: that instant starts the reference clock),
    track (`Brain.step` on the latest telemetry and the latest complete cloud; a cloud older than 0.3 s
    makes the Brain itself hold, and its zero velocity is what is sent), hold at the goal (a position
-   setpoint at the last reference point for `goal_hold_s` once within the goal radius);
+   setpoint at the last reference point for `goal_hold_s` once within the goal radius), then the landing
+   check (flight.landing: the LiDAR never sees straight down, so what stands under the goal is known
+   only from the clouds seen on the way in, which the loop keeps from the time the goal is in reach):
+   land on the goal when its column is clear, else move to the nearest clear spot seen beside it
+   (phase "relocate") and land there, else end with "landing_blocked" (the flight process holds and
+   does not land);
 7. the tick is logged, and the stall watchdog is told that it completed.
 
 The Observation's time is the vehicle's boot clock now (flight.link.VehicleClock, from the stamps of
@@ -52,7 +57,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from mavsdk.plugins.telemetry import FlightMode
 
+from flight.landing import LandingMap
 from flight.mission import Mission
+from perception.level import preprocess
 from policies.brain import Brain, Decision, Observation
 
 CONTROL_PERIOD_S = 0.04  # DESIGN.md: 25 Hz
@@ -60,6 +67,7 @@ ARRIVAL_DISTANCE_M = 0.15  # the climb is done within this of the start ... (as 
 ARRIVAL_SPEED_MPS = 0.2  # ... and slower than this
 CLIMB_LIMIT_S = 30.0  # the climb gives up after this plus 2 s per metre from the arming point to the start
 VERTICAL_FIRST_M = 0.3  # a start further than this sideways from the arming point: climb first, then go there
+RELOCATE_LIMIT_S = 10.0  # the move to a landing spot beside the goal gives up after this plus 2 s per metre
 
 
 @dataclass(frozen=True)
@@ -262,6 +270,11 @@ class FlightLoop:
         self.lateness_s: list[float] = []
         self.periods_s: list[float] = []
         self.first_track_setpoint_s: float | None = None
+        # What the LiDAR saw around the goal, for the landing check (the ground: the arming point's z).
+        self.landing = LandingMap(self.goal_ned, float(self._arm_position[2]))
+        self._landing_scan_id: int | None = None
+        self._landing_spot: np.ndarray | None = None
+        self._relocate_until_s: float | None = None
 
     # ---- the stall watchdog's action (its own thread) -----------------------------------------------
 
@@ -385,11 +398,33 @@ class FlightLoop:
                 )
             return None
 
+        if self.phase != "climb":
+            self._remember(obs)
+
         if self.phase == "hold_goal":
             link.set_position_ned(self.goal_ned, self.yaw_rad)
             self._log(timing, obs, None, _position_command(self.goal_ned, self.yaw_rad), brain=None)
             if now >= self._goal_hold_until_s:
-                return Outcome("goal", f"reached the goal of {self.mission.name} and held it {limits.goal_hold_s:g} s")
+                return self._choose_landing(position, now)
+            return None
+
+        if self.phase == "relocate":
+            spot = self._landing_spot
+            link.set_position_ned(spot, self.yaw_rad)
+            self._log(timing, obs, None, _position_command(spot, self.yaw_rad), brain=None)
+            if (
+                not stale
+                and float(np.linalg.norm(position - spot)) < ARRIVAL_DISTANCE_M
+                and float(np.linalg.norm(velocity)) < ARRIVAL_SPEED_MPS
+            ):
+                beside_m = float(np.linalg.norm((spot - self.goal_ned)[:2]))
+                return Outcome(
+                    "goal",
+                    f"reached the goal of {self.mission.name}; landing {beside_m:.2f} m beside it, clear of the "
+                    "obstacle under it",
+                )
+            if now > self._relocate_until_s:
+                return Outcome("landing_blocked", "the landing spot beside the goal was not reached in time")
             return None
 
         # Track.
@@ -418,6 +453,42 @@ class FlightLoop:
         if reference_time_s > self.mission.timeout_s:
             return Outcome("timeout", f"the goal was not reached within the mission's {self.mission.timeout_s:g} s")
         self._debug_stall(reference_time_s)
+        return None
+
+    def _remember(self, obs: Observation) -> None:
+        """Add a new cloud to the landing map once the goal is within the sensor's reach."""
+        cloud = obs.cloud
+        if cloud is None or cloud.scan_id == self._landing_scan_id or not self.landing.near_enough(obs.position_ned):
+            return
+        self._landing_scan_id = cloud.scan_id
+        try:
+            level = preprocess(cloud, obs.quaternion_wxyz, obs.velocity_ned, obs.t_s, self.brain.config.level)
+        except ValueError:  # a malformed cloud or state: the Brain holds on it; nothing to remember
+            return
+        self.landing.add(level.points, obs.position_ned)
+
+    def _choose_landing(self, position: np.ndarray, now: float) -> Outcome | None:
+        """At the end of the goal hold: land on the goal, move beside it, or refuse to land."""
+        choice = self.landing.choose(float(position[2]))
+        spot = None if choice.spot_ned is None else [float(x) for x in choice.spot_ned]
+        self.log.log_event(
+            "landing_check",
+            spot_ned=spot,
+            reason=choice.reason,
+            blocking_voxels=choice.blocking_voxels,
+            voxels=self.landing.voxels,
+            clouds=self.landing.clouds_added,
+        )
+        if choice.spot_ned is None:
+            return Outcome("landing_blocked", f"not landing: {choice.reason}; holding, the vehicle is the pilot's")
+        if choice.blocking_voxels == 0:
+            return Outcome("goal", f"reached the goal of {self.mission.name} and held it {self.limits.goal_hold_s:g} s")
+        print(f"flight: {choice.reason}", file=sys.stderr, flush=True)
+        self.phase = "relocate"
+        self._landing_spot = choice.spot_ned.copy()
+        distance_m = float(np.linalg.norm((choice.spot_ned - self.goal_ned)[:2]))
+        self._relocate_until_s = now + RELOCATE_LIMIT_S + 2.0 * distance_m
+        self.log.log_event("phase", phase="relocate", target_ned=spot)
         return None
 
     def _observation(self, t_s: float) -> Observation:

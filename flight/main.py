@@ -16,8 +16,10 @@ The sequence:
 3. Arm; set a position setpoint at the mission's start (offboard needs a setpoint before it starts, as
    PX4 requires); start OFFBOARD and wait until the vehicle reports it.
 4. The loop (flight/loop.py): climb to the start, track with the Brain until within the goal radius,
-   hold the goal 1 s. The watchdogs are there.
-5. Land and wait until the vehicle is on the ground and disarmed: exit status 0. A mission timeout also
+   hold the goal 1 s, check what stands under it (flight/landing.py) and, if something does, move to a
+   clear spot beside it. The watchdogs are there.
+5. Land and wait until the vehicle is on the ground and disarmed: exit status 0. No clear spot to land
+   on: hold (HOLD mode, no landing) and exit 1, leaving the vehicle to the pilot. A mission timeout also
    lands, with status 1. The vehicle leaving OFFBOARD (the pilot, a failsafe) and a lost link end with
    status 1 and no further command. SIGINT or SIGTERM: hold, land, exit 1 (a second signal exits at
    once, leaving the vehicle in LAND).
@@ -462,6 +464,15 @@ class Flight:
             self.warn(f"failed: {outcome.message}", outcome=kind)
             return EXIT_FAILED
         zero = np.zeros(3)
+        if kind == "landing_blocked":  # hold rather than descend onto what stands below
+            self.warn(outcome.message, outcome=kind)
+            try:
+                await link.hold()
+                link.cut_setpoint_stream(kind)
+                self.say("hold commanded; not landing")
+            except LinkError as exc:
+                self.warn(f"hold refused ({exc}); the vehicle holds its last position setpoint in OFFBOARD")
+            return EXIT_FAILED
         try:
             if kind in ("interrupted", "stalled_no_failsafe"):
                 self.warn(outcome.message, outcome=kind)
