@@ -109,10 +109,15 @@ def encode_nearest_range(points_level: np.ndarray, config: EncodingConfig | None
     A minimum over each cell: the result depends only on the set of points, not their order or count.
     """
     config = config or EncodingConfig()
-    points = _finite_rows(points_level)
-    north, east, down = points[:, 0], points[:, 1], points[:, 2]
-    horizontal_m = np.sqrt(north * north + east * east)
-    range_m = np.sqrt(north * north + east * east + down * down)
+    # Rows of coordinates (3, M), and in-place updates where they can be: both only for speed (as in
+    # perception.level); every value goes through the operations of the plain expressions in the comments.
+    north, east, down = _finite_coordinates(points_level)
+    planar = north * north
+    planar += east * east
+    range_m = down * down
+    range_m += planar
+    np.sqrt(range_m, out=range_m)  # range_m = np.sqrt(north * north + east * east + down * down)
+    horizontal_m = np.sqrt(planar, out=planar)  # horizontal_m = np.sqrt(north * north + east * east)
     azimuth_rad = np.arctan2(east, north)
     elevation_rad = np.arctan2(-down, horizontal_m)
 
@@ -120,16 +125,30 @@ def encode_nearest_range(points_level: np.ndarray, config: EncodingConfig | None
     azimuth_width_rad = 2.0 * math.pi / config.n_azimuth_bins
     elevation_height_rad = (config.elevation_max_rad - config.elevation_min_rad) / config.n_elevation_bins
     # atan2 gives (-pi, pi]; azimuth +pi is the same direction as -pi, so it folds into cell 0.
-    azimuth_bin = np.floor((azimuth_rad[keep] + math.pi) / azimuth_width_rad).astype(np.int64) % config.n_azimuth_bins
-    elevation_bin = np.clip(
-        np.floor((elevation_rad[keep] - config.elevation_min_rad) / elevation_height_rad).astype(np.int64),
-        0,
-        config.n_elevation_bins - 1,
-    )
-    normalised = np.minimum(range_m[keep] / config.max_range_m, 1.0)
+    # azimuth_bin = np.floor((azimuth_rad + math.pi) / azimuth_width_rad).astype(np.int64) % n_azimuth_bins
+    azimuth_rad = np.compress(keep, azimuth_rad)
+    azimuth_rad += math.pi
+    azimuth_rad /= azimuth_width_rad
+    azimuth_bin = np.floor(azimuth_rad, out=azimuth_rad).astype(np.int64)
+    if azimuth_bin.shape[0] and not (0 <= azimuth_bin.min() and azimuth_bin.max() < config.n_azimuth_bins):
+        azimuth_bin %= config.n_azimuth_bins  # an integer division per point: only when some bin needs it
+    # elevation_bin = np.clip(np.floor((elevation_rad - elevation_min_rad) / elevation_height_rad)
+    #     .astype(np.int64), 0, n_elevation_bins - 1)
+    elevation_rad = np.compress(keep, elevation_rad)
+    elevation_rad -= config.elevation_min_rad
+    elevation_rad /= elevation_height_rad
+    elevation_bin = np.floor(elevation_rad, out=elevation_rad).astype(np.int64)
+    np.clip(elevation_bin, 0, config.n_elevation_bins - 1, out=elevation_bin)
+    # normalised = np.minimum(range_m / max_range_m, 1.0)
+    normalised = np.compress(keep, range_m)
+    normalised /= config.max_range_m
+    np.minimum(normalised, 1.0, out=normalised)
 
+    cell = elevation_bin
+    cell *= config.n_azimuth_bins
+    cell += azimuth_bin  # elevation_bin * n_azimuth_bins + azimuth_bin
     image = np.ones(config.size, dtype=np.float64)
-    np.minimum.at(image, elevation_bin * config.n_azimuth_bins + azimuth_bin, normalised)
+    np.minimum.at(image, cell, normalised)
     return image.reshape(config.shape).astype(np.float32)
 
 
@@ -157,9 +176,31 @@ def encode_raw_points(points_level: np.ndarray, n: int = 200) -> np.ndarray:
     return out
 
 
+def _finite_coordinates(points: np.ndarray) -> np.ndarray:
+    """`_finite_rows(points)` as rows of coordinates (3, M) float64, C-contiguous (cast and transposed in
+    one copy); ValueError if points is not (M, 3)."""
+    if not isinstance(points, np.ndarray):
+        points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (M, 3), got {points.shape}")
+    coordinates = np.ascontiguousarray(points.T, dtype=np.float64)
+    if np.isfinite(coordinates).all():
+        return coordinates
+    finite = np.isfinite(coordinates[0]) & np.isfinite(coordinates[1]) & np.isfinite(coordinates[2])
+    return np.compress(finite, coordinates, axis=1)
+
+
 def _finite_rows(points: np.ndarray) -> np.ndarray:
-    """points as (M, 3) float64 without its non-finite rows; ValueError if it is not (M, 3)."""
+    """points as (M, 3) float64 without its non-finite rows; ValueError if it is not (M, 3).
+
+    Usually every row is finite (`preprocess` drops the others), and then the points come back as they
+    are. Otherwise the row mask goes column by column and np.compress gathers the rows: both several
+    times faster than `points[np.all(np.isfinite(points), axis=1)]`, with the same rows in the same order.
+    """
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"points must have shape (M, 3), got {points.shape}")
-    return points[np.all(np.isfinite(points), axis=1)]
+    if np.isfinite(points).all():
+        return points
+    finite = np.isfinite(points[:, 0]) & np.isfinite(points[:, 1]) & np.isfinite(points[:, 2])
+    return np.compress(finite, points, axis=0)

@@ -144,10 +144,10 @@ def obstacle_regions(points_level: np.ndarray, config: HeuristicConfig | None = 
     an empty tuple when no point is within the trigger range and the vertical band.
     """
     config = config or HeuristicConfig()
-    points = np.asarray(points_level, dtype=np.float64)
+    points = _as_array(points_level)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"obstacle_regions: points_level must have shape (M, 3), got {points.shape}")
-    occupied = _occupancy(points[np.all(np.isfinite(points), axis=1)][None], config)[0]
+    occupied = _occupancy(_finite_coordinates(points)[:, None, :], config)[0]
     return _runs(occupied, _TWO_PI / config.n_azimuth_bins)
 
 
@@ -162,23 +162,25 @@ def blocked_along(
     computed for all K at once (the switch's look-ahead rollout). Non-finite points are ignored.
     """
     config = config or HeuristicConfig()
-    points = np.asarray(points_level, dtype=np.float64)
+    points = _as_array(points_level)
     offsets = np.asarray(offsets_ned, dtype=np.float64).reshape(-1, 3)
     velocities = np.asarray(velocities_ned, dtype=np.float64).reshape(-1, 3)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"blocked_along: points_level must have shape (M, 3), got {points.shape}")
     if offsets.shape != velocities.shape or not (np.all(np.isfinite(offsets)) and np.all(np.isfinite(velocities))):
         raise ValueError("blocked_along: offsets_ned and velocities_ned must be finite and of the same shape (K, 3)")
-    if not np.isfinite(points).all():
-        points = points[np.all(np.isfinite(points), axis=1)]
+    coordinates = _finite_coordinates(points)
     out = np.zeros(len(offsets), dtype=bool)
-    if points.shape[0] == 0 or offsets.shape[0] == 0:
+    if coordinates.shape[1] == 0 or offsets.shape[0] == 0:
         return out
     # A cheap cut before the K x M pass: a point outside the states' bounding box, grown by the trigger
     # range horizontally and the band vertically, is out of every state's reach.
     grow = np.array([config.trigger_range_m, config.trigger_range_m, config.vertical_band_m])
     low, high = offsets.min(axis=0) - grow, offsets.max(axis=0) + grow
-    points = points[np.all((points >= low) & (points <= high), axis=1)]
+    inside = (coordinates[0] >= low[0]) & (coordinates[0] <= high[0])
+    for axis in (1, 2):
+        inside &= (coordinates[axis] >= low[axis]) & (coordinates[axis] <= high[axis])
+    coordinates = np.compress(inside, coordinates, axis=1)
     n = config.n_azimuth_bins
     bin_width_rad = _TWO_PI / n
     # Per state: the heading's bin j, and whether the heading lies on its lower or upper edge (then a
@@ -197,9 +199,9 @@ def blocked_along(
         ],
         axis=1,
     )
-    if not moving.any() or points.shape[0] == 0:
+    if not moving.any() or coordinates.shape[1] == 0:
         return out
-    set_index, first, last, whole = _cone_spans(points[None, :, :] - offsets[:, None, :], config)
+    set_index, first, last, whole = _cone_spans(coordinates[:, None, :] - offsets.T[:, :, None], config)
     # Bin b is in span [first, last] (fewer than n bins, any wrap) when (b - first) mod n <= last - first.
     covered = whole[:, None] | ((candidates[set_index] - first[:, None]) % n <= (last - first)[:, None])
     # The candidate bins of each state that some cone covers: a count per (state, candidate).
@@ -208,15 +210,37 @@ def blocked_along(
     return moving & np.any(occupied & on_edge, axis=1)
 
 
-def _cone_spans(points: np.ndarray, config: HeuristicConfig) -> tuple[np.ndarray, ...]:
-    """The collision cones of K finite point sets (K, M, 3) in the level frame, as spans of azimuth bins:
-    (set_index, first, last, whole), one entry per point within the trigger range and the vertical band.
-    A cone occupies bins first .. last modulo n (first >= -n, last < 2n); `whole` marks a cone as wide
-    as the circle (the point within vehicle_radius_m)."""
-    k_sets = points.shape[0]
+def _as_array(points_level: ArrayLike) -> np.ndarray:
+    """points_level as an array: a list becomes float64 here, an array is cast by `_finite_coordinates`."""
+    return points_level if isinstance(points_level, np.ndarray) else np.asarray(points_level, dtype=np.float64)
+
+
+def _finite_coordinates(points: np.ndarray) -> np.ndarray:
+    """The finite rows of points (M, 3), cast to float64, as rows of coordinates (3, M'), C-contiguous.
+
+    Rows of coordinates only for speed: numpy's elementwise loops run along the last axis, which has 3
+    elements in an (M, 3) array (the values are the same either way). The cast and the transpose are one
+    copy; the row mask goes column by column and np.compress gathers: both several times faster than
+    `points[np.all(np.isfinite(points), axis=1)]`, with the same rows in the same order.
+    """
+    coordinates = np.ascontiguousarray(points.T, dtype=np.float64)
+    if np.isfinite(coordinates).all():
+        return coordinates
+    finite = np.isfinite(coordinates[0]) & np.isfinite(coordinates[1]) & np.isfinite(coordinates[2])
+    return np.compress(finite, coordinates, axis=1)
+
+
+def _cone_spans(coordinates: np.ndarray, config: HeuristicConfig) -> tuple[np.ndarray, ...]:
+    """The collision cones of K finite point sets in the level frame, given as coordinates (3, K, M) (north,
+    east, down), as spans of azimuth bins: (set_index, first, last, whole), one entry per point within
+    the trigger range and the vertical band. A cone occupies bins first .. last modulo n (first >= -n,
+    last < 2n); `whole` marks a cone as wide as the circle (the point within vehicle_radius_m)."""
+    k_sets = coordinates.shape[1]
     n = config.n_azimuth_bins
-    north, east, down = points[..., 0], points[..., 1], points[..., 2]
-    horizontal_m = np.sqrt(north * north + east * east)
+    north, east, down = coordinates
+    horizontal_m = north * north
+    horizontal_m += east * east
+    np.sqrt(horizontal_m, out=horizontal_m)  # horizontal_m = np.sqrt(north * north + east * east)
     near = (
         (horizontal_m <= config.trigger_range_m)
         & (np.abs(down) <= config.vertical_band_m)
@@ -240,12 +264,12 @@ def _cone_spans(points: np.ndarray, config: HeuristicConfig) -> tuple[np.ndarray
     return set_index, first, last, last - first + 1 >= n
 
 
-def _occupancy(points: np.ndarray, config: HeuristicConfig) -> np.ndarray:
-    """The occupied azimuth bins (K, n) of K finite point sets (K, M, 3) in the level frame."""
-    k_sets = points.shape[0]
+def _occupancy(coordinates: np.ndarray, config: HeuristicConfig) -> np.ndarray:
+    """The occupied azimuth bins (K, n) of K finite point sets, coordinates (3, K, M), in the level frame."""
+    k_sets = coordinates.shape[1]
     n = config.n_azimuth_bins
     occupied = np.zeros((k_sets, n), dtype=bool)
-    set_index, first, last, whole = _cone_spans(points, config)
+    set_index, first, last, whole = _cone_spans(coordinates, config)
     if set_index.shape[0] == 0:
         return occupied
     if np.any(whole):  # a cone as wide as the circle: every bin of that set

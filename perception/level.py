@@ -10,6 +10,7 @@ however many times a point is repeated in the scan.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,8 @@ _QUANTUM_M = 1e-4
 _AXIS_BITS = 21
 _AXIS_OFFSET = 1 << (_AXIS_BITS - 1)
 _MAX_RANGE_LIMIT_M = (_AXIS_OFFSET - 1) * _QUANTUM_M
+# The voxel filter sums the three residuals of its points in one int64, in fields of this many bits.
+_SUM_FIELD_BITS = 21
 
 
 @dataclass(frozen=True)
@@ -149,23 +152,27 @@ def preprocess(
 
     raw_count = int(points_sensor.shape[0])
     if not np.isfinite(points_sensor).all():  # the row mask only when there is something to drop
-        points_sensor = points_sensor[np.all(np.isfinite(points_sensor), axis=1)]
-    points_sensor = points_sensor.astype(np.float64)
+        points_sensor = np.compress(_finite_row_mask(points_sensor), points_sensor, axis=0)
     dropped_nonfinite = raw_count - int(points_sensor.shape[0])
 
     a, b = sensor_to_level_transform(quaternion, velocity, age_s, mount_translation, mount_quaternion)
-    points_level = _apply_affine_rowwise(a, b, points_sensor)
+    # From here on the points are rows of coordinates (3, N): see the note above `_voxel_downsample_rows`.
+    coordinates = _apply_affine_rowwise(a, b, np.ascontiguousarray(points_sensor.T, dtype=np.float64))
+    in_range = _range_within(coordinates, config.min_range_m, config.max_range_m)
+    coordinates = np.compress(in_range, coordinates, axis=1)  # as a boolean index, several times faster
+    in_range_count = int(coordinates.shape[1])
 
-    # Elementwise, like the transform: each row's range must not depend on where the row sits.
-    range_m = np.sqrt(points_level[:, 0] ** 2 + points_level[:, 1] ** 2 + points_level[:, 2] ** 2)
-    in_range = (range_m >= config.min_range_m) & (range_m <= config.max_range_m)
-    points_level = points_level[in_range]
-
+    # The crop leaves only finite coordinates within max_range_m (|x| <= range holds in floating point
+    # too), so the voxel filter's own checks would always pass.
+    if in_range_count == 0:
+        points = np.zeros((0, 3), dtype=np.float32)
+    else:
+        points = _voxel_downsample_rows(coordinates, config.voxel_size_m)
     return LevelCloud(
-        points=voxel_downsample(points_level, config.voxel_size_m),
+        points=points,
         raw_count=raw_count,
         dropped_nonfinite=dropped_nonfinite,
-        in_range_count=int(points_level.shape[0]),
+        in_range_count=in_range_count,
         age_s=age_s,
     )
 
@@ -190,39 +197,60 @@ def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
         raise ValueError(
             f"voxel_downsample: points must be finite and within +-{_MAX_RANGE_LIMIT_M:.1f} m of the origin"
         )
-    # On integers, -0.0 and 0.0 are the same point.
-    quantised = np.rint(points * (1.0 / _QUANTUM_M)).astype(np.int64)
+    return _voxel_downsample_rows(np.ascontiguousarray(points.T), voxel_size_m)
+
+
+# How the code below is written, and why. It works on rows of coordinates (3, N) rather than on (N, 3)
+# arrays: numpy's elementwise loops run along the last axis, which has 3 elements in an (N, 3) array,
+# and a loop that short costs several times more per element. And it updates arrays in place where it
+# can: a scan's temporaries are hundreds of kB each, the allocator may hand freed blocks of that size
+# back to the system, and then every fresh one costs page faults (about 1 us per 4 kB page here), often
+# more than the arithmetic on it. Neither changes a bit: every element goes through the same operations,
+# in the same order, as in the plain expressions quoted in the comments.
+
+
+def _voxel_downsample_rows(coordinates: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """`voxel_downsample` of N >= 1 points given as rows of coordinates (3, N) float64, already checked
+    to be finite and within range; coordinates is not modified. Returns (M, 3) float32, C-contiguous."""
     voxel_quanta = round(voxel_size_m / _QUANTUM_M)
-    voxels = np.floor_divide(quantised, voxel_quanta)
-    residual = quantised - voxels * voxel_quanta  # in [0, voxel_quanta)
     residual_bits = max(1, int(voxel_quanta - 1).bit_length())
     voxel_bits = (63 - 3 * residual_bits) // 3
-    if 3 * residual_bits <= 33 and np.abs(voxels).max() < (1 << (voxel_bits - 1)) - 1:
+    keys = _voxel_keys(coordinates, voxel_quanta, voxel_bits, residual_bits) if 3 * residual_bits <= 33 else None
+    if keys is not None:
         # One sort of one key per point: the voxel index in the high bits, the point's offset in its
         # voxel in the low ones. Sorted keys group the voxels in index order and put equal points side
         # by side, so that duplicates drop out of the same pass. (A LiDAR's few metres always fit.)
-        keys = np.sort(_pack_bits(voxels + (1 << (voxel_bits - 1)), voxel_bits, residual, residual_bits))
-        keys = keys[_first_of_runs(keys)]
+        keys.sort()
+        distinct = _first_of_runs(keys)
+        if not distinct.all():  # a LiDAR scan seldom repeats a point: copy only when it does
+            keys = keys[distinct]
         voxel_keys = keys >> (3 * residual_bits)
         starts = np.flatnonzero(_first_of_runs(voxel_keys))
         count = np.diff(np.append(starts, voxel_keys.shape[0]))
+        voxel_keys = voxel_keys[starts]  # one per voxel
         # A voxel's points are voxel * voxel_quanta + residual: their integer sum is count * voxel *
         # voxel_quanta plus the residuals' sum, so only the residuals are unpacked for every point.
-        r_mask = (1 << residual_bits) - 1
-        residuals = (keys[:, None] >> (residual_bits * np.arange(2, -1, -1))) & r_mask
-        v_mask = (1 << voxel_bits) - 1
-        voxel_index = ((voxel_keys[starts][:, None] >> (voxel_bits * np.arange(2, -1, -1))) & v_mask) - (
-            1 << (voxel_bits - 1)
-        )
-        total = count[:, None] * voxel_index * voxel_quanta + np.add.reduceat(residuals, starts, axis=0)
-        return (total / count[:, None] * _QUANTUM_M).astype(np.float32)
-    else:
-        # Far points: sort and compare neighbours rather than np.unique (the same, several times faster).
-        point_keys = np.sort(_pack(quantised))
-        quantised = _unpack(point_keys[_first_of_runs(point_keys)])
-        voxel_keys = _pack(np.floor_divide(quantised, voxel_quanta))
-        order = np.argsort(voxel_keys, kind="stable")
-        voxel_keys, quantised = voxel_keys[order], quantised[order]
+        count_float = count.astype(np.float64)  # what total / count converts count to, once
+        centroids = np.empty((starts.shape[0], 3), dtype=np.float32)
+        for axis, residual_sum in enumerate(_residual_sums(keys, starts, count, residual_bits)):
+            field = 2 - axis  # x, y, z: from the highest field of a key down
+            total = voxel_keys >> (voxel_bits * field)
+            total &= (1 << voxel_bits) - 1
+            total -= 1 << (voxel_bits - 1)  # now the voxel index
+            total *= count  # total = count * voxel_index * voxel_quanta + residual_sum: exact integers
+            total *= voxel_quanta
+            total += residual_sum
+            centroid = total / count_float
+            centroid *= _QUANTUM_M  # total / count * _QUANTUM_M in float64, then rounded to float32
+            centroids[:, axis] = centroid
+        return centroids
+    # Far points: sort and compare neighbours rather than np.unique (the same, several times faster).
+    quantised = np.rint(coordinates.T * (1.0 / _QUANTUM_M)).astype(np.int64)
+    point_keys = np.sort(_pack(quantised))
+    quantised = _unpack(point_keys[_first_of_runs(point_keys)])
+    voxel_keys = _pack(np.floor_divide(quantised, voxel_quanta))
+    order = np.argsort(voxel_keys, kind="stable")
+    voxel_keys, quantised = voxel_keys[order], quantised[order]
     starts = np.flatnonzero(_first_of_runs(voxel_keys))
     count = np.diff(np.append(starts, voxel_keys.shape[0]))
     # Integer sums: exact, so they cannot depend on the order the points are added in.
@@ -230,30 +258,105 @@ def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
     return centroid.astype(np.float32)
 
 
-def _apply_affine_rowwise(a: np.ndarray, b: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """A @ p + b for each row p of points (N, 3), with elementwise arithmetic.
+def _voxel_keys(coordinates: np.ndarray, voxel_quanta: int, voxel_bits: int, residual_bits: int) -> np.ndarray | None:
+    """One int64 key per point of coordinates (3, N): the voxel indices of x, y and z (voxel_bits each,
+    offset to be non-negative) above the point's residuals in its voxel (residual_bits each), x before y
+    before z in each, so that keys sort by voxel index, then by the point within its voxel. None when a
+    voxel index does not fit (|index| >= 2^(voxel_bits - 1) - 1). Built a row at a time, in int32 until
+    the key (quantised coordinates are within +-2^20, see _MAX_RANGE_LIMIT_M): half the memory traffic."""
+    voxel_offset = 1 << (voxel_bits - 1)
+    voxel_key = residual_key = None
+    for row in coordinates:
+        # On integers, -0.0 and 0.0 are the same point.
+        quantised = row * (1.0 / _QUANTUM_M)
+        np.rint(quantised, out=quantised)
+        quantised = quantised.astype(np.int32)
+        voxel = np.floor_divide(quantised, voxel_quanta)
+        if max(voxel.max(), -voxel.min()) >= voxel_offset - 1:
+            return None
+        residual = quantised
+        residual -= voxel * voxel_quanta  # quantised - voxel * voxel_quanta, in [0, voxel_quanta)
+        voxel += voxel_offset
+        if voxel_key is None:
+            voxel_key, residual_key = voxel.astype(np.int64), residual.astype(np.int64)
+        else:
+            voxel_key <<= voxel_bits
+            voxel_key |= voxel
+            residual_key <<= residual_bits
+            residual_key |= residual
+    voxel_key <<= 3 * residual_bits
+    voxel_key |= residual_key
+    return voxel_key
 
-    Not `points @ a.T`: a BLAS kernel may round a row differently depending on where it sits in the
-    array (blocked rows vs the tail), and then a permuted scan would not give the same bits.
+
+def _residual_sums(keys: np.ndarray, starts: np.ndarray, count: np.ndarray, residual_bits: int) -> Iterator[np.ndarray]:
+    """The sums of the x, y and z residuals, in this order, each (M,) int64, over each run of keys (N,)
+    that starts at starts (M,) and holds count (M,) keys; a key's residuals are its low 3 * residual_bits
+    bits. One axis at a time, so that only one such array is alive at once.
+
+    np.add.reduceat costs about as much per run as all the rest per key, so the three residuals are
+    summed in one pass when they can: each moved into its own 21-bit field of an int64, where the sum of
+    fewer than 2^(21 - residual_bits) residuals cannot carry into the next field. Exact integers either way.
     """
-    x, y, z = points[:, 0], points[:, 1], points[:, 2]
-    return np.stack([a[i, 0] * x + a[i, 1] * y + a[i, 2] * z + b[i] for i in range(3)], axis=1)
+    mask = (1 << residual_bits) - 1
+    if count.max() >= 1 << (_SUM_FIELD_BITS - residual_bits):  # a voxel too full: one axis at a time
+        for field in (2, 1, 0):
+            residual = keys >> (residual_bits * field)
+            residual &= mask
+            yield np.add.reduceat(residual, starts)
+        return
+    packed = keys & mask
+    for field in (1, 2):
+        part = keys & (mask << (residual_bits * field))
+        part <<= (_SUM_FIELD_BITS - residual_bits) * field
+        packed |= part
+    sums = np.add.reduceat(packed, starts)
+    del packed, part
+    for field in (2, 1, 0):
+        residual_sum = sums >> (_SUM_FIELD_BITS * field)
+        residual_sum &= (1 << _SUM_FIELD_BITS) - 1
+        yield residual_sum
+
+
+def _apply_affine_rowwise(a: np.ndarray, b: np.ndarray, coordinates: np.ndarray) -> np.ndarray:
+    """A @ p + b for each point p, the points given as rows of coordinates (3, N) float64; returns (3, N).
+
+    Elementwise arithmetic, not `a @ coordinates`: a BLAS kernel may round a point differently depending
+    on where it sits in the array (blocked columns vs the tail), and then a permuted scan would not give
+    the same bits.
+    """
+    x, y, z = coordinates
+    out = np.empty_like(coordinates)
+    term = np.empty_like(x)
+    for i, row in enumerate(out):
+        np.multiply(x, a[i, 0], out=row)  # row = a[i, 0] * x + a[i, 1] * y + a[i, 2] * z + b[i]
+        row += np.multiply(y, a[i, 1], out=term)
+        row += np.multiply(z, a[i, 2], out=term)
+        row += b[i]
+    return out
+
+
+def _range_within(coordinates: np.ndarray, min_range_m: float, max_range_m: float) -> np.ndarray:
+    """Whether each point of coordinates (3, N) has a range within [min_range_m, max_range_m]: (N,) bool.
+    Elementwise, like the transform: a point's range must not depend on where it sits in the array."""
+    x, y, z = coordinates
+    range_m = np.square(x)  # range_m = np.sqrt(x**2 + y**2 + z**2)
+    term = np.square(y)
+    range_m += term
+    range_m += np.square(z, out=term)
+    np.sqrt(range_m, out=range_m)
+    return (range_m >= min_range_m) & (range_m <= max_range_m)
+
+
+def _finite_row_mask(points: np.ndarray) -> np.ndarray:
+    """Which rows (N,) of points (N, 3) are finite; one column at a time, several times faster than
+    `np.isfinite(points).all(axis=1)`, whose reduction runs over the 3 elements of each row."""
+    return np.isfinite(points[:, 0]) & np.isfinite(points[:, 1]) & np.isfinite(points[:, 2])
 
 
 def _first_of_runs(sorted_keys: np.ndarray) -> np.ndarray:
     """A mask (N,) of the entries of a sorted array (N >= 1) that differ from their predecessor."""
     return np.concatenate(([True], sorted_keys[1:] != sorted_keys[:-1]))
-
-
-def _pack_bits(voxels: np.ndarray, voxel_bits: int, residual: np.ndarray, residual_bits: int) -> np.ndarray:
-    """One int64 key per point: non-negative voxel indices (N, 3) above residuals (N, 3), x before y
-    before z in each, so that keys sort by voxel index, then by the point within its voxel."""
-    key = voxels[:, 0]
-    for column in (voxels[:, 1], voxels[:, 2]):
-        key = (key << voxel_bits) | column
-    for column in (residual[:, 0], residual[:, 1], residual[:, 2]):
-        key = (key << residual_bits) | column
-    return key
 
 
 def _pack(index: np.ndarray) -> np.ndarray:

@@ -35,7 +35,7 @@ from perception.cloud import Cloud
 from perception.encoding import encode
 from perception.heuristic import HeuristicConfig, blocked_along, collision_heuristic
 from perception.level import LevelCloud, LevelConfig, preprocess
-from policies.guard import GuardConfig, guard_command
+from policies.guard import GuardConfig, GuardMemory, guard_command
 from policies.observations import (
     ObservationConfig,
     apply_action,
@@ -223,9 +223,10 @@ class Brain:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the last command and the last acting policy (a new flight)."""
+        """Forget the last command, the last acting policy and the guard's memory (a new flight)."""
         self._command = np.zeros(3)
         self._last: Acting = "hold"
+        self._guard_memory = GuardMemory(self.config.guard) if self.config.guard is not None else None
 
     @property
     def command_ned(self) -> np.ndarray:
@@ -265,8 +266,9 @@ class Brain:
             action = self.cva.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
         guarded = False
-        if cfg.guard is not None:
-            command, guarded = guard_command(command, velocity, points, cfg.guard)
+        if self._guard_memory is not None:
+            hidden = self._guard_memory.hidden(obs.cloud.scan_id, points, position)
+            command, guarded = guard_command(command, velocity, points, cfg.guard, hidden)
         self._command = command
         self._last = acting
         end = self._timer()
@@ -361,8 +363,9 @@ class SingleAgent:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the last command (a new flight)."""
+        """Forget the last command and the guard's memory (a new flight)."""
         self._command = np.zeros(3)
+        self._guard_memory = GuardMemory(self.config.guard) if self.config.guard is not None else None
 
     def step(self, obs: Observation) -> Decision:
         start = self._timer()
@@ -381,8 +384,9 @@ class SingleAgent:
         action = self.policy.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
         guarded = False
-        if cfg.guard is not None:
-            command, guarded = guard_command(command, velocity, level.points, cfg.guard)
+        if self._guard_memory is not None:
+            hidden = self._guard_memory.hidden(obs.cloud.scan_id, level.points, position)
+            command, guarded = guard_command(command, velocity, level.points, cfg.guard, hidden)
         self._command = command
         end = self._timer()
         timings = StepTimings(

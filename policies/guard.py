@@ -22,7 +22,12 @@ vehicle still faster than the bound (it lags its commands) is commanded that muc
 PX4's velocity loop, which brakes in proportion to the error, brakes harder. Only that component
 changes: a command to slide past an obstacle, or away from it, passes untouched.
 
-Pure: no clock, no I/O. It reads only the level-frame cloud the decision core has already perceived.
+The LiDAR sees 30 degrees above and below the horizon, so what is just below the vehicle (the top of
+a box it flies over) is out of its view: the guard would let it descend onto it. `GuardMemory` keeps
+the points below the vehicle from the last scans (in the world frame), and the guard reads those that
+have fallen out of view below the current scan's lower edge along with the current cloud.
+
+Pure: no clock, no I/O. It reads the level-frame clouds the decision core has already perceived.
 """
 
 from __future__ import annotations
@@ -41,7 +46,10 @@ class GuardConfig:
     the 0.25 m collision distance plus 5 cm. reaction_s: the time before the vehicle brakes once
     commanded to: PX4's dead time and part of its lag. brake_mps2: the deceleration then (MPC_ACC_HOR).
     margin_m: the distance the stop keeps from the free distance. reach_m: points further than this
-    are left out (at 1.5 m/s the bound needs about 1.2 m).
+    are left out (at 1.5 m/s the bound needs about 1.2 m). memory_scans: how many past scans the memory
+    of points below the vehicle keeps (1 s at the paper's 10 Hz); 0 keeps none. view_bottom_rad: the
+    current scan's lower edge: remembered points below it (as seen from the vehicle now) are added to
+    the cloud, with a few degrees of overlap below the LiDAR's -30 deg.
     """
 
     radius_m: float = 0.30
@@ -49,8 +57,12 @@ class GuardConfig:
     brake_mps2: float = 2.0
     margin_m: float = 0.1
     reach_m: float = 3.0
+    memory_scans: int = 10
+    view_bottom_rad: float = math.radians(-25.0)
 
     def __post_init__(self) -> None:
+        if self.memory_scans < 0:
+            raise ValueError(f"GuardConfig: memory_scans must be non-negative, got {self.memory_scans}")
         for name in ("radius_m", "brake_mps2", "reach_m"):
             value = getattr(self, name)
             if not (value > 0.0 and math.isfinite(value)):
@@ -86,25 +98,39 @@ def speed_bound(free_m: float, config: GuardConfig) -> float:
 
 
 def guard_command(
-    command_ned: np.ndarray, velocity_ned: np.ndarray, points_level: np.ndarray, config: GuardConfig
+    command_ned: np.ndarray,
+    velocity_ned: np.ndarray,
+    points_level: np.ndarray,
+    config: GuardConfig,
+    hidden_points: np.ndarray | None = None,
 ) -> tuple[np.ndarray, bool]:
     """The command (3,) m/s NED the vehicle may fly, and whether the guard changed it.
 
     command_ned: the policy's command, already clamped to the vehicle's limits. velocity_ned: the
-    measured velocity. points_level: the level-frame cloud (M, 3), metres (origin at the vehicle).
+    measured velocity. points_level: the level-frame cloud (M, 3), metres (origin at the vehicle);
+    hidden_points: remembered points out of its view, in the same frame (GuardMemory.hidden).
     The bound is applied along the command's direction, then along the velocity's (when either speed is
     above 5 cm/s); each only lowers the component along its direction, so the result is never faster
     than the command."""
     command = np.asarray(command_ned, dtype=float)
     velocity = np.asarray(velocity_ned, dtype=float)
-    points = np.asarray(points_level, dtype=float)
-    near = points[np.einsum("ij,ij->i", points, points) <= config.reach_m * config.reach_m]
+    speeds = [float(np.linalg.norm(command)), float(np.linalg.norm(velocity))]
+    if max(speeds) <= 0.05:
+        return command.copy(), False
+    # Only points within reach of the faster of the two speeds can bind: a point at range r is at least
+    # r - 2 radius_m away along any direction it is on, and the bound exceeds the speed s from
+    # margin_m + s * reaction_s + s^2 / (2 brake_mps2) on. Leaving the others out changes no result.
+    s = max(speeds)
+    reach_m = 2.0 * config.radius_m + config.margin_m + s * config.reaction_s + s * s / (2.0 * config.brake_mps2)
+    reach_m = min(reach_m, config.reach_m)
+    near = _within(points_level, reach_m)
+    if hidden_points is not None and hidden_points.shape[0]:
+        near = np.concatenate([near, _within(hidden_points, reach_m)])
     if near.shape[0] == 0:
         return command.copy(), False
     out = command.copy()
     changed = False
-    for vector in (command, velocity):
-        speed = float(np.linalg.norm(vector))
+    for vector, speed in zip((command, velocity), speeds, strict=True):
         if speed <= 0.05:
             continue
         e = vector / speed
@@ -114,3 +140,45 @@ def guard_command(
             out = out - excess * e
             changed = True
     return out, changed
+
+
+def _within(points: np.ndarray, reach_m: float) -> np.ndarray:
+    """The points (M, 3) within reach_m of the origin, as float64. The cut is made in the points' own
+    precision (float32 clouds) with a centimetre to spare, so that no point within reach is lost."""
+    points = np.asarray(points)
+    cut = (reach_m + 0.01) ** 2
+    return points[np.einsum("ij,ij->i", points, points) <= cut].astype(np.float64)
+
+
+class GuardMemory:
+    """The points below the vehicle from the last `memory_scans` scans, in the world frame (NED).
+
+    `hidden` gives the remembered points that lie below the current scan's view
+    (config.view_bottom_rad) within reach, relative to the vehicle now. A scan is remembered once (by
+    its scan_id); a new GuardMemory is a new flight."""
+
+    def __init__(self, config: GuardConfig):
+        self.config = config
+        self._scans: list[np.ndarray] = []
+        self._last_scan_id: int | None = None
+
+    def hidden(self, scan_id: int, points_level: np.ndarray, position_ned: np.ndarray) -> np.ndarray:
+        """Remember this scan (points_level (M, 3), level frame, seen from position_ned) if it is new, and
+        return the remembered points now below the view, relative to position_ned (K, 3) float64."""
+        cfg = self.config
+        if cfg.memory_scans == 0:
+            return np.zeros((0, 3))
+        position = np.asarray(position_ned, dtype=float)
+        if scan_id != self._last_scan_id:
+            self._last_scan_id = scan_id
+            level = np.asarray(points_level)
+            # Only what is below the vehicle and within reach can fall out of view below it later.
+            keep = (level[:, 2] > 0.0) & (np.einsum("ij,ij->i", level, level) <= cfg.reach_m * cfg.reach_m)
+            self._scans = [*self._scans, level[keep].astype(np.float64) + position][-cfg.memory_scans :]
+        remembered = np.concatenate(self._scans) - position if self._scans else np.zeros((0, 3))
+        if remembered.shape[0] == 0:
+            return remembered
+        horizontal = np.hypot(remembered[:, 0], remembered[:, 1])
+        below_view = np.arctan2(-remembered[:, 2], horizontal) < cfg.view_bottom_rad
+        near = np.einsum("ij,ij->i", remembered, remembered) <= cfg.reach_m * cfg.reach_m
+        return remembered[below_view & near]

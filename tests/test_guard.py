@@ -98,3 +98,49 @@ def test_guard_config_refuses_nonsense():
         GuardConfig(reaction_s=-0.1)
     with pytest.raises(ValueError, match="brake_mps2"):
         GuardConfig(brake_mps2=float("nan"))
+
+
+def test_the_memory_keeps_a_box_top_that_fell_out_of_view_below_and_the_guard_stops_the_descent():
+    from policies.guard import GuardMemory
+
+    config = GuardConfig()
+    memory = GuardMemory(config)
+    # Scan 1, from 1.5 m before the box: its top, 0.4 m below the vehicle's altitude, is in view.
+    x, y = np.meshgrid(np.arange(-0.4, 0.4, 0.08), np.arange(-0.4, 0.4, 0.08))
+    top_world = np.column_stack([x.ravel() + 1.5, y.ravel(), np.full(x.size, -1.6)])
+    first = np.array([0.0, 0.0, -2.0])
+    assert memory.hidden(1, top_world - first, first).shape == (0, 3)  # in view then: nothing hidden
+    # Scan 2, from above the box: the LiDAR sees nothing below -30 deg, the memory does.
+    above = np.array([1.5, 0.0, -2.0])
+    hidden = memory.hidden(2, np.zeros((0, 3)), above)
+    assert hidden.shape[0] == x.size and np.all(hidden[:, 2] == pytest.approx(0.4))
+    down = np.array([0.0, 0.0, 1.0])  # descending at 1 m/s onto it
+    out, changed = guard_command(down, down, np.zeros((0, 3)), config, hidden)
+    assert changed and out[2] < 0.0  # commanded up: it cannot stop within the 0.4 m it has
+    alone, changed_alone = guard_command(down, down, np.zeros((0, 3)), config)
+    assert not changed_alone and np.array_equal(alone, down)  # without the memory it would descend on
+
+
+def test_the_reach_cut_changes_no_result():
+    # The guard on a random cloud, against the same computation over every point (reach_m's cap only).
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        points = rng.uniform(-3.5, 3.5, (400, 3)).astype(np.float32)
+        command, velocity = rng.uniform(-1.0, 1.0, 3), rng.uniform(-1.5, 1.5, 3)
+        fast = guard_command(command, velocity, points, CFG)
+        reference = _guard_over_all_points(command, velocity, points.astype(float))
+        assert fast[1] == reference[1] and np.array_equal(fast[0], reference[0])
+
+
+def _guard_over_all_points(command, velocity, points):
+    out, changed = command.copy(), False
+    near = points[np.einsum("ij,ij->i", points, points) <= CFG.reach_m**2]
+    for vector in (command, velocity):
+        speed = float(np.linalg.norm(vector))
+        if speed <= 0.05:
+            continue
+        e = vector / speed
+        excess = max(float(out @ e), float(velocity @ e)) - speed_bound(free_distance(near, e, CFG.radius_m), CFG)
+        if excess > 0.0:
+            out, changed = out - excess * e, True
+    return out, changed

@@ -239,3 +239,15 @@ def test_blocked_along_a_path_into_a_post():
     assert blocked.tolist() == [0.2 * k >= 1.0 - 1e-9 for k in range(10)]
     with pytest.raises(ValueError):
         blocked_along(points, offsets, np.full((10, 3), np.nan))
+
+
+def test_non_finite_points_and_the_array_layout_change_nothing():
+    rng = np.random.default_rng(4)
+    points = rng.uniform(-2.0, 2.0, (400, 3))
+    with_nan = np.concatenate([points, np.full((3, 3), np.nan), [[np.inf, 0.0, 0.0]]])[rng.permutation(404)]
+    offsets = np.cumsum(np.full((8, 3), [0.1, 0.05, 0.0]), axis=0)
+    velocities = np.tile(velocity(30.0, 1.0), (8, 1))
+    expected = blocked_along(points, offsets, velocities).tolist()
+    for layout in (with_nan, np.asfortranarray(with_nan), np.repeat(with_nan, 2, axis=0)[::2]):
+        assert obstacle_regions(layout) == obstacle_regions(points)
+        assert blocked_along(layout, offsets, velocities).tolist() == expected

@@ -339,6 +339,44 @@ def test_voxel_filter_fast_path_equals_the_general_one():
     assert np.array_equal(general[keep], fast) and (~keep).sum() == 1
 
 
+def test_voxel_filter_sums_crowded_voxels_exactly():
+    """The residuals of a voxel's points are summed in one int64 while fewer than 2048 (at 8 cm) share a
+    voxel, and one axis at a time beyond: both give the exact mean of the distinct points, bit for bit
+    the same as the general path (taken with one far point) and whatever the row order or layout."""
+    rng = np.random.default_rng(5)
+    clouds, expected = [], []
+    for voxel_index, count in enumerate((2047, 2048, 3000)):
+        i = np.arange(count)
+        # Distinct points 0.1 mm apart on a grid within one voxel, quantised exactly.
+        quanta = np.stack([800 * voxel_index + 5 + i % 70, 8 + i // 70, np.full(count, 30)], axis=1)
+        clouds.append(quanta * 1e-4)
+        expected.append((quanta.sum(axis=0) / count * 1e-4).astype(np.float32))
+    points = np.concatenate([*clouds, clouds[1][:100]])  # some duplicates
+    for crowded in (points, points[:2047]):  # one voxel too full for the one-pass sum, or none
+        out = voxel_downsample(crowded, 0.08)
+        general = voxel_downsample(np.vstack([crowded, [[95.0, -90.0, 3.0]]]), 0.08)
+        np.testing.assert_array_equal(general[:-1], out)
+        shuffled = np.asfortranarray(crowded[rng.permutation(len(crowded))])
+        np.testing.assert_array_equal(voxel_downsample(shuffled, 0.08), out)
+    np.testing.assert_array_equal(voxel_downsample(points, 0.08), np.array(expected))
+
+
+def test_filters_neither_modify_their_input_nor_depend_on_its_layout():
+    rng = np.random.default_rng(9)
+    points = rng.uniform(-2.0, 2.0, (3000, 3))
+    points[::50] = np.nan
+    layouts = [points, np.asfortranarray(points), np.repeat(points, 2, axis=0)[::2], points.astype(np.float32)]
+    copies = [layout.copy() for layout in layouts]
+    velocity_ned = np.array([0.5, -0.4, 0.0])
+    for layout, copy in zip(layouts, copies, strict=True):
+        finite = np.array(layout[np.all(np.isfinite(layout), axis=1)])  # the plain way, C-contiguous
+        np.testing.assert_array_equal(encode_nearest_range(layout), encode_nearest_range(finite))
+        np.testing.assert_array_equal(encode_raw_points(layout), encode_raw_points(finite))
+        assert collision_heuristic(layout, velocity_ned) == collision_heuristic(finite, velocity_ned)
+        np.testing.assert_array_equal(voxel_downsample(np.asfortranarray(finite), 0.08), voxel_downsample(finite, 0.08))
+        np.testing.assert_array_equal(layout, copy)
+
+
 def test_encode_picks_the_configured_representation_and_the_layout_name_says_which():
     from perception.encoding import encode
     from policies.observations import ObservationConfig

@@ -11,7 +11,9 @@ Those steps are a stress test: the scans are taken at fixed points along the ref
 state does not follow the commands, so pi_cva holds control in about a third of them and the look-ahead
 runs in most of those. `--worlds N` measures the steps of real flights instead: the dual agent flies the
 first N of the generated worlds of `policies.evaluate_worlds` (seeds 1000 on, the `simple` model, in
-this process), and the timings of all their steps are pooled. Not a test:
+this process), and the timings of all their steps are pooled. `--full` adds clouds in which all 21,600
+rays return: the synthetic worst case for perception (every point in its own voxel) and real scans of
+a closed room. Not a test:
 
     .venv/bin/python tests/benchmarks/bench_brain.py [--steps 1000] [--random] [--worlds 0] [--full]
 """
@@ -85,7 +87,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--random", action="store_true", help="random-weight actors instead of the shipped files")
     parser.add_argument("--worlds", type=int, default=0, help="also pool the steps of N flown generated worlds")
-    parser.add_argument("--full", action="store_true", help="also time clouds in which all 21,600 rays return")
+    parser.add_argument(
+        "--full", action="store_true", help="also time clouds in which all 21,600 rays return (synthetic, closed room)"
+    )
     args = parser.parse_args()
     mission = load_mission(REPO / "missions" / "random_obstacles.yaml")
     world = World.from_mission(mission)
@@ -135,12 +139,14 @@ def main() -> None:
 
 
 def full(reference: Reference, lidar: LidarSimulator, trt, cva, steps: int) -> None:
-    """The worst case for perception: every one of the 21,600 rays returns, at a random range in
-    0.5-3.9 m (a cloud of scattered clutter, which the voxel filter barely thins), naive switch."""
+    """Clouds in which all 21,600 rays return, naive switch: the synthetic worst case for perception
+    (every point at a random range in 0.5-3.9 m, so that nearly every point is in a voxel of its own and
+    the voxel filter barely thins the cloud), then real scans of a closed room (`room_mission`)."""
     from perception.cloud import Cloud
+    from perception.level import preprocess
 
     rng = np.random.default_rng(0)
-    directions = lidar._directions_sensor
+    directions = lidar.directions_sensor
     brain = Brain(reference, trt, cva, BrainConfig(naive_switch=True))
     perception, total = [], []
     for k in range(steps):
@@ -154,8 +160,77 @@ def full(reference: Reference, lidar: LidarSimulator, trt, cva, steps: int) -> N
         total.append(d.timings.total_ms)
     (p50, p99), (t50, t99) = np.percentile(perception[20:], [50, 99]), np.percentile(total[20:], [50, 99])
     print(
-        f"\nAll {len(directions)} rays returning (naive switch): perception p50 {p50:.2f} / p99 {p99:.2f} ms, "
-        f"total p50 {t50:.2f} / p99 {t99:.2f} ms"
+        f"\nAll {len(directions)} rays returning, synthetic worst case (random ranges, every point in its own "
+        f"voxel or nearly), naive switch: perception p50 {p50:.2f} / p99 {p99:.2f} ms, total p50 {t50:.2f} / p99 "
+        f"{t99:.2f} ms"
+    )
+
+    # Real scans from inside a closed room, the vehicle crossing it near the centre: every ray hits a wall,
+    # the floor, the ceiling or a pillar within range, and the voxel filter merges neighbouring returns.
+    room = room_mission()
+    room_lidar = LidarSimulator(World.from_mission(room), LidarConfig())
+    room_reference = Reference.from_mission(room)
+    level = np.array([1.0, 0.0, 0.0, 0.0])
+    positions = [room_reference.position(t) for t in np.linspace(0.0, room_reference.duration_s, 60)]
+    scans = [room_lidar.scan(p, level, k * 0.04, k) for k, p in enumerate(positions)]
+    assert all(len(s.points_sensor) == room_lidar.config.n_rays for s in scans), "a ray of the room missed"
+    voxels = np.mean([len(preprocess(s, level, np.zeros(3), s.capture_time_s).points) for s in scans])
+    r = run(Brain(room_reference, trt, cva, BrainConfig(naive_switch=True)), scans, positions, steps)
+    size = " x ".join(f"{x:g}" for x in ROOM_SIZE_M)
+    print(
+        f"All {room_lidar.config.n_rays} rays returning, real scans of a closed {size} m room ({len(scans)} "
+        f"positions near its centre, {voxels:.0f} voxels on average), naive switch: perception p50 "
+        f"{r['perception'][0]:.2f} / p99 {r['perception'][1]:.2f} ms, total p50 {r['total'][0]:.2f} / p99 "
+        f"{r['total'][1]:.2f} ms, pi_cva in {r['cva_share'][0]:.0%} of the steps"
+    )
+
+
+# The closed room of `room_mission`, metres (north, east, height), and the vehicle's height in it.
+ROOM_SIZE_M = (5.0, 5.0, 2.5)
+ROOM_ALTITUDE_M = 1.25
+
+
+def room_mission():
+    """A mission inside a closed room centred on the origin (NED), ROOM_SIZE_M: the ground as its floor,
+    four walls and a ceiling 0.2 m thick, a 0.7 m square column in each corner (they keep the corners
+    within the LiDAR's 4 m from anywhere near the centre) and three pillars. Its reference crosses the
+    centre at ROOM_ALTITUDE_M, and from anywhere on it every ray of the paper's LiDAR (360 x [-30, +30]
+    deg, up to 4 m) hits a surface."""
+    from flight.mission import Mission
+
+    north, east, height = ROOM_SIZE_M
+    wall, column = 0.2, 0.7
+    middle = -height / 2.0
+
+    def box(center, size, yaw_rad=0.0):
+        return {"kind": "box", "center": list(center), "size": list(size), "yaw_rad": yaw_rad}
+
+    obstacles = [
+        box((north / 2 + wall / 2, 0.0, middle), (wall, east + 2 * wall, height)),
+        box((-north / 2 - wall / 2, 0.0, middle), (wall, east + 2 * wall, height)),
+        box((0.0, east / 2 + wall / 2, middle), (north, wall, height)),
+        box((0.0, -east / 2 - wall / 2, middle), (north, wall, height)),
+        box((0.0, 0.0, -height - wall / 2), (north + 2 * wall, east + 2 * wall, wall)),  # the ceiling
+        *[
+            box((sn * (north - column) / 2, se * (east - column) / 2, middle), (column, column, height))
+            for sn in (-1, 1)
+            for se in (-1, 1)
+        ],
+        {"kind": "cylinder", "center": [1.2, 1.0, middle], "radius_m": 0.2, "height_m": height},
+        {"kind": "cylinder", "center": [-1.5, 1.7, middle], "radius_m": 0.15, "height_m": height},
+        box((-1.6, -1.5, middle), (0.4, 0.4, height), 0.5),
+    ]
+    start, end = [-0.45, -0.2, -ROOM_ALTITUDE_M], [0.45, 0.2, -ROOM_ALTITUDE_M]
+    return Mission.model_validate(
+        {
+            "name": "closed_room",
+            "frame": "NED",
+            "start": start,
+            "reference": {"kind": "polyline", "points": [start, end], "speed_mps": 0.1},
+            "goal_radius_m": 0.3,
+            "timeout_s": 60.0,
+            "obstacles": obstacles,
+        }
     )
 
 
