@@ -47,7 +47,9 @@ class GuardConfig:
     commanded to: PX4's dead time and part of its lag. brake_mps2: the deceleration then (MPC_ACC_HOR).
     margin_m: the distance the stop keeps from the free distance. reach_m: points further than this
     are left out (at 1.5 m/s the bound needs about 1.2 m). memory_scans: how many past scans the memory
-    of points below the vehicle keeps (1 s at the paper's 10 Hz); 0 keeps none. view_bottom_rad: the
+    of points below the vehicle keeps (1 s at the paper's 10 Hz); 0 keeps none. memory_points: the most
+    points kept of one scan, the nearest (a box top within reach at 8 cm is a few hundred voxels; this
+    bounds the guard's cost on clutter). view_bottom_rad: the
     current scan's lower edge: remembered points below it (as seen from the vehicle now) are added to
     the cloud, with a few degrees of overlap below the LiDAR's -30 deg.
     """
@@ -58,11 +60,17 @@ class GuardConfig:
     margin_m: float = 0.1
     reach_m: float = 3.0
     memory_scans: int = 10
+    memory_points: int = 1000
     view_bottom_rad: float = math.radians(-25.0)
 
     def __post_init__(self) -> None:
-        if self.memory_scans < 0:
-            raise ValueError(f"GuardConfig: memory_scans must be non-negative, got {self.memory_scans}")
+        if self.memory_scans < 0 or self.memory_points < 1:
+            raise ValueError(
+                f"GuardConfig: need memory_scans >= 0 and memory_points >= 1, got {self.memory_scans}, "
+                f"{self.memory_points}"
+            )
+        if not (-math.pi / 2 < self.view_bottom_rad < 0.0):
+            raise ValueError(f"GuardConfig: view_bottom_rad must be in (-pi/2, 0), got {self.view_bottom_rad}")
         for name in ("radius_m", "brake_mps2", "reach_m"):
             value = getattr(self, name)
             if not (value > 0.0 and math.isfinite(value)):
@@ -147,7 +155,10 @@ def _within(points: np.ndarray, reach_m: float) -> np.ndarray:
     precision (float32 clouds) with a centimetre to spare, so that no point within reach is lost."""
     points = np.asarray(points)
     cut = (reach_m + 0.01) ** 2
-    return points[np.einsum("ij,ij->i", points, points) <= cut].astype(np.float64)
+    # (p * p) @ 1 is several times faster than einsum on float32 rows, and row indices gather faster than
+    # a boolean mask; the centimetre to spare covers any difference in rounding.
+    range2 = (points * points) @ np.ones(3, dtype=points.dtype)
+    return points[np.flatnonzero(range2 <= cut)].astype(np.float64)
 
 
 class GuardMemory:
@@ -160,6 +171,7 @@ class GuardMemory:
     def __init__(self, config: GuardConfig):
         self.config = config
         self._scans: list[np.ndarray] = []
+        self._stack = np.zeros((0, 3))  # the scans, concatenated once per new scan
         self._last_scan_id: int | None = None
 
     def hidden(self, scan_id: int, points_level: np.ndarray, position_ned: np.ndarray) -> np.ndarray:
@@ -172,13 +184,21 @@ class GuardMemory:
         if scan_id != self._last_scan_id:
             self._last_scan_id = scan_id
             level = np.asarray(points_level)
-            # Only what is below the vehicle and within reach can fall out of view below it later.
-            keep = (level[:, 2] > 0.0) & (np.einsum("ij,ij->i", level, level) <= cfg.reach_m * cfg.reach_m)
+            # Only what is below the vehicle and within reach can fall out of view below it later; of
+            # that, the nearest memory_points.
+            range2 = np.einsum("ij,ij->i", level, level)
+            keep = np.flatnonzero((level[:, 2] > 0.0) & (range2 <= cfg.reach_m * cfg.reach_m))
+            if keep.shape[0] > cfg.memory_points:
+                keep = keep[np.argpartition(range2[keep], cfg.memory_points - 1)[: cfg.memory_points]]
             self._scans = [*self._scans, level[keep].astype(np.float64) + position][-cfg.memory_scans :]
-        remembered = np.concatenate(self._scans) - position if self._scans else np.zeros((0, 3))
-        if remembered.shape[0] == 0:
-            return remembered
-        horizontal = np.hypot(remembered[:, 0], remembered[:, 1])
-        below_view = np.arctan2(-remembered[:, 2], horizontal) < cfg.view_bottom_rad
-        near = np.einsum("ij,ij->i", remembered, remembered) <= cfg.reach_m * cfg.reach_m
-        return remembered[below_view & near]
+            self._stack = np.concatenate(self._scans)
+        if self._stack.shape[0] == 0:
+            return np.zeros((0, 3))
+        remembered = self._stack - position
+        # Below the view: elevation under view_bottom_rad, i.e. down > tan(-view_bottom) * horizontal.
+        down = remembered[:, 2]
+        slope2 = math.tan(-cfg.view_bottom_rad) ** 2
+        horizontal2 = remembered[:, 0] ** 2 + remembered[:, 1] ** 2
+        below_view = (down > 0.0) & (down * down > slope2 * horizontal2)
+        near = horizontal2 + down * down <= cfg.reach_m * cfg.reach_m
+        return remembered[np.flatnonzero(below_view & near)]
