@@ -1,4 +1,4 @@
-"""The brake guard: a last check on every velocity command a policy makes, against the current cloud.
+"""The brake guard: a last check on every velocity command a policy makes, against the cloud.
 
 The policies were trained on the `simple` vehicle, which follows a command with a 0.15 s time constant.
 PX4's velocity loop with its default gains (MPC_XY_VEL_P_ACC = 1.8, the JSBSim vehicle's) is slower:

@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -32,7 +33,12 @@ BIN = Path(sys.executable).parent / "dualtrack"
 
 
 def fly(mission: Path, out: Path, fdm: str) -> dict:
-    subprocess.run([str(BIN), "fly", str(mission), "--out", str(out), "--fdm", fdm], capture_output=True, text=True)
+    if out.exists():  # `dualtrack fly` refuses a folder that holds a flight: never read an old one back
+        shutil.rmtree(out)
+    command = [str(BIN), "fly", str(mission), "--out", str(out), "--fdm", fdm]
+    done = subprocess.run(command, capture_output=True, text=True)
+    if done.returncode not in (0, 1):  # 1 is a failed mission, still measured; anything else is an error
+        raise SystemExit(f"bench_flight: dualtrack fly {mission} exited {done.returncode}:\n{done.stderr}")
     metrics = json.loads((out / "metrics.json").read_text()) if (out / "metrics.json").exists() else {}
     log = read_log(out / "flight.mcap", ["/loop/timing", "/brain/decision", "/events", "/telemetry"])
     phases = {m["tick"]: m.get("phase") for m in log.topic("/telemetry")}
@@ -50,12 +56,15 @@ def fly(mission: Path, out: Path, fdm: str) -> dict:
 
 
 def bench(mission: Path, out: Path, fdm: str) -> dict:
-    subprocess.run(
+    out.unlink(missing_ok=True)
+    done = subprocess.run(
         [str(BIN), "bench", str(mission), "--agents", "dual", "--fdm", fdm, "--json", str(out), "--no-progress"],
         capture_output=True,
         text=True,
     )
-    return json.loads(out.read_text())["runs"][0] if out.exists() else {}
+    if done.returncode != 0:
+        raise SystemExit(f"bench_flight: dualtrack bench {mission} exited {done.returncode}:\n{done.stderr}")
+    return json.loads(out.read_text())["runs"][0]
 
 
 def main() -> None:
