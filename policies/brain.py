@@ -191,6 +191,22 @@ def refuse_or_perceive(obs: Observation, config: BrainConfig) -> tuple[str, floa
     return "", age_s, level
 
 
+def apply_guard(
+    memory: GuardMemory | None,
+    obs: Observation,
+    command: np.ndarray,
+    velocity: np.ndarray,
+    points_level: np.ndarray,
+    config: BrainConfig,
+) -> tuple[np.ndarray, bool]:
+    """The brake guard on a policy's clamped command (policies.guard): the command to send and whether
+    the guard lowered it. memory: the agent's GuardMemory, None when config.guard is None (unchanged)."""
+    if memory is None or config.guard is None:
+        return command, False
+    hidden = memory.hidden(obs.cloud.scan_id, points_level, obs.position_ned)
+    return guard_command(command, velocity, points_level, config.guard, hidden)
+
+
 def hold_decision(reason: str, yaw_rad: float, elapsed_ms: float, age_s: float = math.nan) -> Decision:
     """Brake to a hover: a zero velocity command (PX4 brakes within its acceleration limit), and why."""
     return Decision(np.zeros(3), yaw_rad, "hold", math.nan, reason, 0, age_s, StepTimings(total_ms=elapsed_ms))
@@ -265,10 +281,7 @@ class Brain:
             x = cva_observation(encoding, position, velocity, self._command, target, cfg.observation)
             action = self.cva.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
-        guarded = False
-        if self._guard_memory is not None:
-            hidden = self._guard_memory.hidden(obs.cloud.scan_id, points, position)
-            command, guarded = guard_command(command, velocity, points, cfg.guard, hidden)
+        command, guarded = apply_guard(self._guard_memory, obs, command, velocity, points, cfg)
         self._command = command
         self._last = acting
         end = self._timer()
@@ -383,10 +396,7 @@ class SingleAgent:
         )
         action = self.policy.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
-        guarded = False
-        if self._guard_memory is not None:
-            hidden = self._guard_memory.hidden(obs.cloud.scan_id, level.points, position)
-            command, guarded = guard_command(command, velocity, level.points, cfg.guard, hidden)
+        command, guarded = apply_guard(self._guard_memory, obs, command, velocity, level.points, cfg)
         self._command = command
         end = self._timer()
         timings = StepTimings(
