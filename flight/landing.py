@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from perception.level import pack_indices, unpack_indices
+
 
 @dataclass(frozen=True)
 class LandingConfig:
@@ -59,7 +61,7 @@ class LandingMap:
         self.goal_ned = np.asarray(goal_ned, dtype=float).copy()
         self.ground_z_m = float(ground_z_m)
         self.config = config or LandingConfig()
-        self._keys = np.zeros(0, dtype=np.int64)  # packed voxel indices (_pack), sorted, unique
+        self._keys = np.zeros(0, dtype=np.int64)  # voxel indices packed by pack_indices, sorted, unique
         self.clouds_added = 0
 
     def near_enough(self, position_ned: np.ndarray, sensor_range_m: float = 4.0) -> bool:
@@ -75,7 +77,7 @@ class LandingMap:
         offset = world[:, :2] - self.goal_ned[:2]
         world = world[np.einsum("ij,ij->i", offset, offset) <= self.config.memory_radius_m**2]
         if world.shape[0]:
-            self._keys = np.union1d(self._keys, _pack(np.floor(world / self.config.voxel_m).astype(np.int64)))
+            self._keys = np.union1d(self._keys, pack_indices(np.floor(world / self.config.voxel_m).astype(np.int64)))
         self.clouds_added += 1
 
     @property
@@ -83,7 +85,7 @@ class LandingMap:
         return int(self._keys.shape[0])
 
     def _centres(self) -> np.ndarray:
-        return (_unpack(self._keys) + 0.5) * self.config.voxel_m
+        return (unpack_indices(self._keys) + 0.5) * self.config.voxel_m
 
     def choose(self, altitude_z_m: float) -> LandingChoice:
         """Where to land from the goal at altitude_z_m (NED z of the vehicle, negative up)."""
@@ -91,7 +93,7 @@ class LandingMap:
         centres = self._centres()
         ground = np.abs(centres[:, 2] - self.ground_z_m) <= cfg.ground_band_m
         # Obstacles: above the ground band and below the vehicle (what a descent would meet).
-        obstacle = ~ground & (centres[:, 2] < self.ground_z_m - cfg.ground_band_m) & (centres[:, 2] > altitude_z_m)
+        obstacle = (centres[:, 2] < self.ground_z_m - cfg.ground_band_m) & (centres[:, 2] > altitude_z_m)
         obstacles, ground_points = centres[obstacle], centres[ground]
         blocking = _in_column(obstacles, self.goal_ned, cfg.clear_radius_m)
         if blocking == 0:
@@ -99,21 +101,22 @@ class LandingMap:
         # Obstacles at the flying altitude, for the move to another spot.
         band = np.abs(centres[:, 2] - altitude_z_m) <= cfg.clear_radius_m
         at_altitude = centres[band & ~ground]
-        best: np.ndarray | None = None
-        for ring_m in cfg.rings_m:
-            for k in range(cfg.headings):
-                heading = 2.0 * math.pi * k / cfg.headings
-                spot = self.goal_ned + ring_m * np.array([math.cos(heading), math.sin(heading), 0.0])
-                if _in_column(obstacles, spot, cfg.clear_radius_m):
-                    continue
-                if _in_column(ground_points, spot, cfg.clear_radius_m) < cfg.min_ground_voxels:
-                    continue  # never seen: not known to be clear
-                if _near_segment(at_altitude, self.goal_ned, spot, cfg.clear_radius_m):
-                    continue
-                best = spot
-                break
-            if best is not None:
-                break
+        spots = (
+            self.goal_ned + ring_m * np.array([math.cos(heading), math.sin(heading), 0.0])
+            for ring_m in cfg.rings_m
+            for heading in 2.0 * math.pi * np.arange(cfg.headings) / cfg.headings
+        )
+        best = next(
+            (
+                spot
+                for spot in spots
+                if not _in_column(obstacles, spot, cfg.clear_radius_m)
+                # never seen: not known to be clear
+                and _in_column(ground_points, spot, cfg.clear_radius_m) >= cfg.min_ground_voxels
+                and not _near_segment(at_altitude, self.goal_ned, spot, cfg.clear_radius_m)
+            ),
+            None,
+        )
         if best is None:
             return LandingChoice(
                 None,
@@ -148,20 +151,3 @@ def _near_segment(points: np.ndarray, a_ned: np.ndarray, b_ned: np.ndarray, radi
     closest = a + s[:, None] * ab
     d = points[:, :2] - closest
     return bool(np.any(np.einsum("ij,ij->i", d, d) < radius_m * radius_m))
-
-
-# Voxel indices packed into one int64 each (21 bits per axis, offset to be non-negative): 1-D set
-# operations on them are several times faster than np.unique over rows. That holds +-2^20 voxels, +-104 km
-# at 0.1 m.
-_BITS = 21
-_OFFSET = 1 << (_BITS - 1)
-
-
-def _pack(index: np.ndarray) -> np.ndarray:
-    shifted = index + _OFFSET
-    return (shifted[:, 0] << (2 * _BITS)) | (shifted[:, 1] << _BITS) | shifted[:, 2]
-
-
-def _unpack(keys: np.ndarray) -> np.ndarray:
-    mask = (1 << _BITS) - 1
-    return np.stack([(keys >> (2 * _BITS)) & mask, (keys >> _BITS) & mask, keys & mask], axis=1) - _OFFSET

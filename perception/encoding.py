@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from perception.level import finite_coordinates
+
 
 @dataclass(frozen=True)
 class EncodingConfig:
@@ -111,7 +113,7 @@ def encode_nearest_range(points_level: np.ndarray, config: EncodingConfig | None
     config = config or EncodingConfig()
     # Rows of coordinates (3, M), and in-place updates where they can be: both only for speed (as in
     # perception.level); every value goes through the operations of the plain expressions in the comments.
-    north, east, down = _finite_coordinates(points_level)
+    north, east, down = finite_coordinates(points_level)
     planar = north * north
     planar += east * east
     range_m = down * down
@@ -174,20 +176,6 @@ def encode_raw_points(points_level: np.ndarray, n: int = 200) -> np.ndarray:
     out = np.zeros((n, 3), dtype=np.float32)
     out[: order.shape[0]] = points[order]
     return out
-
-
-def _finite_coordinates(points: np.ndarray) -> np.ndarray:
-    """`_finite_rows(points)` as rows of coordinates (3, M) float64, C-contiguous (cast and transposed in
-    one copy); ValueError if points is not (M, 3)."""
-    if not isinstance(points, np.ndarray):
-        points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (M, 3), got {points.shape}")
-    coordinates = np.ascontiguousarray(points.T, dtype=np.float64)
-    if np.isfinite(coordinates).all():
-        return coordinates
-    finite = np.isfinite(coordinates[0]) & np.isfinite(coordinates[1]) & np.isfinite(coordinates[2])
-    return np.compress(finite, coordinates, axis=1)
 
 
 def _finite_rows(points: np.ndarray) -> np.ndarray:

@@ -44,6 +44,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from perception.level import finite_coordinates
+
 _TWO_PI = 2.0 * math.pi
 # Points closer than this horizontally are above or below the vehicle: no horizontal heading closes on
 # them, and their azimuth is undefined.
@@ -147,7 +149,7 @@ def obstacle_regions(points_level: np.ndarray, config: HeuristicConfig | None = 
     points = _as_array(points_level)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"obstacle_regions: points_level must have shape (M, 3), got {points.shape}")
-    occupied = _occupancy(_finite_coordinates(points)[:, None, :], config)[0]
+    occupied = _occupancy(finite_coordinates(points)[:, None, :], config)[0]
     return _runs(occupied, _TWO_PI / config.n_azimuth_bins)
 
 
@@ -169,7 +171,7 @@ def blocked_along(
         raise ValueError(f"blocked_along: points_level must have shape (M, 3), got {points.shape}")
     if offsets.shape != velocities.shape or not (np.all(np.isfinite(offsets)) and np.all(np.isfinite(velocities))):
         raise ValueError("blocked_along: offsets_ned and velocities_ned must be finite and of the same shape (K, 3)")
-    coordinates = _finite_coordinates(points)
+    coordinates = finite_coordinates(points)
     out = np.zeros(len(offsets), dtype=bool)
     if coordinates.shape[1] == 0 or offsets.shape[0] == 0:
         return out
@@ -211,23 +213,8 @@ def blocked_along(
 
 
 def _as_array(points_level: ArrayLike) -> np.ndarray:
-    """points_level as an array: a list becomes float64 here, an array is cast by `_finite_coordinates`."""
+    """points_level as an array: a list becomes float64 here, an array is cast by `finite_coordinates`."""
     return points_level if isinstance(points_level, np.ndarray) else np.asarray(points_level, dtype=np.float64)
-
-
-def _finite_coordinates(points: np.ndarray) -> np.ndarray:
-    """The finite rows of points (M, 3), cast to float64, as rows of coordinates (3, M'), C-contiguous.
-
-    Rows of coordinates only for speed: numpy's elementwise loops run along the last axis, which has 3
-    elements in an (M, 3) array (the values are the same either way). The cast and the transpose are one
-    copy; the row mask goes column by column and np.compress gathers: both several times faster than
-    `points[np.all(np.isfinite(points), axis=1)]`, with the same rows in the same order.
-    """
-    coordinates = np.ascontiguousarray(points.T, dtype=np.float64)
-    if np.isfinite(coordinates).all():
-        return coordinates
-    finite = np.isfinite(coordinates[0]) & np.isfinite(coordinates[1]) & np.isfinite(coordinates[2])
-    return np.compress(finite, coordinates, axis=1)
 
 
 def _cone_spans(coordinates: np.ndarray, config: HeuristicConfig) -> tuple[np.ndarray, ...]:

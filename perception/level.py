@@ -246,9 +246,9 @@ def _voxel_downsample_rows(coordinates: np.ndarray, voxel_size_m: float) -> np.n
         return centroids
     # Far points: sort and compare neighbours rather than np.unique (the same, several times faster).
     quantised = np.rint(coordinates.T * (1.0 / _QUANTUM_M)).astype(np.int64)
-    point_keys = np.sort(_pack(quantised))
-    quantised = _unpack(point_keys[_first_of_runs(point_keys)])
-    voxel_keys = _pack(np.floor_divide(quantised, voxel_quanta))
+    point_keys = np.sort(pack_indices(quantised))
+    quantised = unpack_indices(point_keys[_first_of_runs(point_keys)])
+    voxel_keys = pack_indices(np.floor_divide(quantised, voxel_quanta))
     order = np.argsort(voxel_keys, kind="stable")
     voxel_keys, quantised = voxel_keys[order], quantised[order]
     starts = np.flatnonzero(_first_of_runs(voxel_keys))
@@ -348,6 +348,26 @@ def _range_within(coordinates: np.ndarray, min_range_m: float, max_range_m: floa
     return (range_m >= min_range_m) & (range_m <= max_range_m)
 
 
+def finite_coordinates(points: np.ndarray) -> np.ndarray:
+    """The finite rows of points (M, 3), cast to float64, as rows of coordinates (3, M'), C-contiguous;
+    ValueError if points is not (M, 3). For the encoding and the heuristic.
+
+    Rows of coordinates only for speed: numpy's elementwise loops run along the last axis, which has 3
+    elements in an (M, 3) array (the values are the same either way). The cast and the transpose are one
+    copy; the row mask goes column by column and np.compress gathers: both several times faster than
+    `points[np.all(np.isfinite(points), axis=1)]`, with the same rows in the same order.
+    """
+    if not isinstance(points, np.ndarray):
+        points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (M, 3), got {points.shape}")
+    coordinates = np.ascontiguousarray(points.T, dtype=np.float64)
+    if np.isfinite(coordinates).all():
+        return coordinates
+    finite = np.isfinite(coordinates[0]) & np.isfinite(coordinates[1]) & np.isfinite(coordinates[2])
+    return np.compress(finite, coordinates, axis=1)
+
+
 def _finite_row_mask(points: np.ndarray) -> np.ndarray:
     """Which rows (N,) of points (N, 3) are finite; one column at a time, several times faster than
     `np.isfinite(points).all(axis=1)`, whose reduction runs over the 3 elements of each row."""
@@ -359,15 +379,15 @@ def _first_of_runs(sorted_keys: np.ndarray) -> np.ndarray:
     return np.concatenate(([True], sorted_keys[1:] != sorted_keys[:-1]))
 
 
-def _pack(index: np.ndarray) -> np.ndarray:
+def pack_indices(index: np.ndarray) -> np.ndarray:
     """Integer triples (N, 3), each within +-2^20, to one int64 key each; the keys sort like the triples
     do lexicographically."""
     shifted = index + _AXIS_OFFSET
     return (shifted[:, 0] << (2 * _AXIS_BITS)) | (shifted[:, 1] << _AXIS_BITS) | shifted[:, 2]
 
 
-def _unpack(keys: np.ndarray) -> np.ndarray:
-    """The inverse of `_pack`: int64 keys (N,) to integer triples (N, 3)."""
+def unpack_indices(keys: np.ndarray) -> np.ndarray:
+    """The inverse of `pack_indices`: int64 keys (N,) to integer triples (N, 3)."""
     mask = (1 << _AXIS_BITS) - 1
     return (
         np.stack([(keys >> (2 * _AXIS_BITS)) & mask, (keys >> _AXIS_BITS) & mask, keys & mask], axis=1) - _AXIS_OFFSET

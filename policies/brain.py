@@ -191,20 +191,20 @@ def refuse_or_perceive(obs: Observation, config: BrainConfig) -> tuple[str, floa
     return "", age_s, level
 
 
+def new_guard_memory(config: BrainConfig) -> GuardMemory | None:
+    """A fresh memory for the brake guard of a new flight, or None when config.guard is None (no guard)."""
+    return None if config.guard is None else GuardMemory(config.guard)
+
+
 def apply_guard(
-    memory: GuardMemory | None,
-    obs: Observation,
-    command: np.ndarray,
-    velocity: np.ndarray,
-    points_level: np.ndarray,
-    config: BrainConfig,
+    memory: GuardMemory | None, obs: Observation, command: np.ndarray, velocity: np.ndarray, points_level: np.ndarray
 ) -> tuple[np.ndarray, bool]:
     """The brake guard on a policy's clamped command (policies.guard): the command to send and whether
-    the guard lowered it. memory: the agent's GuardMemory, None when config.guard is None (unchanged)."""
-    if memory is None or config.guard is None:
+    the guard lowered it. memory: the agent's GuardMemory (it holds the guard's config); None: no guard."""
+    if memory is None:
         return command, False
     hidden = memory.hidden(obs.cloud.scan_id, points_level, obs.position_ned)
-    return guard_command(command, velocity, points_level, config.guard, hidden)
+    return guard_command(command, velocity, points_level, memory.config, hidden)
 
 
 def hold_decision(reason: str, yaw_rad: float, elapsed_ms: float, age_s: float = math.nan) -> Decision:
@@ -242,7 +242,7 @@ class Brain:
         """Forget the last command, the last acting policy and the guard's memory (a new flight)."""
         self._command = np.zeros(3)
         self._last: Acting = "hold"
-        self._guard_memory = GuardMemory(self.config.guard) if self.config.guard is not None else None
+        self._guard_memory = new_guard_memory(self.config)
 
     @property
     def command_ned(self) -> np.ndarray:
@@ -281,7 +281,7 @@ class Brain:
             x = cva_observation(encoding, position, velocity, self._command, target, cfg.observation)
             action = self.cva.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
-        command, guarded = apply_guard(self._guard_memory, obs, command, velocity, points, cfg)
+        command, guarded = apply_guard(self._guard_memory, obs, command, velocity, points)
         self._command = command
         self._last = acting
         end = self._timer()
@@ -378,7 +378,7 @@ class SingleAgent:
     def reset(self) -> None:
         """Forget the last command and the guard's memory (a new flight)."""
         self._command = np.zeros(3)
-        self._guard_memory = GuardMemory(self.config.guard) if self.config.guard is not None else None
+        self._guard_memory = new_guard_memory(self.config)
 
     def step(self, obs: Observation) -> Decision:
         start = self._timer()
@@ -396,7 +396,7 @@ class SingleAgent:
         )
         action = self.policy.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
-        command, guarded = apply_guard(self._guard_memory, obs, command, velocity, level.points, cfg)
+        command, guarded = apply_guard(self._guard_memory, obs, command, velocity, level.points)
         self._command = command
         end = self._timer()
         timings = StepTimings(

@@ -49,9 +49,9 @@ class GuardConfig:
     are left out (at 1.5 m/s the bound needs about 1.2 m). memory_scans: how many past scans the memory
     of points below the vehicle keeps (1 s at the paper's 10 Hz); 0 keeps none. memory_points: the most
     points kept of one scan, the nearest (a box top within reach at 8 cm is a few hundred voxels; this
-    bounds the guard's cost on clutter). view_bottom_rad: the
-    current scan's lower edge: remembered points below it (as seen from the vehicle now) are added to
-    the cloud, with a few degrees of overlap below the LiDAR's -30 deg.
+    bounds the guard's cost on clutter). view_bottom_rad: the current scan's lower edge: remembered
+    points below it (as seen from the vehicle now) are added to the cloud, with a few degrees of overlap
+    below the LiDAR's -30 deg.
     """
 
     radius_m: float = 0.30
@@ -152,11 +152,11 @@ def guard_command(
 
 def _within(points: np.ndarray, reach_m: float) -> np.ndarray:
     """The points (M, 3) within reach_m of the origin, as float64. The cut is made in the points' own
-    precision (float32 clouds) with a centimetre to spare, so that no point within reach is lost."""
+    precision (float32 clouds) with a centimetre to spare, so that no point within reach is lost to
+    rounding. (p * p) @ 1 is several times faster than einsum on float32 rows, and row indices gather
+    faster than a boolean mask."""
     points = np.asarray(points)
     cut = (reach_m + 0.01) ** 2
-    # (p * p) @ 1 is several times faster than einsum on float32 rows, and row indices gather faster than
-    # a boolean mask; the centimetre to spare covers any difference in rounding.
     range2 = (points * points) @ np.ones(3, dtype=points.dtype)
     return points[np.flatnonzero(range2 <= cut)].astype(np.float64)
 
