@@ -12,12 +12,14 @@ Pure: no clock, no I/O.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from perception.level import finite_coordinates
+from perception.jit import jit
+from perception.level import kernel_input
 
 
 @dataclass(frozen=True)
@@ -111,47 +113,102 @@ def encode_nearest_range(points_level: np.ndarray, config: EncodingConfig | None
     A minimum over each cell: the result depends only on the set of points, not their order or count.
     """
     config = config or EncodingConfig()
-    # Rows of coordinates (3, M), and in-place updates where they can be: both only for speed (as in
-    # perception.level); every value goes through the operations of the plain expressions in the comments.
-    north, east, down = finite_coordinates(points_level)
-    planar = north * north
-    planar += east * east
-    range_m = down * down
-    range_m += planar
-    np.sqrt(range_m, out=range_m)  # range_m = np.sqrt(north * north + east * east + down * down)
-    horizontal_m = np.sqrt(planar, out=planar)  # horizontal_m = np.sqrt(north * north + east * east)
-    azimuth_rad = np.arctan2(east, north)
-    elevation_rad = np.arctan2(-down, horizontal_m)
-
-    keep = (range_m > 0.0) & (elevation_rad >= config.elevation_min_rad) & (elevation_rad <= config.elevation_max_rad)
-    azimuth_width_rad = 2.0 * math.pi / config.n_azimuth_bins
-    elevation_height_rad = (config.elevation_max_rad - config.elevation_min_rad) / config.n_elevation_bins
-    # atan2 gives (-pi, pi]; azimuth +pi is the same direction as -pi, so it folds into cell 0.
-    # azimuth_bin = np.floor((azimuth_rad + math.pi) / azimuth_width_rad).astype(np.int64) % n_azimuth_bins
-    azimuth_rad = np.compress(keep, azimuth_rad)
-    azimuth_rad += math.pi
-    azimuth_rad /= azimuth_width_rad
-    azimuth_bin = np.floor(azimuth_rad, out=azimuth_rad).astype(np.int64)
-    if azimuth_bin.shape[0] and not (0 <= azimuth_bin.min() and azimuth_bin.max() < config.n_azimuth_bins):
-        azimuth_bin %= config.n_azimuth_bins  # an integer division per point: only when some bin needs it
-    # elevation_bin = np.clip(np.floor((elevation_rad - elevation_min_rad) / elevation_height_rad)
-    #     .astype(np.int64), 0, n_elevation_bins - 1)
-    elevation_rad = np.compress(keep, elevation_rad)
-    elevation_rad -= config.elevation_min_rad
-    elevation_rad /= elevation_height_rad
-    elevation_bin = np.floor(elevation_rad, out=elevation_rad).astype(np.int64)
-    np.clip(elevation_bin, 0, config.n_elevation_bins - 1, out=elevation_bin)
-    # normalised = np.minimum(range_m / max_range_m, 1.0)
-    normalised = np.compress(keep, range_m)
-    normalised /= config.max_range_m
-    np.minimum(normalised, 1.0, out=normalised)
-
-    cell = elevation_bin
-    cell *= config.n_azimuth_bins
-    cell += azimuth_bin  # elevation_bin * n_azimuth_bins + azimuth_bin
-    image = np.ones(config.size, dtype=np.float64)
-    np.minimum.at(image, cell, normalised)
+    points = kernel_input(points_level)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (M, 3), got {points.shape}")
+    azimuth_edges, azimuth_table, elevation_slopes = _grid(config)
+    image = _nearest_range(
+        points, azimuth_edges, azimuth_table, elevation_slopes, config.n_azimuth_bins, config.max_range_m
+    )
     return image.reshape(config.shape).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def _grid(config: EncodingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The cell edges of a range image, as the kernel compares them (see `_nearest_range`).
+
+    azimuth_edges (n_azimuth_bins - 1,): the pseudo-angles (`_pseudo_angle`) of the inner azimuth edges,
+    -pi + j * w for j = 1 .. n - 1, increasing. azimuth_table (K,) int64: for the K equal slices of the
+    pseudo-angle's range (-2, 2], the count of edges below the slice's start (a little below, for
+    rounding), where the kernel starts counting; K = 8 n makes the slices narrower than any cell, so
+    that it counts on by one edge at most. elevation_slopes (n_elevation_bins + 1,): tan of each row
+    edge, from elevation_min_rad to elevation_max_rad; -inf and +inf stand for -pi/2 and +pi/2."""
+    width_rad = 2.0 * math.pi / config.n_azimuth_bins
+    edges_rad = -math.pi + np.arange(1, config.n_azimuth_bins) * width_rad
+    azimuth_edges = np.array([_pseudo_angle(math.cos(a), math.sin(a)) for a in edges_rad], dtype=np.float64)
+    slices = 8 * config.n_azimuth_bins
+    starts = np.arange(slices) * (4.0 / slices) - 2.0 - 1e-9
+    azimuth_table = np.searchsorted(azimuth_edges, starts, side="right").astype(np.int64)
+    height_rad = (config.elevation_max_rad - config.elevation_min_rad) / config.n_elevation_bins
+    rows_rad = [config.elevation_min_rad + i * height_rad for i in range(config.n_elevation_bins)]
+    slopes = [math.tan(e) if abs(e) < math.pi / 2 else math.copysign(math.inf, e) for e in rows_rad]
+    top = config.elevation_max_rad
+    slopes.append(math.tan(top) if top < math.pi / 2 else math.inf)
+    return azimuth_edges, azimuth_table, np.array(slopes, dtype=np.float64)
+
+
+@jit
+def _pseudo_angle(north, east):
+    """A stand-in for atan2(east, north) that increases with it over (-pi, pi], in (-2, 2]: east / (|north|
+    + |east|), folded onto the left half-plane. Comparing it with an edge's pseudo-angle tells on which
+    side of the edge a bearing lies, with no arctangent (27 ns a point in a compiled loop, more than the
+    rest of the encoding). atan2's signed zeros are kept: (-0.0, 0.0) is pi, (0.0, 0.0) is 0."""
+    total = abs(north) + abs(east)
+    if total == 0.0:
+        return 2.0 if np.signbit(north) else 0.0
+    ratio = east / total
+    # Written as selects rather than branches: the quadrant of one point says nothing of the next one's.
+    # east = -0.0 with north < 0 goes to 2 (atan2 gives -pi there, the same cell as pi).
+    fold = 2.0 if east >= 0.0 else -2.0
+    return fold - ratio if north < 0.0 else ratio
+
+
+@jit
+def _nearest_range(points, azimuth_edges, azimuth_table, elevation_slopes, n_azimuth_bins, max_range_m):
+    """The range image of finite points (M, 3), level frame, flat (elevation-major), float64.
+
+    Per point, as the module's definition says, in float64: range = sqrt(down^2 + (north^2 + east^2)),
+    horizontal = sqrt(north^2 + east^2). The azimuth cell is the count of inner edges at or below the
+    bearing (atan2(east, north) = pi folds into cell 0, with -pi); elevation atan2(-down, horizontal) is
+    at or above an edge e when -down >= horizontal * tan(e), so the row is the count of inner row edges
+    at or below it, and a point outside [min, max] (or at the origin) is left out."""
+    n_rows = elevation_slopes.shape[0] - 1
+    n_edges = azimuth_edges.shape[0]
+    n_slices = azimuth_table.shape[0]
+    slice_scale = n_slices / 4.0
+    image = np.ones(n_rows * n_azimuth_bins, dtype=np.float64)
+    bottom, top = elevation_slopes[0], elevation_slopes[n_rows]
+    for i in range(points.shape[0]):
+        north, east, down = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+        if not (np.isfinite(north) and np.isfinite(east) and np.isfinite(down)):
+            continue
+        planar = north * north
+        planar += east * east
+        range_m = down * down
+        range_m += planar
+        range_m = np.sqrt(range_m)
+        horizontal_m = np.sqrt(planar)
+        rise = -down
+        if not (range_m > 0.0):
+            continue
+        if bottom != -np.inf and not (rise >= horizontal_m * bottom):
+            continue
+        if top != np.inf and not (rise <= horizontal_m * top):
+            continue
+        row = 0
+        for k in range(1, n_rows):
+            row += rise >= horizontal_m * elevation_slopes[k]
+        bearing = _pseudo_angle(north, east)
+        if bearing >= 2.0:  # pi
+            column = 0
+        else:  # the count of edges <= bearing, from where the table says it starts
+            column = azimuth_table[min(max(np.int64((bearing + 2.0) * slice_scale), 0), n_slices - 1)]
+            while column < n_edges and azimuth_edges[column] <= bearing:
+                column += 1
+        normalised = min(range_m / max_range_m, 1.0)
+        cell = row * n_azimuth_bins + column
+        image[cell] = min(image[cell], normalised)
+    return image
 
 
 def encode_raw_points(points_level: np.ndarray, n: int = 200) -> np.ndarray:

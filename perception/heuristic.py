@@ -44,7 +44,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from perception.level import finite_coordinates
+from perception.jit import jit
+from perception.level import kernel_input, within_box
 
 _TWO_PI = 2.0 * math.pi
 # Points closer than this horizontally are above or below the vehicle: no horizontal heading closes on
@@ -149,7 +150,9 @@ def obstacle_regions(points_level: np.ndarray, config: HeuristicConfig | None = 
     points = _as_array(points_level)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"obstacle_regions: points_level must have shape (M, 3), got {points.shape}")
-    occupied = _occupancy(finite_coordinates(points)[:, None, :], config)[0]
+    # Only points in the box around the trigger range and the band can make a region.
+    reach = np.array([config.trigger_range_m, config.trigger_range_m, config.vertical_band_m])
+    occupied = _occupancy(within_box(kernel_input(points), -reach, reach)[:, None, :], config)[0]
     return _runs(occupied, _TWO_PI / config.n_azimuth_bins)
 
 
@@ -171,45 +174,75 @@ def blocked_along(
         raise ValueError(f"blocked_along: points_level must have shape (M, 3), got {points.shape}")
     if offsets.shape != velocities.shape or not (np.all(np.isfinite(offsets)) and np.all(np.isfinite(velocities))):
         raise ValueError("blocked_along: offsets_ned and velocities_ned must be finite and of the same shape (K, 3)")
-    coordinates = finite_coordinates(points)
     out = np.zeros(len(offsets), dtype=bool)
-    if coordinates.shape[1] == 0 or offsets.shape[0] == 0:
+    if offsets.shape[0] == 0:
         return out
     # A cheap cut before the K x M pass: a point outside the states' bounding box, grown by the trigger
     # range horizontally and the band vertically, is out of every state's reach.
     grow = np.array([config.trigger_range_m, config.trigger_range_m, config.vertical_band_m])
-    low, high = offsets.min(axis=0) - grow, offsets.max(axis=0) + grow
-    inside = (coordinates[0] >= low[0]) & (coordinates[0] <= high[0])
-    for axis in (1, 2):
-        inside &= (coordinates[axis] >= low[axis]) & (coordinates[axis] <= high[axis])
-    coordinates = np.compress(inside, coordinates, axis=1)
-    n = config.n_azimuth_bins
-    bin_width_rad = _TWO_PI / n
-    # Per state: the heading's bin j, and whether the heading lies on its lower or upper edge (then a
-    # region that ends or starts there holds it too: Region.contains includes the edges).
-    v_north, v_east = velocities[:, 0], velocities[:, 1]
-    moving = np.hypot(v_north, v_east) >= config.min_speed_mps
-    heading_rad = np.arctan2(v_east, v_north)
-    j = np.floor_divide(heading_rad + math.pi, bin_width_rad).astype(np.int64) % n
-    lower_edge_rad = -math.pi + j * bin_width_rad
-    candidates = np.stack([(j - 1) % n, j, (j + 1) % n], axis=1)  # bins j - 1, j, j + 1
-    on_edge = np.stack(  # [on the lower edge, True, on the upper edge]
-        [
-            heading_rad - lower_edge_rad <= _EDGE_EPS_RAD,
-            np.ones(len(offsets), dtype=bool),
-            lower_edge_rad + bin_width_rad - heading_rad <= _EDGE_EPS_RAD,
-        ],
-        axis=1,
-    )
-    if not moving.any() or coordinates.shape[1] == 0:
+    coordinates = within_box(kernel_input(points), offsets.min(axis=0) - grow, offsets.max(axis=0) + grow)
+    if coordinates.shape[1] == 0:
         return out
-    set_index, first, last, whole = _cone_spans(coordinates[:, None, :] - offsets.T[:, :, None], config)
-    # Bin b is in span [first, last] (fewer than n bins, any wrap) when (b - first) mod n <= last - first.
-    covered = whole[:, None] | ((candidates[set_index] - first[:, None]) % n <= (last - first)[:, None])
-    # The candidate bins of each state that some cone covers: a count per (state, candidate).
-    slots = (set_index[:, None] * 3 + np.arange(3))[covered]
-    occupied = np.bincount(slots, minlength=3 * len(offsets)).reshape(-1, 3) > 0
-    return moving & np.any(occupied & on_edge, axis=1)
+    return _blocked_states(
+        coordinates,
+        offsets,
+        velocities,
+        config.trigger_range_m,
+        config.vertical_band_m,
+        config.vehicle_radius_m,
+        config.heading_margin_rad,
+        config.min_speed_mps,
+        config.n_azimuth_bins,
+    )
+
+
+@jit
+def _blocked_states(coordinates, offsets, velocities, trigger_range_m, band_m, radius_m, margin_rad, min_speed_mps, n):
+    """`blocked_along` of finite points, coordinates (3, M), for each state k (K,) bool: the points moved
+    by -offsets[k], the heading that of velocities[k].
+
+    Per state: too slow for a heading (horizontal speed under min_speed_mps), not blocked; otherwise the
+    heading's bin j, and whether it lies on the bin's lower or upper edge, where a region that ends or
+    starts there holds it too (Region.contains includes the edges): the state is blocked when a cone
+    covers bin j, or j - 1 from the lower edge, or j + 1 from the upper. Per (state, point), the
+    arithmetic of `_cone_spans` in its order. The arctangents and arcsines are libm's (numpy's
+    vectorised ones can differ in the last bit: a cone or heading within rounding of a bin edge may
+    fall the other side of it, nothing else). A state stops at its first covering point."""
+    out = np.zeros(offsets.shape[0], dtype=np.bool_)
+    bin_width_rad = 2.0 * np.pi / n
+    candidates = np.empty(3, dtype=np.int64)
+    on_edge = np.empty(3, dtype=np.bool_)
+    for k in range(offsets.shape[0]):
+        if not np.hypot(velocities[k, 0], velocities[k, 1]) >= min_speed_mps:
+            continue
+        heading_rad = np.arctan2(velocities[k, 1], velocities[k, 0])
+        j = np.int64(np.floor((heading_rad + np.pi) / bin_width_rad)) % n
+        lower_edge_rad = -np.pi + j * bin_width_rad
+        candidates[0], candidates[1], candidates[2] = (j - 1) % n, j, (j + 1) % n
+        on_edge[0] = heading_rad - lower_edge_rad <= _EDGE_EPS_RAD
+        on_edge[1] = True
+        on_edge[2] = lower_edge_rad + bin_width_rad - heading_rad <= _EDGE_EPS_RAD
+        for i in range(coordinates.shape[1]):
+            north = coordinates[0, i] - offsets[k, 0]
+            east = coordinates[1, i] - offsets[k, 1]
+            down = coordinates[2, i] - offsets[k, 2]
+            horizontal_m = north * north
+            horizontal_m += east * east
+            horizontal_m = np.sqrt(horizontal_m)
+            if not (horizontal_m <= trigger_range_m and abs(down) <= band_m and horizontal_m >= _MIN_HORIZONTAL_M):
+                continue
+            cone_half_rad = np.arcsin(min(1.0, radius_m / horizontal_m)) + margin_rad
+            centre_index = (np.arctan2(east, north) + np.pi) / bin_width_rad - 0.5
+            reach_bins = (cone_half_rad + 0.5 * bin_width_rad + _EDGE_EPS_RAD) / bin_width_rad
+            first = np.int64(np.ceil(centre_index - reach_bins))
+            last = np.int64(np.floor(centre_index + reach_bins))
+            covered = last - first + 1 >= n  # a cone as wide as the circle covers the heading's own bin
+            for c in range(3):
+                covered |= on_edge[c] and (candidates[c] - first) % n <= last - first
+            if covered:
+                out[k] = True
+                break
+    return out
 
 
 def _as_array(points_level: ArrayLike) -> np.ndarray:

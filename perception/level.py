@@ -10,7 +10,7 @@ however many times a point is repeated in the scan.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,6 +18,7 @@ from numpy.typing import ArrayLike
 
 from flight.frames import quat_wxyz_to_matrix
 from perception.cloud import Cloud
+from perception.jit import jit
 
 # Points are rounded to this grid (metres) before voxelising. On integers, the voxel of a point is an
 # exact floor division and a voxel's centroid an exact sum, so the result cannot depend on the order in
@@ -29,8 +30,6 @@ _QUANTUM_M = 1e-4
 _AXIS_BITS = 21
 _AXIS_OFFSET = 1 << (_AXIS_BITS - 1)
 _MAX_RANGE_LIMIT_M = (_AXIS_OFFSET - 1) * _QUANTUM_M
-# The voxel filter sums the three residuals of its points in one int64, in fields of this many bits.
-_SUM_FIELD_BITS = 21
 
 
 @dataclass(frozen=True)
@@ -151,27 +150,14 @@ def preprocess(
     age_s = max(0.0, float(now_s) - float(cloud.capture_time_s))
 
     raw_count = int(points_sensor.shape[0])
-    if not np.isfinite(points_sensor).all():  # the row mask only when there is something to drop
-        points_sensor = np.compress(_finite_row_mask(points_sensor), points_sensor, axis=0)
-    dropped_nonfinite = raw_count - int(points_sensor.shape[0])
-
     a, b = sensor_to_level_transform(quaternion, velocity, age_s, mount_translation, mount_quaternion)
-    # From here on the points are rows of coordinates (3, N): see the note above `_voxel_downsample_rows`.
-    coordinates = _apply_affine_rowwise(a, b, np.ascontiguousarray(points_sensor.T, dtype=np.float64))
-    in_range = _range_within(coordinates, config.min_range_m, config.max_range_m)
-    coordinates = np.compress(in_range, coordinates, axis=1)  # as a boolean index, several times faster
-    in_range_count = int(coordinates.shape[1])
-
-    # The crop leaves only finite coordinates within max_range_m (|x| <= range holds in floating point
-    # too), so the voxel filter's own checks would always pass.
-    if in_range_count == 0:
-        points = np.zeros((0, 3), dtype=np.float32)
-    else:
-        points = _voxel_downsample_rows(coordinates, config.voxel_size_m)
+    points, finite_count, in_range_count = _level_voxels(
+        points_sensor, a, b, config.min_range_m, config.max_range_m, config.voxel_size_m
+    )
     return LevelCloud(
         points=points,
         raw_count=raw_count,
-        dropped_nonfinite=dropped_nonfinite,
+        dropped_nonfinite=raw_count - finite_count,
         in_range_count=in_range_count,
         age_s=age_s,
     )
@@ -197,55 +183,163 @@ def voxel_downsample(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
         raise ValueError(
             f"voxel_downsample: points must be finite and within +-{_MAX_RANGE_LIMIT_M:.1f} m of the origin"
         )
-    return _voxel_downsample_rows(np.ascontiguousarray(points.T), voxel_size_m)
+    return _level_voxels(points, np.eye(3), np.zeros(3), 0.0, math.inf, voxel_size_m)[0]
 
 
-# How the code below is written, and why. It works on rows of coordinates (3, N) rather than on (N, 3)
-# arrays: numpy's elementwise loops run along the last axis, which has 3 elements in an (N, 3) array,
-# and a loop that short costs several times more per element. And it updates arrays in place where it
-# can: a scan's temporaries are hundreds of kB each, the allocator may hand freed blocks of that size
-# back to the system, and then every fresh one costs page faults (about 1 us per 4 kB page here), often
-# more than the arithmetic on it. Neither changes a bit: every element goes through the same operations,
-# in the same order, as in the plain expressions quoted in the comments.
+def _level_voxels(
+    points_sensor: np.ndarray, a: np.ndarray, b: np.ndarray, min_range_m: float, max_range_m: float, voxel_size_m: float
+) -> tuple[np.ndarray, int, int]:
+    """`preprocess`'s work on the points: (level points (M, 3) float32, finite rows, finite rows in range).
 
-
-def _voxel_downsample_rows(coordinates: np.ndarray, voxel_size_m: float) -> np.ndarray:
-    """`voxel_downsample` of N >= 1 points given as rows of coordinates (3, N) float64, already checked
-    to be finite and within range; coordinates is not modified. Returns (M, 3) float32, C-contiguous."""
+    points_sensor (N, 3) goes through p_level = a @ p + b, the range crop and the voxel filter in two
+    compiled passes around one numpy sort (numpy's sort is several times faster than numba's)."""
+    points = kernel_input(points_sensor)
     voxel_quanta = round(voxel_size_m / _QUANTUM_M)
     residual_bits = max(1, int(voxel_quanta - 1).bit_length())
     voxel_bits = (63 - 3 * residual_bits) // 3
-    keys = _voxel_keys(coordinates, voxel_quanta, voxel_bits, residual_bits) if 3 * residual_bits <= 33 else None
-    if keys is not None:
-        # One sort of one key per point: the voxel index in the high bits, the point's offset in its
-        # voxel in the low ones. Sorted keys group the voxels in index order and put equal points side
-        # by side, so that duplicates drop out of the same pass. (A LiDAR's few metres always fit.)
-        keys.sort()
-        distinct = _first_of_runs(keys)
-        if not distinct.all():  # a LiDAR scan seldom repeats a point: copy only when it does
-            keys = keys[distinct]
-        voxel_keys = keys >> (3 * residual_bits)
-        starts = np.flatnonzero(_first_of_runs(voxel_keys))
-        count = np.diff(np.append(starts, voxel_keys.shape[0]))
-        voxel_keys = voxel_keys[starts]  # one per voxel
-        # A voxel's points are voxel * voxel_quanta + residual: their integer sum is count * voxel *
-        # voxel_quanta plus the residuals' sum, so only the residuals are unpacked for every point.
-        count_float = count.astype(np.float64)  # what total / count converts count to, once
-        centroids = np.empty((starts.shape[0], 3), dtype=np.float32)
-        for axis, residual_sum in enumerate(_residual_sums(keys, starts, count, residual_bits)):
-            field = 2 - axis  # x, y, z: from the highest field of a key down
-            total = voxel_keys >> (voxel_bits * field)
-            total &= (1 << voxel_bits) - 1
-            total -= 1 << (voxel_bits - 1)  # now the voxel index
-            total *= count  # total = count * voxel_index * voxel_quanta + residual_sum: exact integers
-            total *= voxel_quanta
-            total += residual_sum
-            centroid = total / count_float
-            centroid *= _QUANTUM_M  # total / count * _QUANTUM_M in float64, then rounded to float32
-            centroids[:, axis] = centroid
-        return centroids
-    # Far points: sort and compare neighbours rather than np.unique (the same, several times faster).
-    quantised = np.rint(coordinates.T * (1.0 / _QUANTUM_M)).astype(np.int64)
+    args = (points, a, b, float(min_range_m), float(max_range_m))
+    if 3 * residual_bits <= 33:  # the voxel and the offset in it fit one int64 key (a LiDAR's few metres)
+        keys, finite_count, fits = _voxel_keys(*args, voxel_quanta, voxel_bits, residual_bits)
+        if fits:
+            # Sorted keys group the voxels in index order and put equal points side by side.
+            keys.sort()
+            return _centroids(keys, voxel_quanta, voxel_bits, residual_bits, _QUANTUM_M), finite_count, keys.shape[0]
+    coordinates, finite_count = _in_range(*args)
+    return _voxel_downsample_general(coordinates, voxel_quanta), finite_count, coordinates.shape[0]
+
+
+def kernel_input(points: np.ndarray) -> np.ndarray:
+    """points as a C-contiguous float32 or float64 array, the layouts the compiled kernels are built for;
+    any other dtype becomes float64 (exact for the integers and halves a test may pass)."""
+    points = np.asarray(points)
+    if points.dtype != np.float32:
+        points = points.astype(np.float64, copy=False)
+    return np.ascontiguousarray(points)
+
+
+@jit
+def _to_level(points, i, a, b, min_range_m, max_range_m):
+    """Point i of points (N, 3) in the level frame, and whether it is finite and within the range bounds:
+    (finite, in_range, x, y, z). The arithmetic of `a @ p + b` and of the range written out per row,
+    in this order (float64): x = a00 px + a01 py + a02 pz + b0, range = sqrt(x^2 + y^2 + z^2)."""
+    px, py, pz = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+    if not (np.isfinite(px) and np.isfinite(py) and np.isfinite(pz)):
+        return False, False, 0.0, 0.0, 0.0
+    x = px * a[0, 0]
+    x += py * a[0, 1]
+    x += pz * a[0, 2]
+    x += b[0]
+    y = px * a[1, 0]
+    y += py * a[1, 1]
+    y += pz * a[1, 2]
+    y += b[1]
+    z = px * a[2, 0]
+    z += py * a[2, 1]
+    z += pz * a[2, 2]
+    z += b[2]
+    range_m = x * x
+    range_m += y * y
+    range_m += z * z
+    range_m = np.sqrt(range_m)
+    return True, (range_m >= min_range_m) and (range_m <= max_range_m), x, y, z
+
+
+@jit
+def _voxel_keys(points, a, b, min_range_m, max_range_m, voxel_quanta, voxel_bits, residual_bits):
+    """One int64 key per finite point in range: the point's voxel index on x, y and z (voxel_bits each,
+    offset to be non-negative) above its offset in the voxel (residual_bits each), x before y before z,
+    so that keys sort by voxel, then by point. Returns (keys (K,), finite rows, fits); fits is False
+    (and the keys unusable) when a voxel index does not fit its field.
+
+    Points are first rounded to the 0.1 mm quantum (np.rint: halves to even, -0.0 and 0.0 alike), so
+    that a voxel is an exact floor division and equal points are equal keys. The integers are kept in
+    float64 (exact below 2^53) until the key: floor(q / voxel_quanta) of an integer q is exact, since a
+    quotient that is not an integer is at least 1 / voxel_quanta from one, and a 64-bit integer division
+    per axis would cost more than the rest of the pass."""
+    n = points.shape[0]
+    keys = np.empty(n, dtype=np.int64)
+    inverse_quantum = 1.0 / 1e-4  # the 1 / _QUANTUM_M of numpy's `coordinates * (1.0 / _QUANTUM_M)`
+    quanta = np.float64(voxel_quanta)
+    offset = 1 << (voxel_bits - 1)
+    limit = np.float64(offset - 1)
+    count = 0
+    finite_count = 0
+    for i in range(n):
+        finite, in_range, x, y, z = _to_level(points, i, a, b, min_range_m, max_range_m)
+        finite_count += finite
+        if not in_range:
+            continue
+        qx, qy, qz = np.rint(x * inverse_quantum), np.rint(y * inverse_quantum), np.rint(z * inverse_quantum)
+        vx, vy, vz = np.floor(qx / quanta), np.floor(qy / quanta), np.floor(qz / quanta)
+        if max(abs(vx), abs(vy), abs(vz)) >= limit:
+            return keys[:0], finite_count, False
+        voxel = (np.int64(vx) + offset) << voxel_bits | (np.int64(vy) + offset)
+        voxel = voxel << voxel_bits | (np.int64(vz) + offset)
+        residual = np.int64(qx - vx * quanta) << residual_bits | np.int64(qy - vy * quanta)
+        residual = residual << residual_bits | np.int64(qz - vz * quanta)
+        keys[count] = (voxel << (3 * residual_bits)) | residual
+        count += 1
+    return keys[:count], finite_count, True
+
+
+@jit
+def _centroids(keys, voxel_quanta, voxel_bits, residual_bits, quantum_m):
+    """From sorted `_voxel_keys`: one point per voxel (M, 3) float32, the centroid of its distinct points.
+
+    A voxel's points are voxel * voxel_quanta + residual (integers), so their sum is count * voxel *
+    voxel_quanta plus the residuals' sum: exact, whatever the order they come in. Then, as numpy would:
+    total / count in float64, times the quantum, rounded to float32."""
+    n = keys.shape[0]
+    out = np.empty((n, 3), dtype=np.float32)
+    residual_mask = (1 << residual_bits) - 1
+    voxel_mask = (1 << voxel_bits) - 1
+    offset = 1 << (voxel_bits - 1)
+    shift = 3 * residual_bits
+    m = 0
+    i = 0
+    while i < n:
+        voxel = keys[i] >> shift
+        sum_x = sum_y = sum_z = 0
+        count = 0
+        previous = -1  # keys are non-negative
+        while i < n and (keys[i] >> shift) == voxel:
+            key = keys[i]
+            if key != previous:  # a repeated point counts once
+                sum_x += (key >> (2 * residual_bits)) & residual_mask
+                sum_y += (key >> residual_bits) & residual_mask
+                sum_z += key & residual_mask
+                count += 1
+                previous = key
+            i += 1
+        for axis, residual_sum in ((0, sum_x), (1, sum_y), (2, sum_z)):
+            index = ((voxel >> (voxel_bits * (2 - axis))) & voxel_mask) - offset
+            total = index * count * voxel_quanta + residual_sum
+            out[m, axis] = np.float32(total / np.float64(count) * quantum_m)
+        m += 1
+    return out[:m]
+
+
+@jit
+def _in_range(points, a, b, min_range_m, max_range_m):
+    """The finite points in range, in the level frame (K, 3) float64, and the count of finite rows."""
+    n = points.shape[0]
+    out = np.empty((n, 3), dtype=np.float64)
+    count = 0
+    finite_count = 0
+    for i in range(n):
+        finite, in_range, x, y, z = _to_level(points, i, a, b, min_range_m, max_range_m)
+        finite_count += finite
+        out[count, 0], out[count, 1], out[count, 2] = x, y, z
+        count += in_range
+    return out[:count], finite_count
+
+
+def _voxel_downsample_general(coordinates: np.ndarray, voxel_quanta: int) -> np.ndarray:
+    """The voxel filter for points (N, 3) float64 too far out for `_voxel_keys` (within +-104 m): the same
+    result by sorting point keys and voxel keys separately."""
+    if coordinates.shape[0] == 0:
+        return np.zeros((0, 3), dtype=np.float32)
+    quantised = np.rint(coordinates * (1.0 / _QUANTUM_M)).astype(np.int64)
     point_keys = np.sort(pack_indices(quantised))
     quantised = unpack_indices(point_keys[_first_of_runs(point_keys)])
     voxel_keys = pack_indices(np.floor_divide(quantised, voxel_quanta))
@@ -258,120 +352,20 @@ def _voxel_downsample_rows(coordinates: np.ndarray, voxel_size_m: float) -> np.n
     return centroid.astype(np.float32)
 
 
-def _voxel_keys(coordinates: np.ndarray, voxel_quanta: int, voxel_bits: int, residual_bits: int) -> np.ndarray | None:
-    """One int64 key per point of coordinates (3, N): the voxel indices of x, y and z (voxel_bits each,
-    offset to be non-negative) above the point's residuals in its voxel (residual_bits each), x before y
-    before z in each, so that keys sort by voxel index, then by the point within its voxel. None when a
-    voxel index does not fit (|index| >= 2^(voxel_bits - 1) - 1). Built a row at a time, in int32 until
-    the key (quantised coordinates are within +-2^20, see _MAX_RANGE_LIMIT_M): half the memory traffic."""
-    voxel_offset = 1 << (voxel_bits - 1)
-    voxel_key = residual_key = None
-    for row in coordinates:
-        # On integers, -0.0 and 0.0 are the same point.
-        quantised = row * (1.0 / _QUANTUM_M)
-        np.rint(quantised, out=quantised)
-        quantised = quantised.astype(np.int32)
-        voxel = np.floor_divide(quantised, voxel_quanta)
-        if max(voxel.max(), -voxel.min()) >= voxel_offset - 1:
-            return None
-        residual = quantised
-        residual -= voxel * voxel_quanta  # quantised - voxel * voxel_quanta, in [0, voxel_quanta)
-        voxel += voxel_offset
-        if voxel_key is None:
-            voxel_key, residual_key = voxel.astype(np.int64), residual.astype(np.int64)
-        else:
-            voxel_key <<= voxel_bits
-            voxel_key |= voxel
-            residual_key <<= residual_bits
-            residual_key |= residual
-    voxel_key <<= 3 * residual_bits
-    voxel_key |= residual_key
-    return voxel_key
-
-
-def _residual_sums(keys: np.ndarray, starts: np.ndarray, count: np.ndarray, residual_bits: int) -> Iterator[np.ndarray]:
-    """The sums of the x, y and z residuals, in this order, each (M,) int64, over each run of keys (N,)
-    that starts at starts (M,) and holds count (M,) keys; a key's residuals are its low 3 * residual_bits
-    bits. One axis at a time, so that only one such array is alive at once.
-
-    np.add.reduceat costs about as much per run as all the rest per key, so the three residuals are
-    summed in one pass when they can: each moved into its own 21-bit field of an int64, where the sum of
-    fewer than 2^(21 - residual_bits) residuals cannot carry into the next field. Exact integers either way.
-    """
-    mask = (1 << residual_bits) - 1
-    if count.max() >= 1 << (_SUM_FIELD_BITS - residual_bits):  # a voxel too full: one axis at a time
-        for field in (2, 1, 0):
-            residual = keys >> (residual_bits * field)
-            residual &= mask
-            yield np.add.reduceat(residual, starts)
-        return
-    packed = keys & mask
-    for field in (1, 2):
-        part = keys & (mask << (residual_bits * field))
-        part <<= (_SUM_FIELD_BITS - residual_bits) * field
-        packed |= part
-    sums = np.add.reduceat(packed, starts)
-    del packed, part
-    for field in (2, 1, 0):
-        residual_sum = sums >> (_SUM_FIELD_BITS * field)
-        residual_sum &= (1 << _SUM_FIELD_BITS) - 1
-        yield residual_sum
-
-
-def _apply_affine_rowwise(a: np.ndarray, b: np.ndarray, coordinates: np.ndarray) -> np.ndarray:
-    """A @ p + b for each point p, the points given as rows of coordinates (3, N) float64; returns (3, N).
-
-    Elementwise arithmetic, not `a @ coordinates`: a BLAS kernel may round a point differently depending
-    on where it sits in the array (blocked columns vs the tail), and then a permuted scan would not give
-    the same bits.
-    """
-    x, y, z = coordinates
-    out = np.empty_like(coordinates)
-    term = np.empty_like(x)
-    for i, row in enumerate(out):
-        np.multiply(x, a[i, 0], out=row)  # row = a[i, 0] * x + a[i, 1] * y + a[i, 2] * z + b[i]
-        row += np.multiply(y, a[i, 1], out=term)
-        row += np.multiply(z, a[i, 2], out=term)
-        row += b[i]
-    return out
-
-
-def _range_within(coordinates: np.ndarray, min_range_m: float, max_range_m: float) -> np.ndarray:
-    """Whether each point of coordinates (3, N) has a range within [min_range_m, max_range_m]: (N,) bool.
-    Elementwise, like the transform: a point's range must not depend on where it sits in the array."""
-    x, y, z = coordinates
-    range_m = np.square(x)  # range_m = np.sqrt(x**2 + y**2 + z**2)
-    term = np.square(y)
-    range_m += term
-    range_m += np.square(z, out=term)
-    np.sqrt(range_m, out=range_m)
-    return (range_m >= min_range_m) & (range_m <= max_range_m)
-
-
-def finite_coordinates(points: np.ndarray) -> np.ndarray:
-    """The finite rows of points (M, 3), cast to float64, as rows of coordinates (3, M'), C-contiguous;
-    ValueError if points is not (M, 3). For the encoding and the heuristic.
-
-    Rows of coordinates only for speed: numpy's elementwise loops run along the last axis, which has 3
-    elements in an (M, 3) array (the values are the same either way). The cast and the transpose are one
-    copy; the row mask goes column by column and np.compress gathers: both several times faster than
-    `points[np.all(np.isfinite(points), axis=1)]`, with the same rows in the same order.
-    """
-    if not isinstance(points, np.ndarray):
-        points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (M, 3), got {points.shape}")
-    coordinates = np.ascontiguousarray(points.T, dtype=np.float64)
-    if np.isfinite(coordinates).all():
-        return coordinates
-    finite = np.isfinite(coordinates[0]) & np.isfinite(coordinates[1]) & np.isfinite(coordinates[2])
-    return np.compress(finite, coordinates, axis=1)
-
-
-def _finite_row_mask(points: np.ndarray) -> np.ndarray:
-    """Which rows (N,) of points (N, 3) are finite; one column at a time, several times faster than
-    `np.isfinite(points).all(axis=1)`, whose reduction runs over the 3 elements of each row."""
-    return np.isfinite(points[:, 0]) & np.isfinite(points[:, 1]) & np.isfinite(points[:, 2])
+@jit
+def within_box(points, low, high):
+    """The finite points of points (M, 3) within the box low <= p <= high (each (3,), inclusive), as rows
+    of coordinates (3, K) float64, in their order: the heuristic's cut to what can matter."""
+    out = np.empty((3, points.shape[0]), dtype=np.float64)
+    count = 0
+    for i in range(points.shape[0]):
+        x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+        # Comparisons with NaN are false, and an infinite coordinate is outside any finite box.
+        if low[0] <= x <= high[0] and low[1] <= y <= high[1] and low[2] <= z <= high[2]:
+            if np.isfinite(x) and np.isfinite(y) and np.isfinite(z):
+                out[0, count], out[1, count], out[2, count] = x, y, z
+                count += 1
+    return out[:, :count]
 
 
 def _first_of_runs(sorted_keys: np.ndarray) -> np.ndarray:

@@ -34,10 +34,12 @@ from flight.reference import Reference
 from perception.cloud import Cloud
 from perception.encoding import encode
 from perception.heuristic import HeuristicConfig, blocked_along, collision_heuristic
+from perception.jit import jit
 from perception.level import LevelCloud, LevelConfig, preprocess
 from policies.guard import GuardConfig, GuardMemory, guard_command
 from policies.observations import (
     ObservationConfig,
+    _clipped,
     apply_action,
     clip_norm,
     cva_observation,
@@ -118,8 +120,26 @@ class VelocityResponse:
     max_accel_mps2: float = 2.0
 
     def step(self, velocity_ned: np.ndarray, command_ned: np.ndarray, dt_s: float) -> np.ndarray:
-        dv = (command_ned - velocity_ned) * min(1.0, dt_s / self.time_constant_s)
-        return velocity_ned + clip_norm(dv, self.max_accel_mps2 * dt_s)
+        """The velocity (3,) m/s after dt_s: v + clip_norm((c - v) * min(1, dt / tau), max_accel * dt)."""
+        out = np.empty(3)
+        _response_step(
+            np.asarray(velocity_ned, dtype=np.float64).reshape(3),
+            np.asarray(command_ned, dtype=np.float64).reshape(3),
+            min(1.0, dt_s / self.time_constant_s),
+            self.max_accel_mps2 * dt_s,
+            out,
+        )
+        return out
+
+
+@jit
+def _response_step(velocity, command, gain, max_change_mps, out):
+    """VelocityResponse.step's arithmetic into out (3,), compiled for the look-ahead's rollout."""
+    x = (command[0] - velocity[0]) * gain
+    y = (command[1] - velocity[1]) * gain
+    z = (command[2] - velocity[2]) * gain
+    x, y, z = _clipped(x, y, z, max_change_mps)
+    out[0], out[1], out[2] = velocity[0] + x, velocity[1] + y, velocity[2] + z
 
 
 # The switch's collision cone, metres: a heading is in S_col when it brings the vehicle's centre within
@@ -207,6 +227,30 @@ def apply_guard(
     return guard_command(command, velocity, points_level, memory.config, hidden)
 
 
+_warm = False
+
+
+def warm_up() -> None:
+    """Run every compiled kernel of perception and the guard once, on a tiny scan in float32 and in
+    float64 (the layouts they see), so that no step waits for numba to compile or load them
+    (perception.jit). Once per process; the agents call it when they are built, before any flight."""
+    global _warm
+    if _warm:
+        return
+    level_config = LevelConfig()
+    guard = GuardConfig()
+    for dtype in (np.float32, np.float64):
+        points = np.array([[1.0, 0.1, 0.2], [0.5, -0.3, 0.4], [1.2, 0.0, 0.05], [np.nan, 0.0, 0.0]], dtype=dtype)
+        level = preprocess(Cloud(points, 0.0), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), 0.0, level_config)
+        for cloud in (level.points, points[:3]):
+            encode(cloud)
+            collision_heuristic(cloud, np.array([1.0, 0.0, 0.0]))
+            blocked_along(cloud, np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]]))
+            hidden = GuardMemory(guard).hidden(0, cloud, np.zeros(3))
+            guard_command(np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]), cloud, guard, hidden)
+    _warm = True
+
+
 def hold_decision(reason: str, yaw_rad: float, elapsed_ms: float, age_s: float = math.nan) -> Decision:
     """Brake to a hover: a zero velocity command (PX4 brakes within its acceleration limit), and why."""
     return Decision(np.zeros(3), yaw_rad, "hold", math.nan, reason, 0, age_s, StepTimings(total_ms=elapsed_ms))
@@ -237,6 +281,7 @@ class Brain:
         self.config = config or BrainConfig()
         self._timer = timer
         self.reset()
+        warm_up()
 
     def reset(self) -> None:
         """Forget the last command, the last acting policy and the guard's memory (a new flight)."""
@@ -374,6 +419,7 @@ class SingleAgent:
         self.config = config or BrainConfig()
         self._timer = timer
         self.reset()
+        warm_up()
 
     def reset(self) -> None:
         """Forget the last command and the guard's memory (a new flight)."""

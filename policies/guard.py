@@ -37,6 +37,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from perception.jit import jit
+from perception.level import kernel_input
+
 
 @dataclass(frozen=True)
 class GuardConfig:
@@ -86,14 +89,30 @@ def free_distance(points: np.ndarray, direction: np.ndarray, radius_m: float) ->
     touches one of `points` (M, 3); inf when none lies ahead within radius_m of the line. Points beside
     or behind the vehicle (not ahead along the direction) never count, so that a vehicle close to a wall
     may still fly along it or away from it. 0 when a point ahead is already within the sphere."""
-    if points.shape[0] == 0:
-        return math.inf
-    along = points @ direction
-    lateral2 = np.einsum("ij,ij->i", points, points) - along * along
-    ahead = (along > 0.0) & (lateral2 < radius_m * radius_m)
-    if not ahead.any():
-        return math.inf
-    return max(0.0, float(np.min(along[ahead] - np.sqrt(radius_m * radius_m - lateral2[ahead]))))
+    directions = np.asarray(direction, dtype=np.float64).reshape(1, 3)
+    return float(_free_distances(kernel_input(points), directions, float(radius_m), math.inf)[0])
+
+
+@jit
+def _free_distances(points, directions, radius_m, reach_m):
+    """`free_distance` along each of the unit vectors directions (D, 3), over the finite points (M, 3)
+    within reach_m of the origin (a centimetre to spare), in one pass: (D,) float64. Per point, in
+    float64: along = p . e, lateral^2 = |p|^2 - along^2; ahead when along > 0 and lateral^2 < r^2, at
+    along - sqrt(r^2 - lateral^2)."""
+    out = np.full(directions.shape[0], np.inf)
+    radius2 = radius_m * radius_m
+    cut = (reach_m + 0.01) ** 2
+    for i in range(points.shape[0]):
+        x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+        range2 = x * x + y * y + z * z
+        if not range2 <= cut:  # also NaN
+            continue
+        for k in range(directions.shape[0]):
+            along = x * directions[k, 0] + y * directions[k, 1] + z * directions[k, 2]
+            lateral2 = range2 - along * along
+            if along > 0.0 and lateral2 < radius2:
+                out[k] = min(out[k], max(0.0, along - np.sqrt(radius2 - lateral2)))
+    return out
 
 
 def speed_bound(free_m: float, config: GuardConfig) -> float:
@@ -131,34 +150,19 @@ def guard_command(
     s = max(speeds)
     reach_m = 2.0 * config.radius_m + config.margin_m + s * config.reaction_s + s * s / (2.0 * config.brake_mps2)
     reach_m = min(reach_m, config.reach_m)
-    near = _within(points_level, reach_m)
+    directions = np.array([v / speed for v, speed in zip((command, velocity), speeds, strict=True) if speed > 0.05])
+    free_m = _free_distances(kernel_input(points_level), directions, config.radius_m, reach_m)
     if hidden_points is not None and hidden_points.shape[0]:
-        near = np.concatenate([near, _within(hidden_points, reach_m)])
-    if near.shape[0] == 0:
-        return command.copy(), False
+        free_m = np.minimum(free_m, _free_distances(kernel_input(hidden_points), directions, config.radius_m, reach_m))
     out = command.copy()
     changed = False
-    for vector, speed in zip((command, velocity), speeds, strict=True):
-        if speed <= 0.05:
-            continue
-        e = vector / speed
-        bound = speed_bound(free_distance(near, e, config.radius_m), config)
+    for e, free in zip(directions, free_m, strict=True):
+        bound = speed_bound(float(free), config)
         excess = max(float(out @ e), float(velocity @ e)) - bound
         if excess > 0.0:
             out = out - excess * e
             changed = True
     return out, changed
-
-
-def _within(points: np.ndarray, reach_m: float) -> np.ndarray:
-    """The points (M, 3) within reach_m of the origin, as float64. The cut is made in the points' own
-    precision (float32 clouds) with a centimetre to spare, so that no point within reach is lost to
-    rounding. (p * p) @ 1 is several times faster than einsum on float32 rows, and row indices gather
-    faster than a boolean mask."""
-    points = np.asarray(points)
-    cut = (reach_m + 0.01) ** 2
-    range2 = (points * points) @ np.ones(3, dtype=points.dtype)
-    return points[np.flatnonzero(range2 <= cut)].astype(np.float64)
 
 
 class GuardMemory:
@@ -183,22 +187,45 @@ class GuardMemory:
         position = np.asarray(position_ned, dtype=float)
         if scan_id != self._last_scan_id:
             self._last_scan_id = scan_id
-            level = np.asarray(points_level)
+            level = kernel_input(points_level)
             # Only what is below the vehicle and within reach can fall out of view below it later; of
             # that, the nearest memory_points.
-            range2 = np.einsum("ij,ij->i", level, level)
-            keep = np.flatnonzero((level[:, 2] > 0.0) & (range2 <= cfg.reach_m * cfg.reach_m))
+            keep, range2 = _below_within(level, cfg.reach_m * cfg.reach_m)
             if keep.shape[0] > cfg.memory_points:
-                keep = keep[np.argpartition(range2[keep], cfg.memory_points - 1)[: cfg.memory_points]]
+                keep = keep[np.argpartition(range2, cfg.memory_points - 1)[: cfg.memory_points]]
             self._scans = [*self._scans, level[keep].astype(np.float64) + position][-cfg.memory_scans :]
             self._stack = np.concatenate(self._scans)
         if self._stack.shape[0] == 0:
             return np.zeros((0, 3))
-        remembered = self._stack - position
-        # Below the view: elevation under view_bottom_rad, i.e. down > tan(-view_bottom) * horizontal.
-        down = remembered[:, 2]
         slope2 = math.tan(-cfg.view_bottom_rad) ** 2
-        horizontal2 = remembered[:, 0] ** 2 + remembered[:, 1] ** 2
-        below_view = (down > 0.0) & (down * down > slope2 * horizontal2)
-        near = horizontal2 + down * down <= cfg.reach_m * cfg.reach_m
-        return remembered[np.flatnonzero(below_view & near)]
+        return _below_view(self._stack, position, slope2, cfg.reach_m * cfg.reach_m)
+
+
+@jit
+def _below_within(points, reach2):
+    """The rows of points (M, 3) below the vehicle (down > 0) within sqrt(reach2) of it, and their squared
+    ranges: (indices (K,) int64, range2 (K,)). The squared range in the points' own precision (float32
+    for a level cloud), x^2 + y^2 + z^2 in this order."""
+    indices = np.empty(points.shape[0], dtype=np.int64)
+    range2 = np.empty(points.shape[0], dtype=points.dtype)
+    count = 0
+    for i in range(points.shape[0]):
+        x, y, z = points[i, 0], points[i, 1], points[i, 2]
+        r2 = x * x + y * y + z * z
+        indices[count], range2[count] = i, r2  # kept by counting it: no branch to mispredict
+        count += (z > 0.0) & (r2 <= reach2)
+    return indices[:count], range2[:count]
+
+
+@jit
+def _below_view(stack, position, slope2, reach2):
+    """The remembered points stack (K, 3), world frame, relative to position (3,), that lie below the
+    view (down > 0 and down^2 > slope2 * horizontal^2) within sqrt(reach2): (J, 3) float64."""
+    out = np.empty_like(stack)
+    count = 0
+    for i in range(stack.shape[0]):
+        north, east, down = stack[i, 0] - position[0], stack[i, 1] - position[1], stack[i, 2] - position[2]
+        horizontal2 = north * north + east * east
+        out[count, 0], out[count, 1], out[count, 2] = north, east, down
+        count += (down > 0.0) & (down * down > slope2 * horizontal2) & (horizontal2 + down * down <= reach2)
+    return out[:count]

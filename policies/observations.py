@@ -36,6 +36,7 @@ import numpy as np
 
 from flight.reference import Reference
 from perception.encoding import EncodingConfig
+from perception.jit import jit
 
 PolicyKind = Literal["trt", "cva", "single"]
 KINDS: tuple[str, ...] = ("trt", "cva", "single")
@@ -148,12 +149,43 @@ def trt_observation_from_points(
 ) -> np.ndarray:
     """`trt_observation` from the (m + 1, 3) reference points it looks at (`Reference.lookahead`),
     already evaluated: the switch's look-ahead evaluates those of all its rollout steps at once."""
-    raw = np.asarray(position_ned, dtype=float)[None, :] - reference_points_ned
-    errors = scaled_error(raw, config)
-    out = np.empty(errors.size + 6, dtype=np.float32)
-    out[: errors.size] = errors.ravel()
-    out[errors.size :] = _velocities(velocity_ned, command_ned, config)
+    out = np.empty(config.obs_dim("trt"), dtype=np.float32)
+    _trt_features(
+        np.asarray(reference_points_ned, dtype=np.float64),
+        np.asarray(position_ned, dtype=np.float64).reshape(3),
+        np.asarray(velocity_ned, dtype=np.float64).reshape(3),
+        np.asarray(command_ned, dtype=np.float64).reshape(3),
+        config.error_clip_m,
+        config.velocity_scale_mps,
+        out,
+    )
     return out
+
+
+@jit
+def _clipped(x, y, z, max_norm):
+    """clip_norm of one vector, on its three components: (x, y, z) * min(1, max_norm / max(|v|, 1e-12))."""
+    scale = min(1.0, max_norm / max(np.sqrt(x * x + y * y + z * z), 1e-12))
+    return x * scale, y * scale, z * scale
+
+
+@jit
+def _trt_features(reference_points, position, velocity, command, error_clip_m, velocity_scale_mps, out):
+    """pi_trt's observation into out (float32): for each reference point, scaled_error(position - point),
+    then velocity and command over velocity_scale_mps. Compiled because the switch's look-ahead builds it
+    w times per step (numpy's per-call overhead was most of the rollout)."""
+    m = reference_points.shape[0]
+    for j in range(m):
+        x, y, z = _clipped(
+            position[0] - reference_points[j, 0],
+            position[1] - reference_points[j, 1],
+            position[2] - reference_points[j, 2],
+            error_clip_m,
+        )
+        out[3 * j], out[3 * j + 1], out[3 * j + 2] = x / error_clip_m, y / error_clip_m, z / error_clip_m
+    for i in range(3):
+        out[3 * m + i] = velocity[i] / velocity_scale_mps
+        out[3 * m + 3 + i] = command[i] / velocity_scale_mps
 
 
 def _velocities(velocity_ned: np.ndarray, command_ned: np.ndarray, config: ObservationConfig) -> np.ndarray:
@@ -215,15 +247,27 @@ def single_observation(
 def apply_action(prev_cmd_ned: np.ndarray, action: np.ndarray, config: ObservationConfig) -> np.ndarray:
     """The next velocity command (3,) m/s NED: prev_cmd + clip(action, -1, 1) * action_scale_mps, its
     norm then clamped to max_speed_mps. A non-finite action is refused (ValueError)."""
-    a = np.asarray(action, dtype=float).reshape(-1)
-    if a.shape != (ACT_DIM,) or not np.isfinite(a).all():
+    a = np.asarray(action, dtype=np.float64).reshape(-1)
+    if a.shape != (ACT_DIM,):
         raise ValueError(f"apply_action: action must be 3 finite numbers, got {action!r}")
-    # The sum on three Python floats: numpy's elementwise arithmetic, without its per-call overhead (the
-    # look-ahead calls this w times per step); the norm clamp is clip_norm's.
-    scale = config.action_scale_mps
-    prev = np.asarray(prev_cmd_ned, dtype=float).reshape(3).tolist()
-    cmd = [c + min(max(x, -1.0), 1.0) * scale for c, x in zip(prev, a.tolist(), strict=True)]
-    return clip_norm(np.array(cmd), config.max_speed_mps)
+    prev = np.asarray(prev_cmd_ned, dtype=np.float64).reshape(3)
+    command = np.empty(3)
+    if not _next_command(prev, a, config.action_scale_mps, config.max_speed_mps, command):
+        raise ValueError(f"apply_action: action must be 3 finite numbers, got {action!r}")
+    return command
+
+
+@jit
+def _next_command(previous, action, scale_mps, max_speed_mps, out):
+    """apply_action's arithmetic into out (3,): previous + clip(action, -1, 1) * scale, then its norm
+    clamped to max_speed_mps. False (out untouched) when the action is not finite."""
+    if not (np.isfinite(action[0]) and np.isfinite(action[1]) and np.isfinite(action[2])):
+        return False
+    x = previous[0] + min(max(action[0], -1.0), 1.0) * scale_mps
+    y = previous[1] + min(max(action[1], -1.0), 1.0) * scale_mps
+    z = previous[2] + min(max(action[2], -1.0), 1.0) * scale_mps
+    out[0], out[1], out[2] = _clipped(x, y, z, max_speed_mps)
+    return True
 
 
 def _checked_encoding(encoding: np.ndarray, config: ObservationConfig) -> np.ndarray:

@@ -116,8 +116,11 @@ class PolicyModel:
             raise ValueError(
                 f"{self.path.name}: observation has NaN or infinite values at {np.flatnonzero(~np.isfinite(x))}"
             )
-        (action,) = self._session.run([self._output], {self._input: x[None, :]})
-        return np.minimum(np.maximum(np.asarray(action, dtype=np.float32).reshape(ACT_DIM), -1.0), 1.0)
+        (action,) = self._session.run([self._output], {self._input: x.reshape(1, -1)})
+        action = np.asarray(action, dtype=np.float32).reshape(ACT_DIM)
+        # In place: the switch's look-ahead calls this w times per step. NaN stays NaN (apply_action refuses it).
+        np.maximum(action, -1.0, out=action)
+        return np.minimum(action, 1.0, out=action)
 
 
 def _read_info(path: Path, meta: dict[str, str]) -> PolicyInfo:
