@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 
+from perception.jit import jit
+
 if TYPE_CHECKING:
     from flight.mission import Mission
 
@@ -261,27 +263,35 @@ class Reference:
 
 def _nearest_on_polyline(q: np.ndarray, poly: np.ndarray, poly_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Nearest point on a polyline (N, 3) for points q (K, 3): (distance (K,), arc length (K,))."""
-    a, b = poly[:-1], poly[1:]
-    ab = b - a
-    ab2 = np.einsum("ij,ij->i", ab, ab)
-    degenerate = ab2 <= 0.0
-    ab2 = np.where(degenerate, 1.0, ab2)
-    seg_len = poly_s[1:] - poly_s[:-1]
-    if len(a) == 0:  # a single point
-        d = np.linalg.norm(q - poly[0], axis=1)
-        return d, np.full(len(q), poly_s[0])
-    dist = np.empty(len(q))
-    s_out = np.empty(len(q))
-    block = max(1, 2_000_000 // max(1, len(a)))
-    for i in range(0, len(q), block):
-        qq = q[i : i + block]
-        aq = qq[:, None, :] - a[None, :, :]
-        frac = np.clip(np.einsum("kij,ij->ki", aq, ab) / ab2[None, :], 0.0, 1.0)
-        frac = np.where(degenerate[None, :], 0.0, frac)
-        diff = aq - frac[..., None] * ab[None, :, :]
-        d2 = np.einsum("kij,kij->ki", diff, diff)
-        j = np.argmin(d2, axis=1)
-        rows = np.arange(len(qq))
-        dist[i : i + block] = np.sqrt(d2[rows, j])
-        s_out[i : i + block] = poly_s[j] + frac[rows, j] * seg_len[j]
+    q = np.ascontiguousarray(q, dtype=np.float64)
+    poly = np.ascontiguousarray(poly, dtype=np.float64)
+    poly_s = np.ascontiguousarray(poly_s, dtype=np.float64)
+    if len(poly) == 1:  # a single point
+        return np.linalg.norm(q - poly[0], axis=1), np.full(len(q), poly_s[0])
+    return _nearest_kernel(q, poly, poly_s)
+
+
+@jit
+def _nearest_kernel(q, poly, poly_s):
+    """For each point, over each segment a -> b of the polyline: the fraction f = clip((q - a) . (b - a)
+    / |b - a|^2, 0, 1) (0 on a segment of zero length), the squared distance |q - a - f (b - a)|^2; the
+    first segment with the least gives the distance and the arc length s_a + f (s_b - s_a). Compiled:
+    the dual agent's rejoin point asks it of a dense spline table every pi_cva step."""
+    n = q.shape[0]
+    dist = np.empty(n)
+    s_out = np.empty(n)
+    for k in range(n):
+        best, best_s = np.inf, poly_s[0]
+        for j in range(poly.shape[0] - 1):
+            abx, aby, abz = poly[j + 1, 0] - poly[j, 0], poly[j + 1, 1] - poly[j, 1], poly[j + 1, 2] - poly[j, 2]
+            aqx, aqy, aqz = q[k, 0] - poly[j, 0], q[k, 1] - poly[j, 1], q[k, 2] - poly[j, 2]
+            ab2 = abx * abx + aby * aby + abz * abz
+            frac = 0.0
+            if ab2 > 0.0:
+                frac = min(max((aqx * abx + aqy * aby + aqz * abz) / ab2, 0.0), 1.0)
+            dx, dy, dz = aqx - frac * abx, aqy - frac * aby, aqz - frac * abz
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 < best:
+                best, best_s = d2, poly_s[j] + frac * (poly_s[j + 1] - poly_s[j])
+        dist[k], s_out[k] = np.sqrt(best), best_s
     return dist, s_out

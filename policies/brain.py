@@ -219,24 +219,33 @@ def new_guard_memory(config: BrainConfig) -> GuardMemory | None:
 def apply_guard(
     memory: GuardMemory | None, obs: Observation, command: np.ndarray, velocity: np.ndarray, points_level: np.ndarray
 ) -> tuple[np.ndarray, bool]:
-    """The brake guard on a policy's clamped command (policies.guard): the command to send and whether
-    the guard lowered it. memory: the agent's GuardMemory (it holds the guard's config); None: no guard."""
+    """The brake guard on a policy's clamped command (policies.guard), with its slide out of a standoff:
+    the command to send and whether the guard changed it. memory: the agent's GuardMemory (it holds the
+    guard's config and state); None: no guard."""
     if memory is None:
         return command, False
     hidden = memory.hidden(obs.cloud.scan_id, points_level, obs.position_ned)
-    return guard_command(command, velocity, points_level, memory.config, hidden)
+    guarded, changed = guard_command(command, velocity, points_level, memory.config, hidden)
+    return memory.slide(command, guarded, changed, velocity, points_level, hidden)
 
 
 _warm = False
 
 
 def warm_up() -> None:
-    """Run every compiled kernel of perception and the guard once, on a tiny scan in float32 and in
-    float64 (the layouts they see), so that no step waits for numba to compile or load them
+    """Run every compiled kernel once (perception's and the guard's on a tiny scan in float32 and in
+    float64, the layouts they see; the observation's, the action's, the velocity response's and the
+    reference's nearest point), so that no step waits for numba to compile or load them
     (perception.jit). Once per process; the agents call it when they are built, before any flight."""
     global _warm
     if _warm:
         return
+    observation = ObservationConfig()
+    line = Reference(np.array([[0.0, 0.0, -2.0], [1.0, 0.0, -2.0]]))
+    line.nearest(np.zeros(3))
+    x = trt_observation(line, 0.0, np.zeros(3), np.zeros(3), np.zeros(3), observation)
+    apply_action(np.zeros(3), x[:3], observation)
+    VelocityResponse().step(np.zeros(3), np.ones(3), 0.04)
     level_config = LevelConfig()
     guard = GuardConfig()
     for dtype in (np.float32, np.float64):

@@ -55,6 +55,13 @@ class GuardConfig:
     bounds the guard's cost on clutter). view_bottom_rad: the current scan's lower edge: remembered
     points below it (as seen from the vehicle now) are added to the cloud, with a few degrees of overlap
     below the LiDAR's -30 deg.
+
+    The slide (see `GuardMemory.slide`): stuck_steps: after this many consecutive steps in which the
+    guard cut the command while the vehicle's horizontal speed was under stuck_speed_mps, it steers
+    round instead (25 steps: 1 s at 25 Hz); 0 never. slide_steps: the longest a slide lasts before the
+    policy's own (guarded) command is flown again. slide_clearance_m: a heading is free when the free
+    distance along it is at least this. slide_speed_mps: the slide's speed, at most (the bound along the
+    heading caps it too). slide_headings: the horizontal headings tried, evenly spaced.
     """
 
     radius_m: float = 0.30
@@ -65,8 +72,19 @@ class GuardConfig:
     memory_scans: int = 10
     memory_points: int = 1000
     view_bottom_rad: float = math.radians(-25.0)
+    stuck_steps: int = 25
+    stuck_speed_mps: float = 0.15
+    slide_steps: int = 25
+    slide_clearance_m: float = 0.8
+    slide_speed_mps: float = 0.5
+    slide_headings: int = 36
 
     def __post_init__(self) -> None:
+        if self.stuck_steps < 0 or self.slide_steps < 1 or self.slide_headings < 4:
+            raise ValueError(
+                f"GuardConfig: need stuck_steps >= 0, slide_steps >= 1 and slide_headings >= 4, got "
+                f"{self.stuck_steps}, {self.slide_steps}, {self.slide_headings}"
+            )
         if self.memory_scans < 0 or self.memory_points < 1:
             raise ValueError(
                 f"GuardConfig: need memory_scans >= 0 and memory_points >= 1, got {self.memory_scans}, "
@@ -74,7 +92,7 @@ class GuardConfig:
             )
         if not (-math.pi / 2 < self.view_bottom_rad < 0.0):
             raise ValueError(f"GuardConfig: view_bottom_rad must be in (-pi/2, 0), got {self.view_bottom_rad}")
-        for name in ("radius_m", "brake_mps2", "reach_m"):
+        for name in ("radius_m", "brake_mps2", "reach_m", "stuck_speed_mps", "slide_clearance_m", "slide_speed_mps"):
             value = getattr(self, name)
             if not (value > 0.0 and math.isfinite(value)):
                 raise ValueError(f"GuardConfig: {name} must be positive and finite, got {value}")
@@ -91,6 +109,14 @@ def free_distance(points: np.ndarray, direction: np.ndarray, radius_m: float) ->
     may still fly along it or away from it. 0 when a point ahead is already within the sphere."""
     directions = np.asarray(direction, dtype=np.float64).reshape(1, 3)
     return float(_free_distances(kernel_input(points), directions, float(radius_m), math.inf)[0])
+
+
+def _free_along(points_level, hidden_points, directions, radius_m, reach_m) -> np.ndarray:
+    """`_free_distances` over the cloud and the remembered points (hidden_points, None for none)."""
+    free = _free_distances(kernel_input(points_level), directions, radius_m, reach_m)
+    if hidden_points is not None and hidden_points.shape[0]:
+        free = np.minimum(free, _free_distances(kernel_input(hidden_points), directions, radius_m, reach_m))
+    return free
 
 
 @jit
@@ -151,9 +177,7 @@ def guard_command(
     reach_m = 2.0 * config.radius_m + config.margin_m + s * config.reaction_s + s * s / (2.0 * config.brake_mps2)
     reach_m = min(reach_m, config.reach_m)
     directions = np.array([v / speed for v, speed in zip((command, velocity), speeds, strict=True) if speed > 0.05])
-    free_m = _free_distances(kernel_input(points_level), directions, config.radius_m, reach_m)
-    if hidden_points is not None and hidden_points.shape[0]:
-        free_m = np.minimum(free_m, _free_distances(kernel_input(hidden_points), directions, config.radius_m, reach_m))
+    free_m = _free_along(points_level, hidden_points, directions, config.radius_m, reach_m)
     out = command.copy()
     changed = False
     for e, free in zip(directions, free_m, strict=True):
@@ -170,13 +194,79 @@ class GuardMemory:
 
     `hidden` gives the remembered points that lie below the current scan's view
     (config.view_bottom_rad) within reach, relative to the vehicle now. A scan is remembered once (by
-    its scan_id); a new GuardMemory is a new flight."""
+    its scan_id); a new GuardMemory is a new flight. It also holds the slide's state (`slide`)."""
 
     def __init__(self, config: GuardConfig):
         self.config = config
         self._scans: list[np.ndarray] = []
         self._stack = np.zeros((0, 3))  # the scans, concatenated once per new scan
         self._last_scan_id: int | None = None
+        self._stuck = 0  # consecutive steps the guard has held the vehicle still
+        self._slide_left = 0  # steps of the current slide still to go
+        self._side = 0.0  # the side the current slide turned to: +1 right of the command, -1 left, 0 none yet
+        angles = 2.0 * math.pi * np.arange(config.slide_headings) / config.slide_headings
+        self._headings = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1)
+
+    def slide(
+        self,
+        policy_command: np.ndarray,
+        guarded_command: np.ndarray,
+        changed: bool,
+        velocity_ned: np.ndarray,
+        points_level: np.ndarray,
+        hidden_points: np.ndarray,
+    ) -> tuple[np.ndarray, bool]:
+        """The command to fly after `guard_command`, and whether the guard changed the policy's.
+
+        The guard turns a collision into a stop, but a policy that keeps commanding into what stopped it
+        (pi_cva beside a hoop or a post, out of what it was trained on) then stays there until the
+        mission times out: nothing in the guard moves it. So, after config.stuck_steps consecutive steps
+        in which the guard cut the policy's command and the vehicle stood (horizontal speed under
+        stuck_speed_mps), the guard steers round: of the slide_headings horizontal headings, it flies the
+        one nearest the policy's own horizontal command among those with slide_clearance_m of free
+        distance, at up to slide_speed_mps (and within the speed bound along it), on the side of the
+        command it first turned to, keeping the guarded command's vertical part. The slide ends when the
+        policy's command passes the guard again, or after slide_steps steps; then the policy's guarded
+        command is flown, and the count starts again. No free heading, or no horizontal command to
+        follow: the guarded command, as without the slide."""
+        cfg = self.config
+        if cfg.stuck_steps == 0:
+            return guarded_command, changed
+        if not changed:  # the policy's own command passes: no standoff
+            self._stuck, self._slide_left, self._side = 0, 0, 0.0
+            return guarded_command, changed
+        if self._slide_left == 0:
+            standing = math.hypot(float(velocity_ned[0]), float(velocity_ned[1])) < cfg.stuck_speed_mps
+            self._stuck = self._stuck + 1 if standing else 0
+            if self._stuck < cfg.stuck_steps:
+                return guarded_command, changed
+            self._stuck, self._slide_left, self._side = 0, cfg.slide_steps, 0.0
+        self._slide_left -= 1
+        command = self._slide_command(policy_command, guarded_command, velocity_ned, points_level, hidden_points)
+        return (guarded_command, changed) if command is None else (command, True)
+
+    def _slide_command(self, policy_command, guarded_command, velocity_ned, points_level, hidden_points):
+        cfg = self.config
+        desired = np.asarray(policy_command, dtype=float)[:2]
+        norm = math.hypot(float(desired[0]), float(desired[1]))
+        if norm < 0.05:
+            return None
+        desired = desired / norm
+        free = _free_along(points_level, hidden_points, self._headings, cfg.radius_m, cfg.reach_m)
+        closeness = self._headings[:, :2] @ desired
+        side = np.sign(desired[0] * self._headings[:, 1] - desired[1] * self._headings[:, 0])
+        usable = free >= cfg.slide_clearance_m
+        if self._side != 0.0:
+            usable &= side * self._side >= 0.0
+        if not usable.any():
+            return None
+        k = int(np.argmax(np.where(usable, closeness, -np.inf)))
+        if self._side == 0.0:
+            self._side = float(side[k])
+        speed = min(cfg.slide_speed_mps, speed_bound(float(free[k]), cfg))
+        command = self._headings[k] * speed
+        command[2] = float(guarded_command[2])
+        return guard_command(command, velocity_ned, points_level, cfg, hidden_points)[0]
 
     def hidden(self, scan_id: int, points_level: np.ndarray, position_ned: np.ndarray) -> np.ndarray:
         """Remember this scan (points_level (M, 3), level frame, seen from position_ned) if it is new, and

@@ -144,3 +144,68 @@ def _guard_over_all_points(command, velocity, points):
         if excess > 0.0:
             out, changed = out - excess * e, True
     return out, changed
+
+
+def _push_into_a_post(config: GuardConfig, steps: int):
+    """A vehicle 0.9 m south of a post (radius 0.2 m, at its altitude), whose policy commands due north at
+    0.8 m/s, towards a target 3 m behind the post, for `steps` control steps of 0.04 s through the
+    `simple` velocity response. Returns the positions (steps + 1, 3) and whether the guard acted."""
+    from policies.brain import VelocityResponse
+    from policies.guard import GuardMemory
+
+    angles = np.linspace(0.0, 2.0 * math.pi, 60, endpoint=False)
+    post = np.column_stack([0.9 + 0.2 * np.cos(angles), 0.2 * np.sin(angles), np.zeros_like(angles)])
+    post = np.vstack([post + [0.0, 0.0, dz] for dz in (-0.3, 0.0, 0.3)])  # a column of rings
+    memory, response = GuardMemory(config), VelocityResponse()
+    position, velocity = np.zeros(3), np.zeros(3)
+    positions, acted = [position.copy()], []
+    for k in range(steps):
+        points = post - position  # the level frame: the obstacle seen from the vehicle
+        policy = np.array([0.8, 0.0, 0.0])  # always straight at the post
+        hidden = memory.hidden(k, points, position)
+        guarded, changed = guard_command(policy, velocity, points, config, hidden)
+        command, changed = memory.slide(policy, guarded, changed, velocity, points, hidden)
+        velocity = response.step(velocity, command, 0.04)
+        position = position + velocity * 0.04
+        positions.append(position.copy())
+        acted.append(changed)
+    return np.array(positions), np.array(acted), post
+
+
+def test_without_the_slide_a_policy_pushing_into_a_post_stands_still_in_front_of_it():
+    positions, acted, _ = _push_into_a_post(GuardConfig(stuck_steps=0), 250)
+    assert acted[-50:].all()  # the guard holds it, every step
+    assert positions[-1][0] < 0.9 - 0.2 - CFG.radius_m + 0.05  # short of the post, for 10 s
+    assert np.linalg.norm(positions[-1] - positions[-50]) < 0.02  # and standing still
+
+
+def test_held_still_the_guard_slides_round_the_post_without_touching_it():
+    positions, acted, post = _push_into_a_post(CFG, 250)
+    gaps = [np.min(np.linalg.norm(post - p, axis=1)) for p in positions]
+    assert min(gaps) > 0.25  # never within the collision distance of the post
+    assert positions[-1][0] > 1.6  # past the post (its far side is at 1.1 m), within 10 s
+    # It first stood for stuck_steps, then slid: the guard acted in those steps, not all the way.
+    first_stand = int(np.argmax(acted))
+    assert acted[first_stand : first_stand + CFG.stuck_steps].all()
+    assert not acted[-25:].all()
+
+
+def test_the_slide_needs_a_free_heading_and_a_horizontal_command():
+    from policies.guard import GuardMemory
+
+    config = GuardConfig(stuck_steps=2)
+    angles = np.linspace(0.0, 2.0 * math.pi, 180, endpoint=False)
+    ring = np.column_stack([0.5 * np.cos(angles), 0.5 * np.sin(angles), np.zeros_like(angles)])  # boxed in
+    memory = GuardMemory(config)
+    command, velocity = np.array([0.8, 0.0, 0.0]), np.zeros(3)
+    for _ in range(5):
+        guarded, changed = guard_command(command, velocity, ring, config)
+        out, out_changed = memory.slide(command, guarded, changed, velocity, ring, np.zeros((0, 3)))
+        assert out_changed and np.array_equal(out, guarded)  # nowhere to go: the guarded command
+    up = np.array([0.0, 0.0, -0.8])  # a climb into a ceiling: no horizontal command to follow
+    ceiling = np.column_stack([np.zeros(5), np.linspace(-0.1, 0.1, 5), np.full(5, -0.5)])
+    memory = GuardMemory(config)
+    for _ in range(5):
+        guarded, changed = guard_command(up, velocity, ceiling, config)
+        out, _ = memory.slide(up, guarded, changed, velocity, ceiling, np.zeros((0, 3)))
+        assert np.array_equal(out, guarded)

@@ -187,3 +187,10 @@ def test_warm_up_compiles_every_point_kernel_for_float32_and_float64_clouds():
         dtypes = {str(signature[0].dtype) for signature in kernel.signatures}
         assert {"float32", "float64"} <= dtypes, (kernel, kernel.signatures)
     assert level._centroids.signatures and guard._below_view.signatures
+    from flight import reference
+    from perception import heuristic
+    from policies import brain, observations
+
+    for kernel in (heuristic._blocked_states, observations._trt_features, observations._next_command):
+        assert kernel.signatures, kernel
+    assert brain._response_step.signatures and reference._nearest_kernel.signatures
