@@ -23,9 +23,10 @@ PX4's velocity loop, which brakes in proportion to the error, brakes harder. Onl
 changes: a command to slide past an obstacle, or away from it, passes untouched.
 
 The LiDAR sees 30 degrees above and below the horizon, so what is just below the vehicle (the top of
-a box it flies over) is out of its view: the guard would let it descend onto it. `GuardMemory` keeps
-the points below the vehicle from the last scans (in the world frame), and the guard reads those that
-have fallen out of view below the current scan's lower edge along with the current cloud.
+a box it flies over) or just above it (the top bar of a gate it flies through) is out of its view: the
+guard would let it descend or climb onto it. `GuardMemory` keeps the points below and above the vehicle
+from the last scans (in the world frame), and the guard reads those that have fallen out of view below
+the current scan's lower edge or above its upper edge along with the current cloud.
 
 Pure: no clock, no I/O. It reads the level-frame clouds the decision core has already perceived.
 """
@@ -50,11 +51,12 @@ class GuardConfig:
     commanded to: PX4's dead time and part of its lag. brake_mps2: the deceleration then (MPC_ACC_HOR).
     margin_m: the distance the stop keeps from the free distance. reach_m: points further than this
     are left out (at 1.5 m/s the bound needs about 1.2 m). memory_scans: how many past scans the memory
-    of points below the vehicle keeps (1 s at the paper's 10 Hz); 0 keeps none. memory_points: the most
-    points kept of one scan, the nearest (a box top within reach at 8 cm is a few hundred voxels; this
-    bounds the guard's cost on clutter). view_bottom_rad: the current scan's lower edge: remembered
-    points below it (as seen from the vehicle now) are added to the cloud, with a few degrees of overlap
-    below the LiDAR's -30 deg.
+    of points below and above the vehicle keeps (1 s at the paper's 10 Hz); 0 keeps none.
+    memory_points: the most points kept of one scan on each side, the nearest (a box top within reach
+    at 8 cm is a few hundred voxels; this bounds the guard's cost on clutter). view_bottom_rad,
+    view_top_rad: the current scan's lower and upper edges: remembered points below the one or above
+    the other (as seen from the vehicle now) are added to the cloud, with a few degrees of overlap
+    inside the LiDAR's +-30 deg.
 
     The slide (see `GuardMemory.slide`): stuck_steps: after this many consecutive steps in which the
     guard cut the command while the vehicle's horizontal speed was under stuck_speed_mps, it steers
@@ -72,6 +74,7 @@ class GuardConfig:
     memory_scans: int = 10
     memory_points: int = 1000
     view_bottom_rad: float = math.radians(-25.0)
+    view_top_rad: float = math.radians(25.0)
     stuck_steps: int = 25
     stuck_speed_mps: float = 0.15
     slide_steps: int = 25
@@ -90,8 +93,11 @@ class GuardConfig:
                 f"GuardConfig: need memory_scans >= 0 and memory_points >= 1, got {self.memory_scans}, "
                 f"{self.memory_points}"
             )
-        if not (-math.pi / 2 < self.view_bottom_rad < 0.0):
-            raise ValueError(f"GuardConfig: view_bottom_rad must be in (-pi/2, 0), got {self.view_bottom_rad}")
+        if not (-math.pi / 2 < self.view_bottom_rad < 0.0 < self.view_top_rad < math.pi / 2):
+            raise ValueError(
+                "GuardConfig: need -pi/2 < view_bottom_rad < 0 < view_top_rad < pi/2, got "
+                f"{self.view_bottom_rad}, {self.view_top_rad}"
+            )
         for name in ("radius_m", "brake_mps2", "reach_m", "stuck_speed_mps", "slide_clearance_m", "slide_speed_mps"):
             value = getattr(self, name)
             if not (value > 0.0 and math.isfinite(value)):
@@ -278,24 +284,27 @@ class GuardMemory:
         if scan_id != self._last_scan_id:
             self._last_scan_id = scan_id
             level = kernel_input(points_level)
-            # Only what is below the vehicle and within reach can fall out of view below it later; of
-            # that, the nearest memory_points.
-            keep, range2 = _below_within(level, cfg.reach_m * cfg.reach_m)
-            if keep.shape[0] > cfg.memory_points:
-                keep = keep[np.argpartition(range2, cfg.memory_points - 1)[: cfg.memory_points]]
-            self._scans = [*self._scans, level[keep].astype(np.float64) + position][-cfg.memory_scans :]
+            # Only what is below or above the vehicle and within reach can fall out of view below or
+            # above it later; of each, the nearest memory_points.
+            kept = []
+            for side in (1.0, -1.0):  # below (down > 0), above
+                keep, range2 = _beside_within(level, cfg.reach_m * cfg.reach_m, side)
+                if keep.shape[0] > cfg.memory_points:
+                    keep = keep[np.argpartition(range2, cfg.memory_points - 1)[: cfg.memory_points]]
+                kept.append(level[keep].astype(np.float64) + position)
+            self._scans = [*self._scans, np.concatenate(kept)][-cfg.memory_scans :]
             self._stack = np.concatenate(self._scans)
         if self._stack.shape[0] == 0:
             return np.zeros((0, 3))
-        slope2 = math.tan(-cfg.view_bottom_rad) ** 2
-        return _below_view(self._stack, position, slope2, cfg.reach_m * cfg.reach_m)
+        below2, above2 = math.tan(-cfg.view_bottom_rad) ** 2, math.tan(cfg.view_top_rad) ** 2
+        return _out_of_view(self._stack, position, below2, above2, cfg.reach_m * cfg.reach_m)
 
 
 @jit
-def _below_within(points, reach2):
-    """The rows of points (M, 3) below the vehicle (down > 0) within sqrt(reach2) of it, and their squared
-    ranges: (indices (K,) int64, range2 (K,)). The squared range in the points' own precision (float32
-    for a level cloud), x^2 + y^2 + z^2 in this order."""
+def _beside_within(points, reach2, side):
+    """The rows of points (M, 3) below the vehicle (side 1: down > 0) or above it (side -1: down < 0)
+    within sqrt(reach2) of it, and their squared ranges: (indices (K,) int64, range2 (K,)). The squared
+    range in the points' own precision (float32 for a level cloud), x^2 + y^2 + z^2 in this order."""
     indices = np.empty(points.shape[0], dtype=np.int64)
     range2 = np.empty(points.shape[0], dtype=points.dtype)
     count = 0
@@ -303,19 +312,21 @@ def _below_within(points, reach2):
         x, y, z = points[i, 0], points[i, 1], points[i, 2]
         r2 = x * x + y * y + z * z
         indices[count], range2[count] = i, r2  # kept by counting it: no branch to mispredict
-        count += (z > 0.0) & (r2 <= reach2)
+        count += (z * side > 0.0) & (r2 <= reach2)
     return indices[:count], range2[:count]
 
 
 @jit
-def _below_view(stack, position, slope2, reach2):
-    """The remembered points stack (K, 3), world frame, relative to position (3,), that lie below the
-    view (down > 0 and down^2 > slope2 * horizontal^2) within sqrt(reach2): (J, 3) float64."""
+def _out_of_view(stack, position, below2, above2, reach2):
+    """The remembered points stack (K, 3), world frame, relative to position (3,), that lie out of the
+    view within sqrt(reach2): below it (down > 0 and down^2 > below2 * horizontal^2) or above it
+    (down < 0 and down^2 > above2 * horizontal^2). (J, 3) float64."""
     out = np.empty_like(stack)
     count = 0
     for i in range(stack.shape[0]):
         north, east, down = stack[i, 0] - position[0], stack[i, 1] - position[1], stack[i, 2] - position[2]
         horizontal2 = north * north + east * east
+        steep = down * down > (below2 if down > 0.0 else above2) * horizontal2
         out[count, 0], out[count, 1], out[count, 2] = north, east, down
-        count += (down > 0.0) & (down * down > slope2 * horizontal2) & (horizontal2 + down * down <= reach2)
+        count += (down != 0.0) & steep & (horizontal2 + down * down <= reach2)
     return out[:count]

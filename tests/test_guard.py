@@ -209,3 +209,26 @@ def test_the_slide_needs_a_free_heading_and_a_horizontal_command():
         guarded, changed = guard_command(up, velocity, ceiling, config)
         out, _ = memory.slide(up, guarded, changed, velocity, ceiling, np.zeros((0, 3)))
         assert np.array_equal(out, guarded)
+
+
+def test_the_memory_keeps_a_bar_above_that_fell_out_of_view_and_the_guard_stops_the_climb():
+    from policies.guard import GuardMemory
+
+    config = GuardConfig()
+    memory = GuardMemory(config)
+    # A gate's top bar, 0.5 m above the vehicle's altitude, east-west across its way: in view from 1.5 m.
+    east = np.arange(-0.6, 0.6, 0.08)
+    bar_world = np.column_stack([np.full_like(east, 1.5), east, np.full_like(east, -2.5)])
+    first = np.array([0.0, 0.0, -2.0])
+    assert memory.hidden(1, bar_world - first, first).shape == (0, 3)  # in view: nothing hidden
+    under = np.array([1.5, 0.0, -2.0])  # now right under it: the LiDAR sees nothing above +30 deg
+    hidden = memory.hidden(2, np.zeros((0, 3)), under)
+    assert hidden.shape[0] == east.size and np.all(hidden[:, 2] == pytest.approx(-0.5))
+    up = np.array([0.0, 0.0, -1.0])  # climbing at 1 m/s into it
+    out, changed = guard_command(up, up, np.zeros((0, 3)), config, hidden)
+    assert changed and out[2] > 0.0  # commanded down: it cannot stop within the 0.5 m it has
+    # What is below stays remembered as before, and a level point is neither.
+    level = np.array([[0.5, 0.0, 0.0], [0.3, 0.0, 0.6]])
+    memory = GuardMemory(config)
+    memory.hidden(1, level, first)
+    np.testing.assert_allclose(memory.hidden(2, np.zeros((0, 3)), first), [[0.3, 0.0, 0.6]], atol=1e-9)

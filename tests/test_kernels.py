@@ -182,11 +182,11 @@ def test_warm_up_compiles_every_point_kernel_for_float32_and_float64_clouds():
 
     warm_up()
     kernels = [level._voxel_keys, encoding._nearest_range, level.within_box, guard._free_distances]
-    kernels += [guard._below_within]
+    kernels += [guard._beside_within]
     for kernel in kernels:
         dtypes = {str(signature[0].dtype) for signature in kernel.signatures}
         assert {"float32", "float64"} <= dtypes, (kernel, kernel.signatures)
-    assert level._centroids.signatures and guard._below_view.signatures
+    assert level._centroids.signatures and guard._out_of_view.signatures
     from flight import reference
     from perception import heuristic
     from policies import brain, observations
