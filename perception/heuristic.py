@@ -152,7 +152,7 @@ def obstacle_regions(points_level: np.ndarray, config: HeuristicConfig | None = 
         raise ValueError(f"obstacle_regions: points_level must have shape (M, 3), got {points.shape}")
     # Only points in the box around the trigger range and the band can make a region.
     reach = np.array([config.trigger_range_m, config.trigger_range_m, config.vertical_band_m])
-    occupied = _occupancy(within_box(kernel_input(points), -reach, reach)[:, None, :], config)[0]
+    occupied = _occupancy(within_box(kernel_input(points), -reach, reach), config)
     return _runs(occupied, _TWO_PI / config.n_azimuth_bins)
 
 
@@ -246,16 +246,15 @@ def _blocked_states(coordinates, offsets, velocities, trigger_range_m, band_m, r
 
 
 def _as_array(points_level: ArrayLike) -> np.ndarray:
-    """points_level as an array: a list becomes float64 here, an array is cast by `finite_coordinates`."""
+    """points_level as an array: a list becomes float64 here, an array is cast by `kernel_input`."""
     return points_level if isinstance(points_level, np.ndarray) else np.asarray(points_level, dtype=np.float64)
 
 
 def _cone_spans(coordinates: np.ndarray, config: HeuristicConfig) -> tuple[np.ndarray, ...]:
-    """The collision cones of K finite point sets in the level frame, given as coordinates (3, K, M) (north,
-    east, down), as spans of azimuth bins: (set_index, first, last, whole), one entry per point within
-    the trigger range and the vertical band. A cone occupies bins first .. last modulo n (first >= -n,
-    last < 2n); `whole` marks a cone as wide as the circle (the point within vehicle_radius_m)."""
-    k_sets = coordinates.shape[1]
+    """The collision cones of finite points in the level frame, given as coordinates (3, M) (north,
+    east, down), as spans of azimuth bins: (first, last, whole), one entry per point within the trigger
+    range and the vertical band. A cone occupies bins first .. last modulo n (first >= -n, last < 2n);
+    `whole` marks a cone as wide as the circle (the point within vehicle_radius_m)."""
     n = config.n_azimuth_bins
     north, east, down = coordinates
     horizontal_m = north * north
@@ -266,7 +265,6 @@ def _cone_spans(coordinates: np.ndarray, config: HeuristicConfig) -> tuple[np.nd
         & (np.abs(down) <= config.vertical_band_m)
         & (horizontal_m >= _MIN_HORIZONTAL_M)
     )
-    set_index = np.broadcast_to(np.arange(k_sets)[:, None], near.shape)[near]
     horizontal_m = horizontal_m[near]
     bearing_rad = np.arctan2(east[near], north[near])
     cone_half_rad = np.arcsin(np.minimum(1.0, config.vehicle_radius_m / horizontal_m))
@@ -276,34 +274,26 @@ def _cone_spans(coordinates: np.ndarray, config: HeuristicConfig) -> tuple[np.nd
     # Bin j (centre -pi + (j + 1/2) w) is occupied when its closed interval meets a point's closed cone,
     # i.e. when its centre is within (half-angle + w/2) of the bearing on the circle. In units of bins:
     # j in [ceil(centre_index - reach_bins), floor(centre_index + reach_bins)], modulo n.
+    # (`_blocked_states` does this arithmetic per point, compiled, for the look-ahead's moved states.)
     centre_index = (bearing_rad + math.pi) / bin_width_rad - 0.5
     # _EDGE_EPS_RAD: a cone whose edge falls on a bin's edge occupies that bin whatever the rounding.
     reach_bins = (cone_half_rad + 0.5 * bin_width_rad + _EDGE_EPS_RAD) / bin_width_rad
     first = np.ceil(centre_index - reach_bins).astype(np.int64)
     last = np.floor(centre_index + reach_bins).astype(np.int64)
-    return set_index, first, last, last - first + 1 >= n
+    return first, last, last - first + 1 >= n
 
 
 def _occupancy(coordinates: np.ndarray, config: HeuristicConfig) -> np.ndarray:
-    """The occupied azimuth bins (K, n) of K finite point sets, coordinates (3, K, M), in the level frame."""
-    k_sets = coordinates.shape[1]
+    """The occupied azimuth bins (n,) bool of finite points, coordinates (3, M), in the level frame."""
     n = config.n_azimuth_bins
-    occupied = np.zeros((k_sets, n), dtype=bool)
-    set_index, first, last, whole = _cone_spans(coordinates, config)
-    if set_index.shape[0] == 0:
-        return occupied
-    if np.any(whole):  # a cone as wide as the circle: every bin of that set
-        occupied[np.unique(set_index[whole])] = True
-        keep = ~whole
-        set_index, first, last = set_index[keep], first[keep], last[keep]
-    # Each remaining cone spans fewer than n bins, and first >= -n, last < 2n: mark the spans on three
-    # copies of the circle with a difference array (one row per set), then fold the copies together.
+    first, last, whole = _cone_spans(coordinates, config)
+    if np.any(whole):  # a cone as wide as the circle: every bin
+        return np.ones(n, dtype=bool)
+    # Each cone spans fewer than n bins, and first >= -n, last < 2n: mark the spans on three copies of
+    # the circle with a difference array, then fold the copies together.
     width = 3 * n + 1
-    marks = np.bincount(set_index * width + first + n, minlength=k_sets * width) - np.bincount(
-        set_index * width + last + n + 1, minlength=k_sets * width
-    )
-    covered = np.cumsum(marks.reshape(k_sets, width), axis=1)[:, : 3 * n].reshape(k_sets, 3, n).sum(axis=1)
-    return occupied | (covered > 0)
+    marks = np.bincount(first + n, minlength=width) - np.bincount(last + n + 1, minlength=width)
+    return np.cumsum(marks)[: 3 * n].reshape(3, n).sum(axis=0) > 0
 
 
 def heading_heuristic(
