@@ -66,6 +66,12 @@ class TD3Config:
     # policies/baselines.py, on each episode's reference) fill the replay buffer, spread over the
     # curriculum's stages; they stay in the buffer like any other transition (DDPGfD-style prefill).
     demo_transitions: int = 0
+    # Fine-tuning: the networks (actor, critics and their targets) of this checkpoint.pt start the run;
+    # the replay buffer, the optimisers and the counters start empty, so that no transition scored under
+    # another reward stays in the buffer, and the actor (plus exploration noise) acts from the first
+    # transition instead of uniform random actions. learning_starts still holds the first update back
+    # until the buffer has that many transitions. None: networks from scratch.
+    init_from: str | None = None
 
 
 # ---- networks --------------------------------------------------------------------------------------------
@@ -190,6 +196,9 @@ def train(cfg: TD3Config, env_cfg: EnvConfig, out_dir: str | Path, resume: bool 
     meta = {"td3": config_to_dict(cfg), "env": config_to_dict(env_cfg), "kind": env_cfg.kind}
     state = {"step": 0, "updates": 0, "episodes": 0, "wall_s": 0.0, "best_eval": None}
     ckpt_path = out / "checkpoint.pt"
+    if cfg.init_from is not None and not resume:
+        _init_networks(cfg.init_from, env_cfg, (actor, qf1, qf2, actor_target, qf1_target, qf2_target))
+        print(f"networks from {cfg.init_from}; replay buffer, optimisers and counters fresh", flush=True)
     if resume:
         if not ckpt_path.exists():
             raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
@@ -267,7 +276,7 @@ def train(cfg: TD3Config, env_cfg: EnvConfig, out_dir: str | Path, resume: bool 
             env.set_stage(stage)
             print(f"step {state['step']}: curriculum stage {stage}", flush=True)
         # -- act: uniform random at first, then the actor plus Gaussian exploration noise
-        if state["step"] < cfg.learning_starts:
+        if state["step"] < cfg.learning_starts and cfg.init_from is None:
             actions = rng.uniform(-1.0, 1.0, (env.num_envs, act_dim)).astype(np.float32)
         else:
             actions = act_deterministic(obs)
@@ -413,6 +422,21 @@ def _save_best(path: Path, meta: dict, actor: Actor, state: dict) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save({"meta": meta, "actor": actor.state_dict(), "state": dict(state)}, tmp)
     os.replace(tmp, path)
+
+
+def _init_networks(path: str | Path, env_cfg: EnvConfig, nets: tuple) -> None:
+    """Load actor, critics and targets (in that order in `nets`) from a checkpoint.pt of the same kind
+    and observation layout (TD3Config.init_from); FileNotFoundError or ValueError otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"init_from: no checkpoint at {path}")
+    ck = torch.load(path, weights_only=False)
+    if not isinstance(ck, dict) or "qf1" not in ck:
+        raise ValueError(f"init_from: {path} is not a training checkpoint (checkpoint.pt, with critics)")
+    if ck["meta"]["kind"] != env_cfg.kind or _obs_config_from_meta(ck["meta"]) != env_cfg.observation:
+        raise ValueError(f"init_from: {path} was trained for another kind or observation layout")
+    for net, key in zip(nets, ("actor", "qf1", "qf2", "actor_target", "qf1_target", "qf2_target"), strict=True):
+        net.load_state_dict(ck[key])
 
 
 def load_actor(checkpoint_path: str | Path) -> tuple[Actor, dict]:

@@ -189,6 +189,47 @@ def trained(tmp_path_factory):
     return out, path, actor_after
 
 
+def test_a_fine_tune_starts_from_the_checkpoints_networks_with_a_fresh_buffer(trained, tmp_path):
+    """init_from: the networks come from the checkpoint, the counters and the buffer start empty, the
+    loaded actor acts from the first transition (before learning_starts), and the run then learns."""
+    out, _, _ = trained
+    source, _ = load_actor(out / "checkpoint.pt")
+    env = EnvConfig(kind="trt", num_envs=2, line_length_m=(1.0, 2.0), extra_time_s=0.5)
+    td3 = TD3Config(
+        seed=5,
+        total_timesteps=40,
+        learning_starts=80,
+        batch_size=32,
+        hidden_sizes=(32, 32),
+        checkpoint_every=40,
+        eval_every=1000,
+        log_every=1000,
+        init_from=str(out / "checkpoint.pt"),
+    )
+    first = train(td3, env, tmp_path / "fine", progress=False)
+    assert first["step"] == 40 and first["updates"] == 0  # counters fresh; no update before learning_starts
+    loaded, _ = load_actor(tmp_path / "fine" / "checkpoint.pt")
+    assert all(torch.equal(a, b) for a, b in zip(source.parameters(), loaded.parameters(), strict=True))
+    ck = torch.load(tmp_path / "fine" / "checkpoint.pt", weights_only=False)
+    assert len(ck["replay"]["obs"]) == 40  # only this run's transitions
+    # the loaded actor acted (plus noise), not uniform random actions: they lie near its own actions
+    acts = ck["replay"]["act"]
+    with torch.no_grad():
+        mean_action = source(torch.from_numpy(ck["replay"]["obs"])).numpy()
+    assert np.mean(np.abs(acts - mean_action)) < 0.2  # exploration noise 0.1; uniform actions would be ~0.6 off
+    resumed = train(dataclasses.replace(td3, total_timesteps=160), env, tmp_path / "fine", resume=True, progress=False)
+    assert resumed["updates"] > 0
+    with pytest.raises(ValueError, match="another kind"):
+        train(
+            dataclasses.replace(td3, init_from=str(out / "checkpoint.pt")),
+            EnvConfig(kind="cva", num_envs=1),
+            tmp_path / "x",
+            progress=False,
+        )
+    with pytest.raises(FileNotFoundError, match="init_from"):
+        train(dataclasses.replace(td3, init_from=str(tmp_path / "none.pt")), env, tmp_path / "y", progress=False)
+
+
 def test_exported_policy_loads_and_matches_torch(trained):
     _, path, actor = trained
     model = PolicyModel.load(path, "trt", OBS)
