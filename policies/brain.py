@@ -217,16 +217,25 @@ def new_guard_memory(config: BrainConfig) -> GuardMemory | None:
 
 
 def apply_guard(
-    memory: GuardMemory | None, obs: Observation, command: np.ndarray, velocity: np.ndarray, points_level: np.ndarray
+    memory: GuardMemory | None,
+    obs: Observation,
+    command: np.ndarray,
+    velocity: np.ndarray,
+    points_level: np.ndarray,
+    max_speed_mps: float,
 ) -> tuple[np.ndarray, bool]:
     """The brake guard on a policy's clamped command (policies.guard), with its slide out of a standoff:
     the command to send and whether the guard changed it. memory: the agent's GuardMemory (it holds the
-    guard's config and state); None: no guard."""
+    guard's config and state); None: no guard. The guard's brake can push a command back past the speed
+    limit (by the measured velocity's excess over its bound); the result is clamped to max_speed_mps
+    again, keeping its direction, so that no command exceeds the mission's limit. On either vehicle the
+    brake is at the acceleration limit either way (the velocity error is well over what saturates it)."""
     if memory is None:
         return command, False
     hidden = memory.hidden(obs.cloud.scan_id, points_level, obs.position_ned)
     guarded, changed = guard_command(command, velocity, points_level, memory.config, hidden)
-    return memory.slide(command, guarded, changed, velocity, points_level, hidden)
+    out, changed = memory.slide(command, guarded, changed, velocity, points_level, hidden)
+    return clip_norm(out, max_speed_mps), changed
 
 
 _warm = False
@@ -335,7 +344,7 @@ class Brain:
             x = cva_observation(encoding, position, velocity, self._command, target, cfg.observation)
             action = self.cva.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
-        command, guarded = apply_guard(self._guard_memory, obs, command, velocity, points)
+        command, guarded = apply_guard(self._guard_memory, obs, command, velocity, points, cfg.max_speed_mps)
         self._command = command
         self._last = acting
         end = self._timer()
@@ -451,7 +460,7 @@ class SingleAgent:
         )
         action = self.policy.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
-        command, guarded = apply_guard(self._guard_memory, obs, command, velocity, level.points)
+        command, guarded = apply_guard(self._guard_memory, obs, command, velocity, level.points, cfg.max_speed_mps)
         self._command = command
         end = self._timer()
         timings = StepTimings(

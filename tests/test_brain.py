@@ -117,6 +117,18 @@ def test_the_brake_guard_brakes_a_vehicle_too_fast_for_the_wall_ahead(policies):
     assert not make_brain(policies).step(slow).guarded
 
 
+def test_the_brakes_push_back_never_exceeds_the_speed_limit(policies):
+    # 1.5 m/s north with a wall 0.4 m ahead: the bound is about 0, so the guard pushes the command back by
+    # the whole 1.5 m/s excess, past the 1.2 m/s limit of this mission; the command sent stays within it.
+    fast = obs(velocity=(1.5, 0.0, 0.0), points=wall(0.4))
+    d = make_brain(policies, max_speed_mps=1.2).step(fast)
+    free = make_brain(policies, guard=None, max_speed_mps=1.2).step(fast)
+    assert d.guarded
+    assert np.linalg.norm(d.velocity_ned) == pytest.approx(1.2, abs=1e-9)  # pushed to the limit, not past it
+    assert d.velocity_ned[0] < -0.5  # braking: commanded away from the wall
+    assert np.linalg.norm(free.velocity_ned) <= 1.2 + 1e-12
+
+
 def test_same_inputs_same_decisions(policies):
     rng = np.random.default_rng(3)
     steps = [
