@@ -56,6 +56,33 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def mcnemar_one_sided(wins: int, losses: int) -> float:
+    """The exact one-sided McNemar test of paired runs (the same worlds and seeds flown by two agents):
+    wins, the pairs agent A succeeded and agent B failed; losses, the reverse. Returns the p-value of
+    "A succeeds no more often than B", P(X >= wins) for X ~ Binomial(wins + losses, 1/2): small when A
+    is ahead by more than chance. Pairs both agents succeeded or both failed tell nothing about which
+    is ahead, and do not count. 1.0 when there is no discordant pair."""
+    if wins < 0 or losses < 0:
+        raise ValueError(f"mcnemar_one_sided: counts must be >= 0, got {wins}, {losses}")
+    n = wins + losses
+    return sum(math.comb(n, k) for k in range(wins, n + 1)) / 2**n
+
+
+def paired_successes(runs_a: list[dict], runs_b: list[dict]) -> tuple[int, int, int]:
+    """(pairs, wins, losses) of two agents' runs matched by (mission, seed): pairs, how many matched;
+    wins, those A succeeded and B did not; losses, the reverse. Unmatched runs are left out."""
+    b = {(r["mission"], r["seed"]): bool(r["success"]) for r in runs_b}
+    pairs = wins = losses = 0
+    for r in runs_a:
+        key = (r["mission"], r["seed"])
+        if key not in b:
+            continue
+        pairs += 1
+        wins += bool(r["success"]) and not b[key]
+        losses += b[key] and not bool(r["success"])
+    return pairs, wins, losses
+
+
 def summarize(runs: list[dict]) -> dict:
     """Rates and means of a list of run records (metrics plus end_reason)."""
     n = len(runs)

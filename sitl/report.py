@@ -11,8 +11,10 @@ results.md holds the bench's realtime factor, then:
   everything it does not give is "-", the whole single-agent row among it.
 - for the generated worlds, one summary over all of them per agent (`policies.evaluate_worlds.summarize`:
   success and collision rates with their 95 % Wilson intervals, the share of runs stuck, i.e. timed out,
-  and the mean M_dev and T_exec of the successful runs), then a line per world with its spec, each
-  agent's successes and a link to its figure.
+  and the mean M_dev and T_exec of the successful runs), the first agent listed against each other on
+  the same worlds and seeds (the worlds only one of the two flew to the goal, and the one-sided exact
+  McNemar p-value that the first is ahead), then a line per world with its spec, each agent's successes
+  and a link to its figure.
 
 Figures (about 900 x 450 px at 100 dpi): a top view and a side view of the obstacles (at t = 0), the
 reference, the start and the goal, and each agent's flown path of seed 0 from the start point to its end
@@ -31,7 +33,7 @@ import numpy as np
 from flight.frames import ned_to_plot_side, ned_to_plot_top
 from flight.mission import Mission
 from flight.reference import Reference
-from policies.evaluate_worlds import summarize
+from policies.evaluate_worlds import mcnemar_one_sided, paired_successes, summarize
 from sitl.bench import BenchMission, BenchResult, BenchRun, FlownTrack
 from sitl.paper_worlds import PAPER_SCENARIOS, paper_table
 from sitl.plot import FlownPath, _draw_obstacles, _draw_path, _side_axis, plt
@@ -124,6 +126,29 @@ def generated_summary(result: BenchResult) -> str:
             f"| {agent} | {s['runs']} | {s['success']:.0%} ({s_lo:.0%}-{s_hi:.0%}) "
             f"| {s['collided']:.0%} ({c_lo:.0%}-{c_hi:.0%}) | {s['stuck']:.0%} | {m_dev} | {t_exec} |"
         )
+    return "\n".join(lines)
+
+
+def generated_comparison(result: BenchResult) -> str:
+    """The first agent listed against each other one on the same generated worlds (and seeds): the
+    worlds only it flew to the goal, those only the other did, and the one-sided exact McNemar p-value
+    that it is ahead (`policies.evaluate_worlds.mcnemar_one_sided`). "" with fewer than two agents."""
+    if len(result.agents) < 2:
+        return ""
+    names = {m.name for m in result.missions if m.generated}
+    by_agent = {
+        agent: [r.metrics for r in result.runs if r.metrics["agent"] == agent and r.metrics["mission"] in names]
+        for agent in result.agents
+    }
+    first = result.agents[0]
+    lines = [
+        f"| {first} against | paired runs | only {first} succeeded | only the other succeeded "
+        f"| p ({first} ahead, one-sided exact McNemar) |",
+        "| --- | ---: | ---: | ---: | ---: |",
+    ]
+    for agent in result.agents[1:]:
+        pairs, wins, losses = paired_successes(by_agent[first], by_agent[agent])
+        lines.append(f"| {agent} | {pairs} | {wins} | {losses} | {mcnemar_one_sided(wins, losses):.3g} |")
     return "\n".join(lines)
 
 
@@ -268,8 +293,20 @@ def write_report(
         lines += [
             "Stuck: timed out, neither at the goal nor collided. M_dev and T_exec: means over the successful runs.",
             "",
-            generated_worlds_table(result, generated_figures),
         ]
+        comparison = generated_comparison(result)
+        if comparison:
+            lines += [
+                comparison,
+                "",
+                "Every agent flew the same worlds with the same seeds, so the runs pair up: only the pairs "
+                "that one agent flew to the goal and the other did not tell which is ahead. p is the chance "
+                "of at least that many such wins for the first agent if both were equally good (small: it "
+                "is ahead beyond chance). Overlapping confidence intervals of the two rates above do not "
+                "mean the difference is chance: that criterion ignores the pairing.",
+                "",
+            ]
+        lines += [generated_worlds_table(result, generated_figures)]
     step = paper.get("compute_time_per_step_s") or {}
     if step:
         lines += [

@@ -190,3 +190,35 @@ def test_report_figures_failures_draws_only_failed_generated_worlds(tmp_path, ca
             drawn = expect_png or not succeeded
             assert (report / f"{name}.png").exists() == drawn
             assert row.rstrip().endswith(f"[png]({name}.png) |" if drawn else "| - |")
+
+
+def test_report_compares_the_first_agent_with_each_other_on_the_same_worlds(tmp_path, capsys):
+    """The paired comparison counts, per other agent, the generated worlds only the first agent flew to
+    the goal and those only the other did, as the per-world rows show, with the exact McNemar p."""
+    from policies.evaluate_worlds import mcnemar_one_sided
+
+    report = tmp_path / "report"
+    args = ("--generate", "forest:count=3,seed=5,length=8", "--agents", "apf,optim", "--report", report)
+    code, _, _ = bench(capsys, *args, "--no-progress")
+    assert code == 0
+    text = (report / "results.md").read_text()
+    rows = [line.split("|") for line in text.splitlines() if line.startswith("| forest_length8_seed")]
+    assert len(rows) == 3
+    apf = [cells[3].strip() == "1/1" for cells in rows]
+    optim = [cells[4].strip() == "1/1" for cells in rows]
+    wins = sum(a and not o for a, o in zip(apf, optim, strict=True))
+    losses = sum(o and not a for a, o in zip(apf, optim, strict=True))
+    assert "| apf against | paired runs | only apf succeeded | only the other succeeded |" in text
+    assert f"| optim | 3 | {wins} | {losses} | {mcnemar_one_sided(wins, losses):.3g} |" in text
+    # one agent: nothing to compare
+    code, _, _ = bench(
+        capsys,
+        "--generate",
+        "forest:count=1,seed=5,length=8",
+        "--agents",
+        "apf",
+        "--report",
+        tmp_path / "one",
+        "--no-progress",
+    )
+    assert code == 0 and "against" not in (tmp_path / "one" / "results.md").read_text()

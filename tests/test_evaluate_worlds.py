@@ -52,3 +52,26 @@ def test_worlds_alternate_kinds_and_rates_have_wilson_intervals():
         ]
     )  # fmt: skip
     assert s["success"] == 0.5 and s["stuck"] == 0.5 and s["M_dev_m"] == 0.2 and s["switches"] == 5.5
+
+
+def test_mcnemar_one_sided_is_the_binomial_tail_of_the_discordant_pairs():
+    from policies.evaluate_worlds import mcnemar_one_sided
+
+    assert mcnemar_one_sided(0, 0) == 1.0  # no discordant pair: nothing shows either ahead
+    assert mcnemar_one_sided(8, 0) == pytest.approx(0.5**8)
+    assert mcnemar_one_sided(5, 1) == pytest.approx(7 / 64)  # P(X >= 5), X ~ B(6, 1/2)
+    assert mcnemar_one_sided(1, 5) == pytest.approx(63 / 64)
+    assert mcnemar_one_sided(3, 3) > 0.5  # level: not ahead
+    with pytest.raises(ValueError):
+        mcnemar_one_sided(-1, 2)
+
+
+def test_paired_successes_match_runs_by_mission_and_seed():
+    from policies.evaluate_worlds import paired_successes
+
+    def run(mission, seed, success):
+        return {"mission": mission, "seed": seed, "success": success}
+
+    a = [run("w1", 0, True), run("w2", 0, True), run("w3", 0, False), run("w4", 0, True), run("w9", 0, True)]
+    b = [run("w2", 0, False), run("w1", 0, True), run("w3", 0, True), run("w4", 0, False), run("w4", 1, False)]
+    assert paired_successes(a, b) == (4, 2, 1)  # w9 and (w4, seed 1) have no partner
