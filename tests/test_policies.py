@@ -156,23 +156,27 @@ def test_cva_env_sees_the_lidar_and_is_deterministic():
 # ---- TD3, export, runtime ----------------------------------------------------------------------------------
 
 
+# A tiny TD3 run's settings, and its environment: short lines, two vehicles.
+TINY_TD3 = TD3Config(
+    seed=3,
+    total_timesteps=240,
+    learning_starts=80,
+    batch_size=32,
+    hidden_sizes=(32, 32),
+    checkpoint_every=120,
+    eval_every=200,
+    eval_episodes=2,
+    log_every=200,
+    updates_per_transition=0.5,
+)
+TINY_ENV = EnvConfig(kind="trt", num_envs=2, line_length_m=(1.0, 2.0), extra_time_s=0.5)
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A tiny TD3 run: 240 transitions, checkpointed, then resumed to 400, then exported."""
     out = tmp_path_factory.mktemp("td3")
-    td3 = TD3Config(
-        seed=3,
-        total_timesteps=240,
-        learning_starts=80,
-        batch_size=32,
-        hidden_sizes=(32, 32),
-        checkpoint_every=120,
-        eval_every=200,
-        eval_episodes=2,
-        log_every=200,
-        updates_per_transition=0.5,
-    )
-    env = EnvConfig(kind="trt", num_envs=2, line_length_m=(1.0, 2.0), extra_time_s=0.5)
+    td3, env = TINY_TD3, TINY_ENV
     first = train(td3, env, out, progress=False)
     assert first["step"] == 240 and first["updates"] > 0
     actor_before, _ = load_actor(out / "checkpoint.pt")
@@ -194,18 +198,11 @@ def test_a_fine_tune_starts_from_the_checkpoints_networks_with_a_fresh_buffer(tr
     loaded actor acts from the first transition (before learning_starts), and the run then learns."""
     out, _, _ = trained
     source, _ = load_actor(out / "checkpoint.pt")
-    env = EnvConfig(kind="trt", num_envs=2, line_length_m=(1.0, 2.0), extra_time_s=0.5)
-    td3 = TD3Config(
-        seed=5,
-        total_timesteps=40,
-        learning_starts=80,
-        batch_size=32,
-        hidden_sizes=(32, 32),
-        checkpoint_every=40,
-        eval_every=1000,
-        log_every=1000,
+    env = TINY_ENV
+    td3 = dataclasses.replace(
+        TINY_TD3, seed=5, total_timesteps=40, checkpoint_every=40, eval_every=1000, log_every=1000,
         init_from=str(out / "checkpoint.pt"),
-    )
+    )  # fmt: skip
     first = train(td3, env, tmp_path / "fine", progress=False)
     assert first["step"] == 40 and first["updates"] == 0  # counters fresh; no update before learning_starts
     loaded, _ = load_actor(tmp_path / "fine" / "checkpoint.pt")
