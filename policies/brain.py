@@ -228,8 +228,8 @@ def apply_guard(
     the command to send and whether the guard changed it. memory: the agent's GuardMemory (it holds the
     guard's config and state); None: no guard. The guard's brake can push a command back past the speed
     limit (by the measured velocity's excess over its bound); the result is clamped to max_speed_mps
-    again, keeping its direction, so that no command exceeds the mission's limit. On either vehicle the
-    brake is at the acceleration limit either way (the velocity error is well over what saturates it)."""
+    again, keeping its direction, so that no command exceeds the mission's limit (DESIGN.md: the output
+    is clamped to the vehicle's limits before it is sent)."""
     if memory is None:
         return command, False
     hidden = memory.hidden(obs.cloud.scan_id, points_level, obs.position_ned)
