@@ -8,7 +8,9 @@ results.md holds the bench's realtime factor, then:
   the scenario's name there) the paper's rows follow ours: "paper: dual", "paper: single" and "paper:
   optim" from `paper_table` in missions/data/paper-worlds.yaml. The paper's table gives L_traj, T_exec
   and M_dev only, for its dual agent and its "SOTA" optimisation baseline (which failed the warehouse);
-  everything it does not give is "-", the whole single-agent row among it.
+  everything it does not give is "-", the whole single-agent row among it. Below each such table, the
+  dual agent's M_dev against the paper's dual agent; at the top, in how many of the scenarios flown it
+  reached the goal in every run with a mean M_dev below the paper's.
 - for the generated worlds, one summary over all of them per agent (`policies.evaluate_worlds.summarize`:
   success and collision rates with their 95 % Wilson intervals, the share of runs stuck, i.e. timed out,
   and the mean M_dev and T_exec of the successful runs), the first agent listed against each other on
@@ -93,6 +95,27 @@ def mission_table(result: BenchResult, mission: str, paper: dict | None = None) 
     if paper is not None:
         lines += [paper_row(label, paper.get(key)) for label, key in PAPER_ROWS]
     return "\n".join(lines)
+
+
+def paper_verdict(result: BenchResult, mission: str, scenario: dict | None) -> tuple[str, bool] | None:
+    """The dual agent's M_dev in a paper scenario against the paper's dual agent: (a sentence, whether
+    every run reached the goal with a mean M_dev below the paper's); None when the bench flew no dual
+    agent or the paper gives no dual row. The mean is the table's, over every run."""
+    paper_dual = (scenario or {}).get("dual")
+    runs = _runs(result, mission, "dual")
+    if not paper_dual or not runs or "dual" not in result.agents:
+        return None
+    ours, theirs = _mean(r["M_dev_m"] for r in runs), float(paper_dual[2])
+    reached = sum(bool(r["success"]) for r in runs)
+    if ours is None:
+        return f"The dual agent has no M_dev here (the paper's: {theirs:.2f} m).", False
+    side = "below" if ours < theirs else "not below"
+    below = ours < theirs and reached == len(runs)
+    sentence = (
+        f"The dual agent against the paper's: M_dev {ours:.2f} m against {theirs:.2f} m, {side} it "
+        f"({ours - theirs:+.2f} m); it reached the goal in {reached} of {len(runs)} runs."
+    )
+    return sentence, below
 
 
 def _runs(result: BenchResult, mission: str, agent: str | None = None) -> list[dict]:
@@ -269,6 +292,8 @@ def write_report(
         "Columns are means over the seeds of all runs, successful or not (success: n of N). Metrics as in "
         "docs/DESIGN.md; the step time is the decision core's, raw cloud in, setpoint out.",
     ]
+    verdicts: list[bool] = []  # per paper scenario flown by the dual agent: reached, and M_dev below the paper's
+    summary_at = len(lines)
     for item in result.missions:
         tracks = {a: result.tracks[(item.name, a)] for a in result.agents if (item.name, a) in result.tracks}
         if _has_figure(result, item, generated_figures):
@@ -286,7 +311,17 @@ def write_report(
                 f'"SOTA" optimisation baseline ("paper: optim") only; "-": not given (it has no single-agent '
                 f"row).{failed}",
             ]
+            verdict = paper_verdict(result, item.name, scenario)
+            if verdict is not None:
+                lines += ["", verdict[0]]
+                verdicts.append(verdict[1])
         lines += ["", f"![{item.name}]({item.name}.png)"]
+    if verdicts:
+        lines[summary_at:summary_at] = [
+            "",
+            f"**The paper's scenarios**: the dual agent reached the goal in every run with a mean M_dev below "
+            f"the paper's dual agent in {sum(verdicts)} of the {len(verdicts)} flown.",
+        ]
     generated = [m for m in result.missions if m.generated]
     if generated:
         lines += ["", f"## Generated worlds ({len(generated)})", "", generated_summary(result), ""]

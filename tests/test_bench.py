@@ -152,6 +152,13 @@ def test_report_writes_tables_and_figures(tmp_path, models, capsys):
     assert text.count("| apf | 1/1 |") + text.count("| apf | 0/1 |") == 2
     assert text.count("| paper: dual | - | 17.55 | 30.0 | 1.68 |") == 1  # five_obstacles only
     assert "| paper: single | - | - | - | - |" in text and "| paper: optim | - | 24.78 | 63.0 | 4.21 |" in text
+    # the dual agent against the paper's, from the table's own row, and the count at the top
+    dual_row = next(row for row in text.split("## five_obstacles")[1].splitlines() if row.startswith("| dual |"))
+    reached, m_dev = dual_row.split("|")[2].strip(), float(dual_row.split("|")[5])
+    below = m_dev < 1.68 and reached == "1/1"
+    assert f"M_dev {m_dev:.2f} m against 1.68 m, {'below' if m_dev < 1.68 else 'not below'} it" in text
+    assert f"below the paper's dual agent in {int(below)} of the 1 flown" in text
+    assert text.count("The dual agent against the paper's") == 1  # not for "line", which is no paper scenario
     assert "Realtime factor" in text and "realtime factor" in printed
     for name in ("five_obstacles", "line"):
         assert f"![{name}]({name}.png)" in text
