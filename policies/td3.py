@@ -424,17 +424,27 @@ def _save_best(path: Path, meta: dict, actor: Actor, state: dict) -> None:
     os.replace(tmp, path)
 
 
-def _init_networks(path: str | Path, env_cfg: EnvConfig, nets: tuple) -> None:
-    """Load actor, critics and targets (in that order in `nets`) from a checkpoint.pt of the same kind
-    and observation layout (TD3Config.init_from); FileNotFoundError or ValueError otherwise."""
+def check_init_from(path: str | Path, env_cfg: EnvConfig) -> dict:
+    """The checkpoint TD3Config.init_from names, loaded, once it is known to be a training checkpoint.pt
+    (with critics) of env_cfg's kind and observation layout; FileNotFoundError or ValueError otherwise."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"init_from: no checkpoint at {path}")
-    ck = torch.load(path, weights_only=False)
-    if not isinstance(ck, dict) or "qf1" not in ck:
+    try:
+        ck = torch.load(path, weights_only=False)
+    except Exception as exc:  # a truncated or foreign file: torch raises several kinds
+        raise ValueError(f"init_from: {path} is not a readable checkpoint ({exc})") from exc
+    if not isinstance(ck, dict) or "qf1" not in ck or "meta" not in ck:
         raise ValueError(f"init_from: {path} is not a training checkpoint (checkpoint.pt, with critics)")
     if ck["meta"]["kind"] != env_cfg.kind or _obs_config_from_meta(ck["meta"]) != env_cfg.observation:
         raise ValueError(f"init_from: {path} was trained for another kind or observation layout")
+    return ck
+
+
+def _init_networks(path: str | Path, env_cfg: EnvConfig, nets: tuple) -> None:
+    """Load actor, critics and targets (in that order in `nets`) from the checkpoint TD3Config.init_from
+    names (`check_init_from`)."""
+    ck = check_init_from(path, env_cfg)
     for net, key in zip(nets, ("actor", "qf1", "qf2", "actor_target", "qf1_target", "qf2_target"), strict=True):
         net.load_state_dict(ck[key])
 

@@ -304,6 +304,16 @@ def test_train_command_refuses_a_bad_config(tmp_path, capsys):
     args = parser.parse_args(["train", "trt", "--out", str(tmp_path / "none"), "--resume"])
     assert run_train(args) == 2
     assert not (tmp_path / "out").exists()
+    for name, content in (("missing", None), ("garbage", b"not a checkpoint")):
+        ckpt = tmp_path / f"{name}.pt"
+        if content is not None:
+            ckpt.write_bytes(content)
+        bad_init = tmp_path / f"init_{name}.yaml"
+        bad_init.write_text(f"td3:\n  init_from: {ckpt}\n")
+        args = parser.parse_args(["train", "trt", "--config", str(bad_init), "--out", str(tmp_path / "out")])
+        assert run_train(args) == 2
+        assert "init_from" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
 
 
 def test_train_cli_kinds_match_the_observations():
