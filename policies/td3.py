@@ -170,8 +170,17 @@ def config_to_dict(obj) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(obj), default=str))
 
 
-def train(cfg: TD3Config, env_cfg: EnvConfig, out_dir: str | Path, resume: bool = False, progress: bool = True) -> dict:
-    """Train one policy; returns the final progress summary. Writes checkpoints and logs to out_dir."""
+def train(
+    cfg: TD3Config,
+    env_cfg: EnvConfig,
+    out_dir: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    init_checkpoint: dict | None = None,
+) -> dict:
+    """Train one policy; returns the final progress summary. Writes checkpoints and logs to out_dir.
+    init_checkpoint: cfg.init_from already loaded and checked (`check_init_from`), so that a caller
+    that checked it first does not load it twice; None: loaded here."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.torch_threads)
@@ -197,7 +206,13 @@ def train(cfg: TD3Config, env_cfg: EnvConfig, out_dir: str | Path, resume: bool 
     state = {"step": 0, "updates": 0, "episodes": 0, "wall_s": 0.0, "best_eval": None}
     ckpt_path = out / "checkpoint.pt"
     if cfg.init_from is not None and not resume:
-        _init_networks(cfg.init_from, env_cfg, (actor, qf1, qf2, actor_target, qf1_target, qf2_target))
+        ck = init_checkpoint if init_checkpoint is not None else check_init_from(cfg.init_from, env_cfg)
+        for net, key in zip(
+            (actor, qf1, qf2, actor_target, qf1_target, qf2_target),
+            ("actor", "qf1", "qf2", "actor_target", "qf1_target", "qf2_target"),
+            strict=True,
+        ):
+            net.load_state_dict(ck[key])
         print(f"networks from {cfg.init_from}; replay buffer, optimisers and counters fresh", flush=True)
     if resume:
         if not ckpt_path.exists():
@@ -439,14 +454,6 @@ def check_init_from(path: str | Path, env_cfg: EnvConfig) -> dict:
     if ck["meta"]["kind"] != env_cfg.kind or _obs_config_from_meta(ck["meta"]) != env_cfg.observation:
         raise ValueError(f"init_from: {path} was trained for another kind or observation layout")
     return ck
-
-
-def _init_networks(path: str | Path, env_cfg: EnvConfig, nets: tuple) -> None:
-    """Load actor, critics and targets (in that order in `nets`) from the checkpoint TD3Config.init_from
-    names (`check_init_from`)."""
-    ck = check_init_from(path, env_cfg)
-    for net, key in zip(nets, ("actor", "qf1", "qf2", "actor_target", "qf1_target", "qf2_target"), strict=True):
-        net.load_state_dict(ck[key])
 
 
 def load_actor(checkpoint_path: str | Path) -> tuple[Actor, dict]:

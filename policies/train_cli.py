@@ -151,15 +151,17 @@ def run_train(args: argparse.Namespace) -> int:
     if args.resume and not (out / "checkpoint.pt").exists():
         print(f"error: --resume: no checkpoint in {out}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    init_checkpoint = None
     if td3.init_from is not None and not args.resume:
         try:
             from policies.td3 import check_init_from
 
-            check_init_from(td3.init_from, env)
+            init_checkpoint = check_init_from(td3.init_from, env)
         except (FileNotFoundError, ValueError) as exc:
             print(f"error: invalid training configuration\n{config_path}: td3.init_from: {exc}", file=sys.stderr)
             return EXIT_BAD_INPUT
-    summary = train(td3, env, out, resume=args.resume, progress=not getattr(args, "no_progress", False))
+    progress = not getattr(args, "no_progress", False)
+    summary = train(td3, env, out, resume=args.resume, progress=progress, init_checkpoint=init_checkpoint)
     print(f"done: {summary['step']} transitions in {summary['wall_s']:.0f} s; checkpoint {out / 'checkpoint.pt'}")
     return EXIT_OK
 

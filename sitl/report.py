@@ -103,7 +103,7 @@ def paper_verdict(result: BenchResult, mission: str, scenario: dict | None) -> t
     agent or the paper gives no dual row. The mean is the table's, over every run."""
     paper_dual = (scenario or {}).get("dual")
     runs = _runs(result, mission, "dual")
-    if not paper_dual or not runs or "dual" not in result.agents:
+    if not paper_dual or not runs:
         return None
     ours, theirs = _mean(r["M_dev_m"] for r in runs), float(paper_dual[2])
     reached = sum(bool(r["success"]) for r in runs)
@@ -126,22 +126,25 @@ def _runs(result: BenchResult, mission: str, agent: str | None = None) -> list[d
     ]
 
 
+def _generated_runs(result: BenchResult, agent: str) -> list[BenchRun]:
+    """The runs of `agent` on the generated worlds, in flight order."""
+    names = {m.name for m in result.missions if m.generated}
+    return [r for r in result.runs if r.metrics["agent"] == agent and r.metrics["mission"] in names]
+
+
 def _records(runs: Sequence[BenchRun]) -> list[dict]:
     return [{**r.metrics, "end_reason": r.end_reason} for r in runs]
 
 
 def generated_summary(result: BenchResult) -> str:
     """The summary table over all generated worlds, a row per agent."""
-    names = {m.name for m in result.missions if m.generated}
     lines = [
         "| agent | runs | success (95 % CI) | collisions (95 % CI) | stuck | M_dev m (successful) "
         "| T_exec s (successful) |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for agent in result.agents:
-        s = summarize(
-            _records([r for r in result.runs if r.metrics["agent"] == agent and r.metrics["mission"] in names])
-        )
+        s = summarize(_records(_generated_runs(result, agent)))
         (s_lo, s_hi), (c_lo, c_hi) = s["success_ci95"], s["collided_ci95"]
         m_dev = DASH if np.isnan(s["M_dev_m"]) else f"{s['M_dev_m']:.2f}"
         t_exec = DASH if np.isnan(s["T_exec_s"]) else f"{s['T_exec_s']:.1f}"
@@ -158,11 +161,7 @@ def generated_comparison(result: BenchResult) -> str:
     that it is ahead (`policies.evaluate_worlds.mcnemar_one_sided`). "" with fewer than two agents."""
     if len(result.agents) < 2:
         return ""
-    names = {m.name for m in result.missions if m.generated}
-    by_agent = {
-        agent: [r.metrics for r in result.runs if r.metrics["agent"] == agent and r.metrics["mission"] in names]
-        for agent in result.agents
-    }
+    by_agent = {agent: [r.metrics for r in _generated_runs(result, agent)] for agent in result.agents}
     first = result.agents[0]
     lines = [
         f"| {first} against | paired runs | only {first} succeeded | only the other succeeded "
