@@ -291,6 +291,7 @@ def _own_schemas() -> dict[str, dict]:
             cloud_age_s=_REAL,
             timings_ms=_obj("dualtrack.StepTimings", perception=_REAL, switch=_REAL, policy=_REAL, total=_REAL),
             guarded=_BOOL,
+            governed=_BOOL,
         ),
         "dualtrack.Telemetry": _obj(
             "dualtrack.Telemetry",
@@ -768,6 +769,7 @@ def _decision_dict(d: Decision) -> dict:
             "total": t.total_ms,
         },
         "guarded": bool(d.guarded),
+        "governed": bool(d.governed),
     }
 
 

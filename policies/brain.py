@@ -36,6 +36,7 @@ from perception.encoding import encode
 from perception.heuristic import HeuristicConfig, blocked_along, collision_heuristic
 from perception.jit import jit
 from perception.level import LevelCloud, LevelConfig, preprocess
+from policies.governor import GovernorConfig, govern
 from policies.guard import GuardConfig, GuardMemory, guard_command
 from policies.observations import (
     ObservationConfig,
@@ -98,6 +99,8 @@ class Decision:
     reason: why the vehicle holds, or "" when a policy acted.
     dropped_points: non-finite points removed from this step's cloud.
     guarded: the brake guard lowered the policy's command (policies.guard).
+    governed: the deviation governor lowered the command's speed away from the reference
+    (policies.governor).
     """
 
     velocity_ned: np.ndarray
@@ -109,6 +112,7 @@ class Decision:
     cloud_age_s: float = math.nan
     timings: StepTimings = field(default_factory=StepTimings)
     guarded: bool = False
+    governed: bool = False
 
 
 @dataclass(frozen=True)
@@ -148,8 +152,13 @@ def _response_step(velocity, command, gain, max_change_mps, out):
 # enters the cone the 2 m/s^2 a policy may command cannot pull the vehicle out (10 of the 12 collisions
 # on the 200 test worlds at 0.25 m). Chosen on 200 validation worlds (seeds 3000-3099, used neither in
 # training nor for the figures): success 90 % at 0.25 m (first 60 worlds), 99.0 % at 0.35 and 0.40 m,
-# 99.5 % at 0.45 m, all with w = 25 (docs/BENCHMARKS.md, "The switch's collision cone").
-SWITCH_RADIUS_M = 0.45
+# 99.5 % at 0.45 m, all with w = 25 (docs/BENCHMARKS.md, "The switch's collision cone"). With the
+# deviation governor (policies.governor, pass radius 0.35 m) the cone is 0.40 m: at 0.45 m the governor
+# held the vehicle beside an obstacle where the switch still saw pi_trt's heading as blocked, pi_cva
+# backed off and crossed to the other side, and in the warehouse one of five seeds ended in a rack; at
+# 0.40 m all 30 paper-scenario runs on `simple` and all six on JSBSim reach the goal, and so do the
+# 100 validation worlds 3000-3049 on both vehicles (docs/RESULTS.md, "The deviation governor").
+SWITCH_RADIUS_M = 0.40
 SWITCH_HEURISTIC = HeuristicConfig(vehicle_radius_m=SWITCH_RADIUS_M)
 # After how many rollout states the look-ahead tests the new ones for S_col (and the last, w).
 LOOKAHEAD_CHECKS = (5, 12)
@@ -160,7 +169,7 @@ class BrainConfig:
     """The decision core's parameters.
 
     lookahead_w: the switch's horizon w, in control steps (0 with `naive`: the paper's eq. a_simple).
-    15 (0.6 s), chosen on the 200 validation worlds (seeds 3000-3099) with the 0.45 m switch cone:
+    15 (0.6 s), chosen on the 200 validation worlds (seeds 3000-3099) with the then 0.45 m switch cone:
     naive switching and w = 5, 10 and 15 all reached 99.0 %, w = 25 99.5 % (one world more); hand-overs
     per run fell from 17.0 (naive) to 7.8, 5.2, 3.8 and 2.8. w = 15 is the longest horizon whose steps
     stay under the 3 ms p99 budget in flown worlds (2.8 ms; 3.6 ms at w = 25; docs/BENCHMARKS.md).
@@ -186,6 +195,7 @@ class BrainConfig:
     max_speed_mps: float = 1.5
     yaw_rad: float = 0.0
     guard: GuardConfig | None = field(default_factory=GuardConfig)
+    governor: GovernorConfig | None = field(default_factory=GovernorConfig)
 
 
 def refuse_or_perceive(obs: Observation, config: BrainConfig) -> tuple[str, float, LevelCloud | None]:
@@ -338,12 +348,19 @@ class Brain:
                 self.reference, obs.reference_time_s, position, velocity, self._command, cfg.observation
             )
             action = self.trt.act(x)
+            target = self.reference.position(obs.reference_time_s)
         else:
             encoding = encode(points, cfg.observation.encoding)
             target = rejoin_point(self.reference, obs.reference_time_s, position, cfg.observation)
             x = cva_observation(encoding, position, velocity, self._command, target, cfg.observation)
             action = self.cva.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
+        governed = False
+        if cfg.governor is not None:
+            _, arc_m = self.reference.nearest(position)
+            offset = position - self.reference.position_at_arc_length(arc_m)
+            tangent = self.reference.tangent_at_arc_length(arc_m)
+            command, governed = govern(command, offset, tangent, points, cfg.governor, target - position)
         command, guarded = apply_guard(self._guard_memory, obs, command, velocity, points, cfg.max_speed_mps)
         self._command = command
         self._last = acting
@@ -364,6 +381,7 @@ class Brain:
             age_s,
             timings,
             guarded,
+            governed,
         )
 
     def _lookahead_clear(self, obs: Observation, points_level: np.ndarray) -> bool:

@@ -31,6 +31,7 @@ import numpy as np
 
 from flight.reference import Reference
 from policies.brain import SWITCH_HEURISTIC, SWITCH_RADIUS_M, BrainConfig
+from policies.governor import GovernorConfig
 from policies.guard import GuardConfig
 from policies.runtime import PolicyLoadError
 from sitl.bench import AgentMaker
@@ -177,15 +178,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--guard", choices=("on", "off"), default="on", help="the brake guard (policies.guard) on every command"
     )
+    parser.add_argument(
+        "--governor",
+        choices=("on", "off"),
+        default="on",
+        help="the deviation governor (policies.governor) on the dual agent's commands",
+    )
+    parser.add_argument(
+        "--pass-radius",
+        type=float,
+        default=GovernorConfig().pass_radius_m,
+        help="the governor's pass radius, metres (GovernorConfig.pass_radius_m)",
+    )
     parser.add_argument("--json", default=None, help="write every run's metrics and the summaries here")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     agents = [a.strip() for a in args.agents.split(",") if a.strip()]
     bad = [a for a in agents if a not in AGENTS]
-    if bad or not agents or args.worlds < 1 or args.lookahead_w < 0 or not (0.0 < args.switch_radius < 5.0):
+    radii_ok = 0.0 < args.switch_radius < 5.0 and 0.0 < args.pass_radius < 5.0
+    if bad or not agents or args.worlds < 1 or args.lookahead_w < 0 or not radii_ok:
         print(
             f"error: agents must be among {', '.join(AGENTS)}, --worlds >= 1, --lookahead-w >= 0, "
-            "0 < --switch-radius < 5",
+            "0 < --switch-radius < 5, 0 < --pass-radius < 5",
             file=sys.stderr,
         )
         return 2
@@ -194,6 +208,7 @@ def main(argv: list[str] | None = None) -> int:
         naive_switch=args.switch == "naive",
         heuristic=dataclasses.replace(SWITCH_HEURISTIC, vehicle_radius_m=args.switch_radius),
         guard=GuardConfig() if args.guard == "on" else None,
+        governor=GovernorConfig(pass_radius_m=args.pass_radius) if args.governor == "on" else None,
     )
     try:
         summaries, records = evaluate_worlds(

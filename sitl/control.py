@@ -574,6 +574,11 @@ class QuadXMixer:
         allocation = self.allocation
         torque_nm = np.asarray(torque_normalised) * self.torque_authority_nm
         lo, hi = geo.thrust_min_n, geo.thrust_max_n
+        exact = allocation @ np.concatenate(([thrust_n], torque_nm))
+        if exact.min() >= lo and exact.max() <= hi:
+            # Within the motors' range: the exact allocation. (Desaturating roll/pitch before the yaw is
+            # added would otherwise move the collective even when the yaw brings every motor back in.)
+            return exact
         collective = allocation[:, 0] * thrust_n
         roll_pitch = allocation[:, 1:3] @ torque_nm[:2]
         span = roll_pitch.max() - roll_pitch.min()

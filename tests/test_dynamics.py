@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from flight.frames import quat_wxyz_to_euler, quat_wxyz_to_matrix, wrap_pi
@@ -363,6 +363,8 @@ def test_mixer_saturation_keeps_limits_and_roll_first():
     thrust_n=st.floats(0.0, 50.0),
     torque=st.tuples(st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(-1.0, 1.0)),
 )
+# Roll and pitch alone push a motor below its idle thrust; the yaw brings it back in.
+@example(thrust_n=9.0, torque=(-0.25, -0.25, -0.25))
 def test_mixer_stays_within_motor_limits_and_is_exact_when_it_can_be(thrust_n, torque):
     geo = QuadXGeometry()
     mixer = QuadXMixer(geo)

@@ -1,0 +1,166 @@
+"""The deviation governor: no further from the reference than the obstacles make the vehicle go.
+
+M_dev, the largest distance from the reference, is set by how far a detour swings out. pi_cva steers
+away from what it sees until the switch's look-ahead hands control back, and it hands back with the
+vehicle still moving outwards; at the 2 m/s^2 limit that outward speed alone carries the vehicle
+another 0.2-0.3 m out (docs/RESULTS.md, "Why M_dev stays above the paper"). pi_cva also climbs round
+5 m boxes that no climb can clear. The governor bounds the command's speed *away from the reference*
+by what the obstacles still require.
+
+Each step, in the plane normal to the reference at the vehicle's nearest point (the cross-section):
+
+- c is the vehicle's offset from the reference, split into its horizontal part and its vertical part;
+  each part of at least `min_offset_m` gives an outward direction u (none while on the line: the
+  governor never picks a side).
+- The obstacles are the cloud's points whose position along the reference lies within `behind_m`
+  behind and `ahead_m` ahead of the vehicle, projected into the cross-section. The path ahead is
+  *clear* at a cross-section position when every one of them lies at least `pass_radius_m` from it:
+  flying parallel to the reference from there passes everything within the window by that much.
+- If the path is clear where the vehicle is, no outward motion is needed: the room left along each u
+  is 0. Otherwise the detour goes the shorter way: the room along the u whose move clears the path
+  soonest (exact: each point blocks an interval of moves) is that move, and along the other u it is 0.
+  So no climb round a 5 m box that a step sideways passes. The LiDAR's +-30 deg makes a tall obstacle
+  close by look shorter than it is (its top and bottom are out of view), so a climb can look as if it
+  cleared it; the shorter way is then nearly always the sideways one. When no move within `search_m`
+  clears the path, the governor leaves the command alone.
+- The command's component along u is lowered to the speed from which the vehicle stops within the
+  room, v(d) = a (-T + sqrt(T^2 + 2 d / a)) (the brake guard's bound: policies.guard), so that the
+  detour ends where it clears and no further.
+
+Only outward components are lowered: a command towards the reference, or along it, passes untouched,
+and the brake guard still bounds every command towards what lies on its path afterwards. The
+governor never steers into an obstacle it can see: it only removes motion that is not needed to pass
+everything within the window by `pass_radius_m`.
+
+This is not the paper's method: it is a bound on the policies' commands, like the guard. Pure: no
+clock, no I/O; it reads the level-frame cloud the decision core has already perceived.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+_DOWN = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class GovernorConfig:
+    """The deviation governor's parameters.
+
+    pass_radius_m: the clearance the parallel path must keep from every point in the window, metres
+    (the 0.25 m collision distance plus a margin). ahead_m, behind_m: the window along the reference,
+    metres ahead of and behind the vehicle's nearest point. search_m: the farthest outward move tried.
+    reaction_s, decel_mps2: the stopping model of the bound (the brake guard's: PX4's dead time and part
+    of its lag, and MPC_ACC_HOR). min_offset_m: an offset part shorter than this gives no direction.
+    """
+
+    pass_radius_m: float = 0.35
+    ahead_m: float = 1.5
+    behind_m: float = 0.5
+    search_m: float = 2.0
+    reaction_s: float = 0.3
+    decel_mps2: float = 2.0
+    min_offset_m: float = 0.05
+
+    def __post_init__(self):
+        for name in ("pass_radius_m", "ahead_m", "search_m", "decel_mps2", "min_offset_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"GovernorConfig.{name} must be a finite number > 0, got {value}")
+        for name in ("behind_m", "reaction_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"GovernorConfig.{name} must be a finite number >= 0, got {value}")
+
+
+def stopping_speed(room_m: float, config: GovernorConfig) -> float:
+    """The speed from which the vehicle stops within room_m: a(-T + sqrt(T^2 + 2 d / a)), 0 for d <= 0."""
+    a, t = config.decel_mps2, config.reaction_s
+    return a * (-t + math.sqrt(t * t + 2.0 * max(room_m, 0.0) / a))
+
+
+def smallest_clear_move(points: np.ndarray, start: np.ndarray, direction: np.ndarray, radius_m: float) -> float:
+    """The smallest s >= 0 such that every point (K, 3) lies at least radius_m from start + s * direction
+    (direction a unit vector): 0 when start is already clear. A point w = p - start blocks the open
+    interval of s where |w - s u| < r, s = u.w -+ sqrt((u.w)^2 - |w|^2 + r^2); the answer is the first s
+    at or after 0 that no interval covers."""
+    if len(points) == 0:
+        return 0.0
+    w = points - start
+    b = w @ direction
+    disc = b * b - np.einsum("ij,ij->i", w, w) + radius_m * radius_m
+    hit = disc > 0.0
+    root = np.sqrt(disc[hit])
+    lo, hi = b[hit] - root, b[hit] + root
+    ahead = hi > 0.0  # intervals wholly behind the start block nothing
+    lo, hi = lo[ahead], hi[ahead]
+    if len(lo) == 0:
+        return 0.0
+    order = np.argsort(lo, kind="stable")
+    lo, hi = lo[order], hi[order]
+    # The sweep: s starts at 0, and every interval that opens before s pushes s to its end. So the
+    # answer is the first reach max(0, max hi before j) that interval j does not open before.
+    reach = np.maximum(np.concatenate(([0.0], np.maximum.accumulate(hi)[:-1])), 0.0)
+    gap = np.flatnonzero(lo >= reach)
+    return float(reach[gap[0]]) if len(gap) else float(max(hi.max(), 0.0))
+
+
+def govern(
+    command: np.ndarray,
+    offset: np.ndarray,
+    tangent: np.ndarray,
+    points_rel: np.ndarray,
+    config: GovernorConfig,
+    target_rel: np.ndarray | None = None,
+) -> tuple[np.ndarray, bool]:
+    """The governed command, and whether the governor lowered it.
+
+    command (3,): the velocity command, NED. offset (3,): the vehicle minus its nearest reference point.
+    tangent (3,): the reference's unit tangent there. points_rel (K, 3): the cloud's points relative to
+    the vehicle in the level, NED-aligned frame (the decision core's level cloud). target_rel (3,): where
+    the acting policy is heading, relative to the vehicle (pi_trt's reference point q(t), pi_cva's
+    rejoin point): an outward direction with that target on its side is left alone, since flying there
+    is tracking the reference (round a corner of it, or catching up with it), not a detour."""
+    t = tangent
+    c = offset - (offset @ t) * t  # the offset in the cross-section
+    p = points_rel + offset  # the points relative to the reference point
+    along = p @ t
+    inside = (along > -config.behind_m) & (along < config.ahead_m)
+    if not inside.any():
+        return command, False
+    cross = p[inside] - np.outer(along[inside], t)
+    # The outward directions: the horizontal and the vertical parts of the offset in the cross-section.
+    down = _DOWN - (_DOWN @ t) * t
+    norm = float(np.linalg.norm(down))
+    if norm > 1e-6:
+        down = down / norm
+        vertical = (c @ down) * down
+        parts = (c - vertical, vertical)
+    else:  # a vertical reference: its cross-section is horizontal
+        parts = (c,)
+    directions = [part / n for part in parts if (n := float(np.linalg.norm(part))) >= config.min_offset_m]
+    if target_rel is not None:
+        directions = [u for u in directions if float(u @ target_rel) <= 0.0]
+    if not directions:
+        return command, False
+    r = config.pass_radius_m
+    if smallest_clear_move(cross, c, directions[0], r) == 0.0:
+        rooms = [0.0] * len(directions)
+    else:
+        moves = [smallest_clear_move(cross, c, u, r) for u in directions]
+        shortest = min(moves)
+        if shortest > config.search_m:
+            return command, False
+        rooms = [m if m == shortest else 0.0 for m in moves]
+    out = np.array(command, dtype=float)
+    changed = False
+    for u, room in zip(directions, rooms, strict=True):
+        allowed = stopping_speed(room, config)
+        outward = float(out @ u)
+        if outward > allowed:
+            out = out - (outward - allowed) * u
+            changed = True
+    return out, changed
