@@ -252,8 +252,8 @@ _warm = False
 
 
 def warm_up() -> None:
-    """Run every compiled kernel once (perception's and the guard's on a tiny scan in float32 and in
-    float64, the layouts they see; the observation's, the action's, the velocity response's and the
+    """Run every compiled kernel once (perception's, the guard's and the governor's on a tiny scan in
+    float32 and in float64, the layouts they see; the observation's, the action's, the velocity response's and the
     reference's nearest point), so that no step waits for numba to compile or load them
     (perception.jit). Once per process; the agents call it when they are built, before any flight."""
     global _warm
@@ -267,6 +267,7 @@ def warm_up() -> None:
     VelocityResponse().step(np.zeros(3), np.ones(3), 0.04)
     level_config = LevelConfig()
     guard = GuardConfig()
+    governor = GovernorConfig()
     for dtype in (np.float32, np.float64):
         points = np.array([[1.0, 0.1, 0.2], [0.5, -0.3, 0.4], [1.2, 0.0, 0.05], [np.nan, 0.0, 0.0]], dtype=dtype)
         level = preprocess(Cloud(points, 0.0), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), 0.0, level_config)
@@ -276,6 +277,8 @@ def warm_up() -> None:
             blocked_along(cloud, np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]]))
             hidden = GuardMemory(guard).hidden(0, cloud, np.zeros(3))
             guard_command(np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]), cloud, guard, hidden)
+            north = np.array([1.0, 0.0, 0.0])
+            govern(north, np.array([0.0, 0.3, 0.0]), north, cloud, governor, np.array([1.0, -0.3, 0.0]))
     _warm = True
 
 

@@ -43,6 +43,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from perception.jit import jit
+
 _DOWN = np.array([0.0, 0.0, 1.0])
 
 
@@ -82,25 +84,63 @@ def stopping_speed(room_m: float, config: GovernorConfig) -> float:
     return a * (-t + math.sqrt(t * t + 2.0 * max(room_m, 0.0) / a))
 
 
+@jit
+def _blocking_intervals(points, start, direction, radius_m, lo_out, hi_out):
+    """The open intervals of moves s that bring start + s * direction within radius_m of each point,
+    those that end after 0, into lo_out, hi_out; returns how many. Per point, as numpy would:
+    w = p - start, b = w . u, disc = b^2 - |w|^2 + r^2, and s = b -+ sqrt(disc) where disc > 0."""
+    k = 0
+    r2 = radius_m * radius_m
+    for i in range(points.shape[0]):
+        wx = points[i, 0] - start[0]
+        wy = points[i, 1] - start[1]
+        wz = points[i, 2] - start[2]
+        b = wx * direction[0] + wy * direction[1] + wz * direction[2]
+        disc = b * b - (wx * wx + wy * wy + wz * wz) + r2
+        if disc > 0.0:
+            root = np.sqrt(disc)
+            hi = b + root
+            if hi > 0.0:  # an interval wholly behind the start blocks nothing
+                lo_out[k] = b - root
+                hi_out[k] = hi
+                k += 1
+    return k
+
+
+@jit
+def _cross_section(points_rel, offset, tangent, behind_m, ahead_m, out):
+    """The points (relative to the vehicle) whose position along the reference, measured from the
+    vehicle's nearest reference point, lies within (-behind_m, ahead_m), projected into the cross-section
+    (relative to that reference point), into out; returns how many."""
+    k = 0
+    for i in range(points_rel.shape[0]):
+        px = points_rel[i, 0] + offset[0]
+        py = points_rel[i, 1] + offset[1]
+        pz = points_rel[i, 2] + offset[2]
+        along = px * tangent[0] + py * tangent[1] + pz * tangent[2]
+        if along > -behind_m and along < ahead_m:
+            out[k, 0] = px - along * tangent[0]
+            out[k, 1] = py - along * tangent[1]
+            out[k, 2] = pz - along * tangent[2]
+            k += 1
+    return k
+
+
 def smallest_clear_move(points: np.ndarray, start: np.ndarray, direction: np.ndarray, radius_m: float) -> float:
     """The smallest s >= 0 such that every point (K, 3) lies at least radius_m from start + s * direction
     (direction a unit vector): 0 when start is already clear. A point w = p - start blocks the open
     interval of s where |w - s u| < r, s = u.w -+ sqrt((u.w)^2 - |w|^2 + r^2); the answer is the first s
     at or after 0 that no interval covers."""
-    if len(points) == 0:
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    lo = np.empty(len(points))
+    hi = np.empty(len(points))
+    k = _blocking_intervals(
+        points, np.asarray(start, dtype=np.float64), np.asarray(direction, dtype=np.float64), float(radius_m), lo, hi
+    )
+    if k == 0:
         return 0.0
-    w = points - start
-    b = w @ direction
-    disc = b * b - np.einsum("ij,ij->i", w, w) + radius_m * radius_m
-    hit = disc > 0.0
-    root = np.sqrt(disc[hit])
-    lo, hi = b[hit] - root, b[hit] + root
-    ahead = hi > 0.0  # intervals wholly behind the start block nothing
-    lo, hi = lo[ahead], hi[ahead]
-    if len(lo) == 0:
-        return 0.0
-    order = np.argsort(lo, kind="stable")
-    lo, hi = lo[order], hi[order]
+    order = np.argsort(lo[:k], kind="stable")
+    lo, hi = lo[:k][order], hi[:k][order]
     # The sweep: s starts at 0, and every interval that opens before s pushes s to its end. So the
     # answer is the first reach max(0, max hi before j) that interval j does not open before.
     reach = np.maximum(np.concatenate(([0.0], np.maximum.accumulate(hi)[:-1])), 0.0)
@@ -124,14 +164,15 @@ def govern(
     the acting policy is heading, relative to the vehicle (pi_trt's reference point q(t), pi_cva's
     rejoin point): an outward direction with that target on its side is left alone, since flying there
     is tracking the reference (round a corner of it, or catching up with it), not a detour."""
-    t = tangent
+    t = np.asarray(tangent, dtype=np.float64)
+    offset = np.asarray(offset, dtype=np.float64)
     c = offset - (offset @ t) * t  # the offset in the cross-section
-    p = points_rel + offset  # the points relative to the reference point
-    along = p @ t
-    inside = (along > -config.behind_m) & (along < config.ahead_m)
-    if not inside.any():
+    points_rel = np.ascontiguousarray(points_rel, dtype=np.float64)
+    cross = np.empty((len(points_rel), 3))
+    inside = _cross_section(points_rel, offset, t, float(config.behind_m), float(config.ahead_m), cross)
+    if inside == 0:
         return command, False
-    cross = p[inside] - np.outer(along[inside], t)
+    cross = cross[:inside]
     # The outward directions: the horizontal and the vertical parts of the offset in the cross-section.
     down = _DOWN - (_DOWN @ t) * t
     norm = float(np.linalg.norm(down))
@@ -141,7 +182,8 @@ def govern(
         parts = (c - vertical, vertical)
     else:  # a vertical reference: its cross-section is horizontal
         parts = (c,)
-    directions = [part / n for part in parts if (n := float(np.linalg.norm(part))) >= config.min_offset_m]
+    lengths = [float(np.linalg.norm(part)) for part in parts]
+    directions = [part / length for part, length in zip(parts, lengths, strict=True) if length >= config.min_offset_m]
     if target_rel is not None:
         directions = [u for u in directions if float(u @ target_rel) <= 0.0]
     if not directions:

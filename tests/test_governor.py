@@ -12,7 +12,7 @@ import pytest
 from flight.mission import load_mission
 from flight.reference import Reference
 from policies.brain import BrainConfig, load_agent
-from policies.governor import GovernorConfig, govern, smallest_clear_move, stopping_speed
+from policies.governor import GovernorConfig, _cross_section, govern, smallest_clear_move, stopping_speed
 from sitl.bench import config_for
 from sitl.episode import fly
 from tests.conftest import MISSIONS_DIR
@@ -56,6 +56,20 @@ def test_the_clearing_move_is_exact():
         # Where it stops, every point is at least the radius away.
         gaps = np.linalg.norm(points - (start + exact * direction), axis=1)
         assert gaps.min() >= 0.35 - 1e-9
+
+
+def test_the_cross_section_kernel_is_the_numpy_projection():
+    rng = np.random.default_rng(3)
+    points = rng.uniform(-3.0, 3.0, size=(500, 3))
+    offset = np.array([0.2, 0.5, -0.1])
+    tangent = np.array([0.8, 0.6, 0.0])
+    out = np.empty_like(points)
+    n = _cross_section(points, offset, tangent, 0.5, 1.5, out)
+    p = points + offset
+    along = p @ tangent
+    inside = (along > -0.5) & (along < 1.5)
+    np.testing.assert_allclose(out[:n], p[inside] - np.outer(along[inside], tangent), atol=1e-12)
+    assert n == inside.sum()
 
 
 def test_a_clear_start_needs_no_move():
