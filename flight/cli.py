@@ -184,6 +184,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="generated worlds' figures: every world, or only those the first agent failed (default all)",
     )
     bench.add_argument("--models", metavar="DIR", help="folder of trt.onnx, cva.onnx, single.onnx (default shipped)")
+    bench.add_argument(
+        "--governor",
+        action="store_true",
+        help="fly the dual agent with the deviation governor and its 0.40 m switch cone (off by default: "
+        "docs/RESULTS.md)",
+    )
     bench.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     bench.set_defaults(func=_cmd_bench)
 

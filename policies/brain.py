@@ -21,6 +21,7 @@ One step (the paper's Fig. 1 and "Mechanism"):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -152,14 +153,14 @@ def _response_step(velocity, command, gain, max_change_mps, out):
 # enters the cone the 2 m/s^2 a policy may command cannot pull the vehicle out (10 of the 12 collisions
 # on the 200 test worlds at 0.25 m). Chosen on 200 validation worlds (seeds 3000-3099, used neither in
 # training nor for the figures): success 90 % at 0.25 m (first 60 worlds), 99.0 % at 0.35 and 0.40 m,
-# 99.5 % at 0.45 m, all with w = 25 (docs/BENCHMARKS.md, "The switch's collision cone"). With the
-# deviation governor (policies.governor, pass radius 0.35 m) the cone is 0.40 m: at 0.45 m the governor
-# held the vehicle beside an obstacle where the switch still saw pi_trt's heading as blocked, pi_cva
-# backed off and crossed to the other side, and in the warehouse one of five seeds ended in a rack; at
-# 0.40 m all 30 paper-scenario runs on `simple` and all six on JSBSim reach the goal, and so do the
-# 100 validation worlds 3000-3049 on both vehicles (docs/RESULTS.md, "The deviation governor").
-SWITCH_RADIUS_M = 0.40
+# 99.5 % at 0.45 m, all with w = 25 (docs/BENCHMARKS.md, "The switch's collision cone").
+SWITCH_RADIUS_M = 0.45
 SWITCH_HEURISTIC = HeuristicConfig(vehicle_radius_m=SWITCH_RADIUS_M)
+# With the deviation governor (policies.governor, pass radius 0.35 m) the cone is 0.40 m: at 0.45 m the
+# governor held the vehicle beside an obstacle where the switch still saw pi_trt's heading as blocked,
+# pi_cva backed off and crossed to the other side, and in the warehouse one of five seeds ended in a
+# rack (docs/BENCHMARKS.md, "The switch's collision cone").
+GOVERNOR_SWITCH_RADIUS_M = 0.40
 # After how many rollout states the look-ahead tests the new ones for S_col (and the last, w).
 LOOKAHEAD_CHECKS = (5, 12)
 
@@ -169,7 +170,7 @@ class BrainConfig:
     """The decision core's parameters.
 
     lookahead_w: the switch's horizon w, in control steps (0 with `naive`: the paper's eq. a_simple).
-    15 (0.6 s), chosen on the 200 validation worlds (seeds 3000-3099) with the then 0.45 m switch cone:
+    15 (0.6 s), chosen on the 200 validation worlds (seeds 3000-3099) with the 0.45 m switch cone:
     naive switching and w = 5, 10 and 15 all reached 99.0 %, w = 25 99.5 % (one world more); hand-overs
     per run fell from 17.0 (naive) to 7.8, 5.2, 3.8 and 2.8. w = 15 is the longest horizon whose steps
     stay under the 3 ms p99 budget in flown worlds (2.8 ms; 3.6 ms at w = 25; docs/BENCHMARKS.md).
@@ -180,6 +181,10 @@ class BrainConfig:
     yaw_rad: the heading held throughout (the LiDAR sees all around; turning would only smear it).
     guard: the brake guard applied to every policy command (policies.guard), or None to fly the
     policies' commands as they are (the ablation). The look-ahead rollout flies pi_trt without it.
+    governor: the deviation governor (policies.governor) on the dual agent's commands, or None (the
+    default: it puts the dual agent's M_dev under the paper's in all six scenarios on `simple`, but on
+    the JSBSim vehicle it collided in warehouse in 2 of 5 seeds and in 2 of 100 worlds at the paper's
+    clutter; docs/RESULTS.md). `with_governor` turns it on with the cone it was measured with.
     heuristic: the switch's collision heuristic, SWITCH_HEURISTIC: Algorithm 1 with a collision cone of
     SWITCH_RADIUS_M, the 0.25 m collision distance plus a margin (see there). pi_cva's reward keeps the
     plain 0.25 m cone (policies.envs).
@@ -195,7 +200,17 @@ class BrainConfig:
     max_speed_mps: float = 1.5
     yaw_rad: float = 0.0
     guard: GuardConfig | None = field(default_factory=GuardConfig)
-    governor: GovernorConfig | None = field(default_factory=GovernorConfig)
+    governor: GovernorConfig | None = None
+
+
+def with_governor(config: BrainConfig, governor: GovernorConfig | None = None) -> BrainConfig:
+    """`config` with the deviation governor on (GovernorConfig() unless given) and the switch cone it was
+    measured with, GOVERNOR_SWITCH_RADIUS_M."""
+    return dataclasses.replace(
+        config,
+        governor=governor or GovernorConfig(),
+        heuristic=dataclasses.replace(config.heuristic, vehicle_radius_m=GOVERNOR_SWITCH_RADIUS_M),
+    )
 
 
 def refuse_or_perceive(obs: Observation, config: BrainConfig) -> tuple[str, float, LevelCloud | None]:

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from flight.reference import Reference
-from policies.brain import SWITCH_HEURISTIC, SWITCH_RADIUS_M, BrainConfig
+from policies.brain import GOVERNOR_SWITCH_RADIUS_M, SWITCH_HEURISTIC, SWITCH_RADIUS_M, BrainConfig
 from policies.governor import GovernorConfig
 from policies.guard import GuardConfig
 from policies.runtime import PolicyLoadError
@@ -172,8 +172,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--switch-radius",
         type=float,
-        default=SWITCH_RADIUS_M,
-        help="the switch's collision cone, metres (policies.brain.SWITCH_RADIUS_M)",
+        default=None,
+        help="the switch's collision cone, metres (default policies.brain.SWITCH_RADIUS_M, or "
+        "GOVERNOR_SWITCH_RADIUS_M with --governor on)",
     )
     parser.add_argument(
         "--guard", choices=("on", "off"), default="on", help="the brake guard (policies.guard) on every command"
@@ -181,8 +182,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--governor",
         choices=("on", "off"),
-        default="on",
-        help="the deviation governor (policies.governor) on the dual agent's commands",
+        default="off",
+        help="the deviation governor (policies.governor) on the dual agent's commands, with its 0.40 m switch "
+        "cone unless --switch-radius is given",
     )
     parser.add_argument(
         "--pass-radius",
@@ -195,6 +197,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     agents = [a.strip() for a in args.agents.split(",") if a.strip()]
     bad = [a for a in agents if a not in AGENTS]
+    if args.switch_radius is None:
+        args.switch_radius = GOVERNOR_SWITCH_RADIUS_M if args.governor == "on" else SWITCH_RADIUS_M
     radii_ok = 0.0 < args.switch_radius < 5.0 and 0.0 < args.pass_radius < 5.0
     if bad or not agents or args.worlds < 1 or args.lookahead_w < 0 or not radii_ok:
         print(

@@ -283,7 +283,13 @@ def write_report(
         "# Bench results",
         "",
         f"Agents {', '.join(result.agents)}; {result.seeds} seed{'s' if result.seeds > 1 else ''} per mission and "
-        f"agent; the `{result.fdm}` vehicle model; {len(result.runs)} runs.",
+        f"agent; the `{result.fdm}` vehicle model; {len(result.runs)} runs."
+        + (
+            " The dual agent flew with the deviation governor and its 0.40 m switch cone (`--governor`; "
+            "not the shipped default)."
+            if result.governor
+            else ""
+        ),
         "",
         f"Realtime factor: **{result.realtime_factor:.1f}x** ({result.simulated_s:.1f} simulated s, climbs "
         f"included, in {result.wall_s:.1f} wall s of flying).",

@@ -3,7 +3,6 @@ what it does to a flown detour with the shipped policies."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import numpy as np
@@ -11,7 +10,7 @@ import pytest
 
 from flight.mission import load_mission
 from flight.reference import Reference
-from policies.brain import BrainConfig, load_agent
+from policies.brain import GOVERNOR_SWITCH_RADIUS_M, BrainConfig, load_agent, with_governor
 from policies.governor import GovernorConfig, _cross_section, govern, smallest_clear_move, stopping_speed
 from sitl.bench import config_for
 from sitl.episode import fly
@@ -152,15 +151,17 @@ def test_the_config_refuses_nonsense():
 
 def test_the_governor_tightens_the_detour_round_the_moving_box():
     """The paper's dynamic obstacle, flown with the shipped policies: the governor ends the detour where the
-    path clears, so the vehicle passes closer to the reference, still without a collision."""
+    path clears, so the vehicle passes closer to the reference (under the paper's 0.79 m, against 1.04 m
+    without it), still without a collision."""
     mission = load_mission(MISSIONS_DIR / "dynamic_obstacle.yaml")
     reference = Reference.from_mission(mission)
     flown = {}
-    for name, governor in (("on", GovernorConfig()), ("off", None)):
-        config = dataclasses.replace(config_for(mission), governor=governor)
+    for name, config in (("on", with_governor(config_for(mission))), ("off", config_for(mission))):
         result = fly(mission, load_agent("dual", reference, None, config), "simple", seed=0)
         assert result.end_reason == "goal" and not result.metrics.collided
         flown[name] = result.metrics
     assert flown["on"].M_dev_m < flown["off"].M_dev_m - 0.1
     assert flown["on"].min_clearance_m >= CFG.pass_radius_m - 0.1
-    assert BrainConfig().governor == GovernorConfig()  # the shipped decision core has it on
+    assert flown["on"].M_dev_m < 0.79  # under the paper's dual agent
+    assert BrainConfig().governor is None  # off by default (docs/RESULTS.md: collisions on JSBSim)
+    assert with_governor(BrainConfig()).heuristic.vehicle_radius_m == GOVERNOR_SWITCH_RADIUS_M
