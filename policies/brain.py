@@ -268,9 +268,9 @@ _warm = False
 
 def warm_up() -> None:
     """Run every compiled kernel once (perception's, the guard's and the governor's on a tiny scan in
-    float32 and in float64, the layouts they see; the observation's, the action's, the velocity response's and the
-    reference's nearest point), so that no step waits for numba to compile or load them
-    (perception.jit). Once per process; the agents call it when they are built, before any flight."""
+    float32 and in float64, the layouts they see; the observation's, the action's, the velocity
+    response's and the reference's nearest point), so that no step waits for numba to compile or load
+    them (perception.jit). Once per process; the agents call it when they are built, before any flight."""
     global _warm
     if _warm:
         return
@@ -283,6 +283,7 @@ def warm_up() -> None:
     level_config = LevelConfig()
     guard = GuardConfig()
     governor = GovernorConfig()
+    north = np.array([1.0, 0.0, 0.0])
     for dtype in (np.float32, np.float64):
         points = np.array([[1.0, 0.1, 0.2], [0.5, -0.3, 0.4], [1.2, 0.0, 0.05], [np.nan, 0.0, 0.0]], dtype=dtype)
         level = preprocess(Cloud(points, 0.0), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), 0.0, level_config)
@@ -292,7 +293,6 @@ def warm_up() -> None:
             blocked_along(cloud, np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]]))
             hidden = GuardMemory(guard).hidden(0, cloud, np.zeros(3))
             guard_command(np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]), cloud, guard, hidden)
-            north = np.array([1.0, 0.0, 0.0])
             govern(north, np.array([0.0, 0.3, 0.0]), north, cloud, governor, np.array([1.0, -0.3, 0.0]))
     _warm = True
 
@@ -366,7 +366,7 @@ class Brain:
                 self.reference, obs.reference_time_s, position, velocity, self._command, cfg.observation
             )
             action = self.trt.act(x)
-            target = self.reference.position(obs.reference_time_s)
+            target = None  # pi_trt's is q(t): the governor's alone, computed only when it is on
         else:
             encoding = encode(points, cfg.observation.encoding)
             target = rejoin_point(self.reference, obs.reference_time_s, position, cfg.observation)
@@ -378,6 +378,8 @@ class Brain:
             _, arc_m = self.reference.nearest(position)
             offset = position - self.reference.position_at_arc_length(arc_m)
             tangent = self.reference.tangent_at_arc_length(arc_m)
+            if target is None:
+                target = self.reference.position(obs.reference_time_s)
             command, governed = govern(command, offset, tangent, points, cfg.governor, target - position)
         command, guarded = apply_guard(self._guard_memory, obs, command, velocity, points, cfg.max_speed_mps)
         self._command = command

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from flight.reference import Reference
-from policies.brain import GOVERNOR_SWITCH_RADIUS_M, SWITCH_HEURISTIC, SWITCH_RADIUS_M, BrainConfig
+from policies.brain import SWITCH_HEURISTIC, BrainConfig, with_governor
 from policies.governor import GovernorConfig
 from policies.guard import GuardConfig
 from policies.runtime import PolicyLoadError
@@ -197,9 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     agents = [a.strip() for a in args.agents.split(",") if a.strip()]
     bad = [a for a in agents if a not in AGENTS]
-    if args.switch_radius is None:
-        args.switch_radius = GOVERNOR_SWITCH_RADIUS_M if args.governor == "on" else SWITCH_RADIUS_M
-    radii_ok = 0.0 < args.switch_radius < 5.0 and 0.0 < args.pass_radius < 5.0
+    radii_ok = (args.switch_radius is None or 0.0 < args.switch_radius < 5.0) and 0.0 < args.pass_radius < 5.0
     if bad or not agents or args.worlds < 1 or args.lookahead_w < 0 or not radii_ok:
         print(
             f"error: agents must be among {', '.join(AGENTS)}, --worlds >= 1, --lookahead-w >= 0, "
@@ -210,10 +208,15 @@ def main(argv: list[str] | None = None) -> int:
     config = BrainConfig(
         lookahead_w=args.lookahead_w,
         naive_switch=args.switch == "naive",
-        heuristic=dataclasses.replace(SWITCH_HEURISTIC, vehicle_radius_m=args.switch_radius),
         guard=GuardConfig() if args.guard == "on" else None,
-        governor=GovernorConfig(pass_radius_m=args.pass_radius) if args.governor == "on" else None,
     )
+    if args.governor == "on":  # with its own switch cone, unless --switch-radius names one
+        config = with_governor(config, GovernorConfig(pass_radius_m=args.pass_radius))
+    if args.switch_radius is not None:
+        config = dataclasses.replace(
+            config, heuristic=dataclasses.replace(SWITCH_HEURISTIC, vehicle_radius_m=args.switch_radius)
+        )
+    args.switch_radius = config.heuristic.vehicle_radius_m  # the cone flown, in the JSON's args
     try:
         summaries, records = evaluate_worlds(
             agents, args.worlds, args.first_seed, args.models, args.fdm, config, not args.no_progress

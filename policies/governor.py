@@ -189,10 +189,11 @@ def govern(
     if not directions:
         return command, False
     r = config.pass_radius_m
-    if smallest_clear_move(cross, c, directions[0], r) == 0.0:
+    first = smallest_clear_move(cross, c, directions[0], r)
+    if first == 0.0:  # clear where the vehicle is: along every direction alike
         rooms = [0.0] * len(directions)
     else:
-        moves = [smallest_clear_move(cross, c, u, r) for u in directions]
+        moves = [first] + [smallest_clear_move(cross, c, u, r) for u in directions[1:]]
         shortest = min(moves)
         if shortest > config.search_m:
             return command, False
