@@ -37,7 +37,7 @@ from perception.encoding import encode
 from perception.heuristic import HeuristicConfig, blocked_along, collision_heuristic
 from perception.jit import jit
 from perception.level import LevelCloud, LevelConfig, preprocess
-from policies.governor import GovernorConfig, govern
+from policies.governor import GovernorConfig, GovernorMemory, govern
 from policies.guard import GuardConfig, GuardMemory, guard_command
 from policies.observations import (
     ObservationConfig,
@@ -161,6 +161,11 @@ SWITCH_HEURISTIC = HeuristicConfig(vehicle_radius_m=SWITCH_RADIUS_M)
 # pi_cva backed off and crossed to the other side, and in the warehouse one of five seeds ended in a
 # rack (docs/BENCHMARKS.md, "The switch's collision cone").
 GOVERNOR_SWITCH_RADIUS_M = 0.40
+# With the governor, pi_cva's rejoin point runs at most 4 m ahead of the vehicle's nearest path point with
+# the clock (policies.observations.rejoin_point): with no cap, a vehicle the governor keeps close behind a
+# rack in the warehouse's U was sent across it towards the clock's point (2 of 5 seeds on JSBSim); a 1 m
+# cap made pi_cva hug obstacles (docs/BENCHMARKS.md, "The rejoin point's lead").
+GOVERNOR_REJOIN_LEAD_M = 4.0
 # After how many rollout states the look-ahead tests the new ones for S_col (and the last, w).
 LOOKAHEAD_CHECKS = (5, 12)
 
@@ -204,12 +209,13 @@ class BrainConfig:
 
 
 def with_governor(config: BrainConfig, governor: GovernorConfig | None = None) -> BrainConfig:
-    """`config` with the deviation governor on (GovernorConfig() unless given) and the switch cone it was
-    measured with, GOVERNOR_SWITCH_RADIUS_M."""
+    """`config` with the deviation governor on (GovernorConfig() unless given), and the switch cone
+    (GOVERNOR_SWITCH_RADIUS_M) and the rejoin point's lead (GOVERNOR_REJOIN_LEAD_M) it was measured with."""
     return dataclasses.replace(
         config,
         governor=governor or GovernorConfig(),
         heuristic=dataclasses.replace(config.heuristic, vehicle_radius_m=GOVERNOR_SWITCH_RADIUS_M),
+        observation=dataclasses.replace(config.observation, rejoin_lead_m=GOVERNOR_REJOIN_LEAD_M),
     )
 
 
@@ -334,6 +340,7 @@ class Brain:
         self._command = np.zeros(3)
         self._last: Acting = "hold"
         self._guard_memory = new_guard_memory(self.config)
+        self._governor_memory = GovernorMemory(self.config.governor) if self.config.governor is not None else None
 
     @property
     def command_ned(self) -> np.ndarray:
@@ -374,13 +381,15 @@ class Brain:
             action = self.cva.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
         governed = False
-        if cfg.governor is not None:
+        if cfg.governor is not None and not self._governor_memory.released:
             _, arc_m = self.reference.nearest(position)
             offset = position - self.reference.position_at_arc_length(arc_m)
             tangent = self.reference.tangent_at_arc_length(arc_m)
             if target is None:
                 target = self.reference.position(obs.reference_time_s)
             command, governed = govern(command, offset, tangent, points, cfg.governor, target - position)
+        if cfg.governor is not None:
+            self._governor_memory.note(governed, float(np.linalg.norm(velocity)))
         command, guarded = apply_guard(self._guard_memory, obs, command, velocity, points, cfg.max_speed_mps)
         self._command = command
         self._last = acting
@@ -481,6 +490,7 @@ class SingleAgent:
         """Forget the last command and the guard's memory (a new flight)."""
         self._command = np.zeros(3)
         self._guard_memory = new_guard_memory(self.config)
+        self._governor_memory = GovernorMemory(self.config.governor) if self.config.governor is not None else None
 
     def step(self, obs: Observation) -> Decision:
         start = self._timer()

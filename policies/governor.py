@@ -57,6 +57,10 @@ class GovernorConfig:
     metres ahead of and behind the vehicle's nearest point. search_m: the farthest outward move tried.
     reaction_s, decel_mps2: the stopping model of the bound (the brake guard's: PX4's dead time and part
     of its lag, and MPC_ACC_HOR). min_offset_m: an offset part shorter than this gives no direction.
+
+    The release (see `GovernorMemory`): after stuck_steps consecutive governed steps in which the vehicle
+    moved slower than stuck_speed_mps, the governor stands aside for release_steps steps, so that it
+    never holds the vehicle in a standstill that the policies alone would leave (25 steps: 1 s at 25 Hz).
     """
 
     pass_radius_m: float = 0.35
@@ -66,6 +70,9 @@ class GovernorConfig:
     reaction_s: float = 0.3
     decel_mps2: float = 2.0
     min_offset_m: float = 0.05
+    stuck_speed_mps: float = 0.2
+    stuck_steps: int = 25
+    release_steps: int = 50
 
     def __post_init__(self):
         for name in ("pass_radius_m", "ahead_m", "search_m", "decel_mps2", "min_offset_m"):
@@ -76,6 +83,49 @@ class GovernorConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"GovernorConfig.{name} must be a finite number >= 0, got {value}")
+        if not (math.isfinite(self.stuck_speed_mps) and self.stuck_speed_mps >= 0.0):
+            raise ValueError(f"GovernorConfig.stuck_speed_mps must be a finite number >= 0, got {self.stuck_speed_mps}")
+        for name in ("stuck_steps", "release_steps"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+                raise ValueError(f"GovernorConfig.{name} must be an integer >= 0, got {value!r}")
+
+
+class GovernorMemory:
+    """The governor's state across one flight's steps: the release from a standstill.
+
+    The governor only lowers outward speed, so by itself it cannot stop a vehicle; with a policy whose
+    command is mostly outward, though (pi_cva backing away from an obstacle beside a path that is clear
+    straight ahead, while the switch still sees pi_trt's way back as blocked), what it leaves can be next
+    to nothing, step after step. `note` counts the governed steps at under stuck_speed_mps; at
+    stuck_steps the governor is released for release_steps steps. A step at or over that speed resets
+    the count; a slow step that was not governed leaves it as it is. stuck_steps = 0 never releases."""
+
+    def __init__(self, config: GovernorConfig):
+        self.config = config
+        self.stalled = 0
+        self.release_left = 0
+        self.releases = 0
+
+    @property
+    def released(self) -> bool:
+        """Whether the governor stands aside this step."""
+        return self.release_left > 0
+
+    def note(self, governed: bool, speed_mps: float) -> None:
+        """Record one step: whether the governor lowered its command, and the vehicle's measured speed."""
+        cfg = self.config
+        if self.release_left > 0:
+            self.release_left -= 1
+            return
+        if not speed_mps < cfg.stuck_speed_mps:  # moving (a NaN speed never counts as a standstill)
+            self.stalled = 0
+        elif governed:
+            self.stalled += 1
+        if cfg.stuck_steps > 0 and self.stalled >= cfg.stuck_steps:
+            self.stalled = 0
+            self.release_left = cfg.release_steps
+            self.releases += 1
 
 
 def stopping_speed(room_m: float, config: GovernorConfig) -> float:

@@ -54,6 +54,9 @@ class ObservationConfig:
     error_clip_m: errors are clipped to this norm (metres), then divided by it: each error is in the unit ball.
     velocity_scale_mps: the measured velocity is divided by this (the vehicle's top speed).
     rejoin_ahead_m: pi_cva's target is this far along the path beyond where the vehicle is (`rejoin_point`).
+    rejoin_lead_m: the most that the target's base point may run ahead of the vehicle's nearest path point
+    with the reference clock, metres, or None (no limit). The target does not change a policy's layout, and
+    no policy was trained on it (training steers to the episode's goal): it is not part of `version`.
     max_speed_mps, max_accel_mps2, period_s: the paper's vehicle (1.5 m/s, 2 m/s^2, 0.04 s).
     encoding: the range image's grid (perception.encoding).
     """
@@ -64,6 +67,7 @@ class ObservationConfig:
     error_clip_m: float = 3.0
     velocity_scale_mps: float = 1.5
     rejoin_ahead_m: float = 2.0
+    rejoin_lead_m: float | None = None
     max_speed_mps: float = 1.5
     max_accel_mps2: float = 2.0
     period_s: float = 0.04
@@ -78,6 +82,8 @@ class ObservationConfig:
                 raise ValueError(f"ObservationConfig: {name} must be positive and finite, got {value}")
         if not (np.isfinite(self.period_s) and self.period_s > 0.0 and self.rejoin_ahead_m >= 0.0):
             raise ValueError("ObservationConfig: period_s must be positive and rejoin_ahead_m non-negative")
+        if self.rejoin_lead_m is not None and not (np.isfinite(self.rejoin_lead_m) and self.rejoin_lead_m >= 0.0):
+            raise ValueError(f"ObservationConfig: rejoin_lead_m must be None or >= 0, got {self.rejoin_lead_m}")
 
     @property
     def action_scale_mps(self) -> float:
@@ -199,13 +205,20 @@ def _velocities(velocity_ned: np.ndarray, command_ned: np.ndarray, config: Obser
 
 
 def rejoin_point(reference: Reference, t_s: float, position_ned: np.ndarray, config: ObservationConfig) -> np.ndarray:
-    """Where pi_cva steers to (3,) NED metres: the point rejoin_ahead_m along the path beyond
-    max(arc length at t, arc length of the nearest path point), clamped to the goal.
+    """Where pi_cva steers to (3,) NED metres: the point rejoin_ahead_m along the path beyond a base point,
+    clamped to the goal. The base is the arc length of the nearest path point s_n plus the clock's lead
+    over it, max(s(t) - s_n, 0), capped at rejoin_lead_m when that is set: with no cap, max(s(t), s_n).
 
     The max keeps the target ahead of both the clock and the vehicle: a vehicle pushed back by an
-    obstacle is not sent backwards, and one ahead of the clock is not pulled back to it."""
+    obstacle is not sent backwards, and one ahead of the clock is not pulled back to it. The cap keeps a
+    vehicle that has fallen behind the clock from being sent across the clutter between it and the
+    clock's point: on a path that doubles back (the warehouse's U), that point can lie beyond a rack."""
     _, s_nearest = reference.nearest(np.asarray(position_ned, dtype=float))
-    s = max(float(reference.arc_length(t_s)), float(s_nearest)) + config.rejoin_ahead_m
+    s_nearest = float(s_nearest)
+    lead = max(float(reference.arc_length(t_s)) - s_nearest, 0.0)
+    if config.rejoin_lead_m is not None:
+        lead = min(lead, config.rejoin_lead_m)
+    s = s_nearest + lead + config.rejoin_ahead_m
     return reference.position_at_arc_length(min(s, reference.length_m))
 
 

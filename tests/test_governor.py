@@ -3,6 +3,7 @@ what it does to a flown detour with the shipped policies."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -11,7 +12,14 @@ import pytest
 from flight.mission import load_mission
 from flight.reference import Reference
 from policies.brain import GOVERNOR_SWITCH_RADIUS_M, BrainConfig, load_agent, with_governor
-from policies.governor import GovernorConfig, _cross_section, govern, smallest_clear_move, stopping_speed
+from policies.governor import (
+    GovernorConfig,
+    GovernorMemory,
+    _cross_section,
+    govern,
+    smallest_clear_move,
+    stopping_speed,
+)
 from sitl.bench import config_for
 from sitl.episode import fly
 from tests.conftest import MISSIONS_DIR
@@ -147,6 +155,42 @@ def test_the_config_refuses_nonsense():
         GovernorConfig(pass_radius_m=0.0)
     with pytest.raises(ValueError, match="reaction_s"):
         GovernorConfig(reaction_s=math.nan)
+    with pytest.raises(ValueError, match="stuck_steps"):
+        GovernorConfig(stuck_steps=-1)
+    with pytest.raises(ValueError, match="release_steps"):
+        GovernorConfig(release_steps=2.5)
+    with pytest.raises(ValueError, match="stuck_speed_mps"):
+        GovernorConfig(stuck_speed_mps=math.inf)
+
+
+def test_a_governed_standstill_releases_the_governor_for_a_while():
+    cfg = GovernorConfig(stuck_speed_mps=0.2, stuck_steps=3, release_steps=2)
+    memory = GovernorMemory(cfg)
+    for _ in range(2):
+        memory.note(True, 0.05)
+    assert not memory.released
+    memory.note(True, 0.05)  # the third governed step at a standstill
+    assert memory.released and memory.releases == 1
+    memory.note(False, 0.0)
+    assert memory.released  # two steps released
+    memory.note(False, 0.0)
+    assert not memory.released
+    # moving resets the count; a slow step the governor did not lower neither counts nor resets
+    memory.note(True, 0.05)
+    memory.note(True, 0.5)
+    memory.note(True, 0.05)
+    memory.note(False, 0.05)
+    memory.note(True, 0.05)
+    assert not memory.released
+    memory.note(True, 0.05)
+    assert memory.released and memory.releases == 2
+    # a NaN speed is not a standstill; stuck_steps = 0 never releases
+    never = GovernorMemory(dataclasses.replace(cfg, stuck_steps=0))
+    for _ in range(10):
+        never.note(True, 0.0)
+        memory.note(True, math.nan)
+    assert not never.released and never.releases == 0
+    assert memory.releases == 2  # NaN speeds, after the release ran out, never counted
 
 
 def test_the_governor_tightens_the_detour_round_the_moving_box():

@@ -82,6 +82,20 @@ def test_rejoin_point_is_ahead_and_clamped_to_the_goal():
     np.testing.assert_allclose(rejoin_point(LINE, 9.5, np.array([9.0, 0.0, -2.0]), OBS), LINE.goal)
 
 
+def test_the_rejoin_lead_cap_holds_the_target_near_a_vehicle_behind_the_clock():
+    capped = dataclasses.replace(OBS, rejoin_lead_m=1.0)
+    # 4 m behind the clock (clock at 5 m, vehicle at 1 m): 1 m of the clock's lead, then 2 m on
+    np.testing.assert_allclose(rejoin_point(LINE, 5.0, np.array([1.0, 1.0, -2.0]), capped), [4.0, 0.0, -2.0])
+    # within the cap, as with none
+    np.testing.assert_allclose(
+        rejoin_point(LINE, 1.5, np.array([1.0, 1.0, -2.0]), capped), rejoin_point(LINE, 1.5, [1.0, 1.0, -2.0], OBS)
+    )
+    # ahead of the clock the cap changes nothing: 2 m beyond the nearest point
+    np.testing.assert_allclose(rejoin_point(LINE, 1.0, np.array([6.0, -1.0, -2.0]), capped), [8.0, 0.0, -2.0])
+    with pytest.raises(ValueError, match="rejoin_lead_m"):
+        dataclasses.replace(OBS, rejoin_lead_m=-1.0)
+
+
 def test_apply_action_limits():
     cmd = apply_action(np.zeros(3), np.array([1.0, -1.0, 0.5]), OBS)
     np.testing.assert_allclose(cmd, [0.08, -0.08, 0.04])
