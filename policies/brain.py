@@ -332,6 +332,7 @@ class Brain:
         self.cva = cva
         self.config = config or BrainConfig()
         self._timer = timer
+        self._uncapped = dataclasses.replace(self.config.observation, rejoin_lead_m=None)  # while released
         self.reset()
         warm_up()
 
@@ -345,6 +346,11 @@ class Brain:
     @property
     def command_ned(self) -> np.ndarray:
         return self._command.copy()
+
+    @property
+    def governor_releases(self) -> int:
+        """How many times this flight the governor stood aside from a standstill (policies.governor)."""
+        return self._governor_memory.releases if self._governor_memory is not None else 0
 
     def step(self, obs: Observation) -> Decision:
         start = self._timer()
@@ -376,7 +382,10 @@ class Brain:
             target = None  # pi_trt's is q(t): the governor's alone, computed only when it is on
         else:
             encoding = encode(points, cfg.observation.encoding)
-            target = rejoin_point(self.reference, obs.reference_time_s, position, cfg.observation)
+            released = self._governor_memory is not None and self._governor_memory.released
+            target = rejoin_point(
+                self.reference, obs.reference_time_s, position, self._uncapped if released else cfg.observation
+            )
             x = cva_observation(encoding, position, velocity, self._command, target, cfg.observation)
             action = self.cva.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
@@ -388,8 +397,8 @@ class Brain:
             if target is None:
                 target = self.reference.position(obs.reference_time_s)
             command, governed = govern(command, offset, tangent, points, cfg.governor, target - position)
-        if cfg.governor is not None:
-            self._governor_memory.note(governed, float(np.linalg.norm(velocity)))
+        if self._governor_memory is not None:
+            self._governor_memory.note(float(np.linalg.norm(velocity)), acting)
         command, guarded = apply_guard(self._guard_memory, obs, command, velocity, points, cfg.max_speed_mps)
         self._command = command
         self._last = acting
@@ -490,7 +499,6 @@ class SingleAgent:
         """Forget the last command and the guard's memory (a new flight)."""
         self._command = np.zeros(3)
         self._guard_memory = new_guard_memory(self.config)
-        self._governor_memory = GovernorMemory(self.config.governor) if self.config.governor is not None else None
 
     def step(self, obs: Observation) -> Decision:
         start = self._timer()

@@ -58,9 +58,10 @@ class GovernorConfig:
     reaction_s, decel_mps2: the stopping model of the bound (the brake guard's: PX4's dead time and part
     of its lag, and MPC_ACC_HOR). min_offset_m: an offset part shorter than this gives no direction.
 
-    The release (see `GovernorMemory`): after stuck_steps consecutive governed steps in which the vehicle
-    moved slower than stuck_speed_mps, the governor stands aside for release_steps steps, so that it
-    never holds the vehicle in a standstill that the policies alone would leave (25 steps: 1 s at 25 Hz).
+    The release (see `GovernorMemory`): after stuck_steps consecutive steps in which the vehicle moved
+    slower than stuck_speed_mps, the governor and the rejoin point's cap stand aside for release_steps
+    steps, so that neither holds the vehicle in a standstill that the policies alone leave (25 steps: 1 s
+    at 25 Hz, then 2 s).
     """
 
     pass_radius_m: float = 0.35
@@ -94,36 +95,40 @@ class GovernorConfig:
 class GovernorMemory:
     """The governor's state across one flight's steps: the release from a standstill.
 
-    The governor only lowers outward speed, so by itself it cannot stop a vehicle; with a policy whose
-    command is mostly outward, though (pi_cva backing away from an obstacle beside a path that is clear
-    straight ahead, while the switch still sees pi_trt's way back as blocked), what it leaves can be next
-    to nothing, step after step. `note` counts the governed steps at under stuck_speed_mps; at
-    stuck_steps the governor is released for release_steps steps. A step at or over that speed resets
-    the count; a slow step that was not governed leaves it as it is. stuck_steps = 0 never releases."""
+    A bound on outward speed cannot stop a vehicle by itself, but beside an obstacle it can leave next to
+    nothing of a command that is mostly outward (pi_cva backing away from a box beside a path that is
+    clear straight ahead, while the switch still sees pi_trt's way back as blocked), step after step; and
+    pi_cva can come to rest with its rejoin point held near the vehicle (`rejoin_lead_m`) on the far side
+    of an obstacle. Both hold the vehicle still until the time limit, where the policies alone move on.
+    So after stuck_steps consecutive steps under stuck_speed_mps, the governor and the rejoin point's cap
+    stand aside for release_steps steps, and after those until pi_trt next has control (the end of that
+    detour): the decision core then flies as it does without the governor. (A release of a fixed 2 s left
+    the vehicle in seed 6032 of the paper's clutter cycling: out while released, back when governed.)
+    A step at or over that speed (or with a NaN speed) resets the count. stuck_steps = 0 never releases."""
 
     def __init__(self, config: GovernorConfig):
         self.config = config
-        self.stalled = 0
+        self.slow_steps = 0
         self.release_left = 0
         self.releases = 0
 
     @property
     def released(self) -> bool:
-        """Whether the governor stands aside this step."""
+        """Whether the governor and the rejoin cap stand aside this step."""
         return self.release_left > 0
 
-    def note(self, governed: bool, speed_mps: float) -> None:
-        """Record one step: whether the governor lowered its command, and the vehicle's measured speed."""
+    def note(self, speed_mps: float, acting: str) -> None:
+        """Record one step a policy flew: the vehicle's measured speed, and the policy (trt or cva)."""
         cfg = self.config
         if self.release_left > 0:
-            self.release_left -= 1
+            if self.release_left > 1 or acting != "trt":
+                self.release_left = max(self.release_left - 1, 1)
+            else:
+                self.release_left = 0
             return
-        if not speed_mps < cfg.stuck_speed_mps:  # moving (a NaN speed never counts as a standstill)
-            self.stalled = 0
-        elif governed:
-            self.stalled += 1
-        if cfg.stuck_steps > 0 and self.stalled >= cfg.stuck_steps:
-            self.stalled = 0
+        self.slow_steps = self.slow_steps + 1 if speed_mps < cfg.stuck_speed_mps else 0
+        if cfg.stuck_steps > 0 and self.slow_steps >= cfg.stuck_steps:
+            self.slow_steps = 0
             self.release_left = cfg.release_steps
             self.releases += 1
 

@@ -20,7 +20,7 @@ from policies.governor import (
     smallest_clear_move,
     stopping_speed,
 )
-from sitl.bench import config_for
+from sitl.bench import config_for, generated_missions
 from sitl.episode import fly
 from tests.conftest import MISSIONS_DIR
 
@@ -163,34 +163,35 @@ def test_the_config_refuses_nonsense():
         GovernorConfig(stuck_speed_mps=math.inf)
 
 
-def test_a_governed_standstill_releases_the_governor_for_a_while():
+def test_a_standstill_releases_the_governor_until_the_detour_ends():
     cfg = GovernorConfig(stuck_speed_mps=0.2, stuck_steps=3, release_steps=2)
     memory = GovernorMemory(cfg)
     for _ in range(2):
-        memory.note(True, 0.05)
+        memory.note(0.05, "cva")
     assert not memory.released
-    memory.note(True, 0.05)  # the third governed step at a standstill
+    memory.note(0.05, "cva")  # the third step at a standstill
     assert memory.released and memory.releases == 1
-    memory.note(False, 0.0)
-    assert memory.released  # two steps released
-    memory.note(False, 0.0)
+    memory.note(0.0, "trt")
+    assert memory.released  # at least two steps released, whoever acts
+    for _ in range(5):  # then while pi_cva keeps control
+        memory.note(0.0, "cva")
+        assert memory.released
+    memory.note(1.0, "trt")  # pi_trt has control again: the detour is over
     assert not memory.released
-    # moving resets the count; a slow step the governor did not lower neither counts nor resets
-    memory.note(True, 0.05)
-    memory.note(True, 0.5)
-    memory.note(True, 0.05)
-    memory.note(False, 0.05)
-    memory.note(True, 0.05)
-    assert not memory.released
-    memory.note(True, 0.05)
+    # moving, or a NaN speed (never a standstill), resets the count
+    for speed in (0.05, 0.05, 0.5, 0.05, 0.05, math.nan, 0.05, 0.05):
+        memory.note(speed, "cva")
+    assert not memory.released and memory.releases == 1
+    memory.note(0.05, "trt")
     assert memory.released and memory.releases == 2
-    # a NaN speed is not a standstill; stuck_steps = 0 never releases
+    memory.note(0.05, "trt")
+    memory.note(0.05, "trt")
+    assert not memory.released  # the two steps, and pi_trt acting
+    # stuck_steps = 0 never releases
     never = GovernorMemory(dataclasses.replace(cfg, stuck_steps=0))
     for _ in range(10):
-        never.note(True, 0.0)
-        memory.note(True, math.nan)
+        never.note(0.0, "cva")
     assert not never.released and never.releases == 0
-    assert memory.releases == 2  # NaN speeds, after the release ran out, never counted
 
 
 def test_the_governor_tightens_the_detour_round_the_moving_box():
@@ -209,3 +210,24 @@ def test_the_governor_tightens_the_detour_round_the_moving_box():
     assert flown["on"].M_dev_m < 0.79  # under the paper's dual agent
     assert BrainConfig().governor is None  # off by default (docs/RESULTS.md: collisions on JSBSim)
     assert with_governor(BrainConfig()).heuristic.vehicle_radius_m == GOVERNOR_SWITCH_RADIUS_M
+
+
+def test_the_release_frees_a_vehicle_the_governor_holds_in_a_standstill():
+    """Seed 6013 of the paper's clutter (`simple` vehicle): pi_cva keeps control beside a box whose way
+    back the switch sees as blocked, and backs away from it, outwards; the path straight ahead is clear, so
+    the governor removes that motion and leaves nothing. Never released, the vehicle hovers there until
+    the time limit. With the release it stands aside once and the vehicle reaches the goal."""
+    (item,) = generated_missions("mixed:seed=6013,count=1,density=5.4,size_min=1.0,size_max=1.6")
+    mission = item.mission
+    reference = Reference.from_mission(mission)
+    governed = with_governor(config_for(mission))
+    outcomes = {}
+    for stuck_steps in (governed.governor.stuck_steps, 0):
+        config = dataclasses.replace(governed, governor=dataclasses.replace(governed.governor, stuck_steps=stuck_steps))
+        agent = load_agent("dual", reference, None, config)
+        result = fly(mission, agent, "simple", seed=0)
+        assert not result.metrics.collided
+        outcomes[stuck_steps] = (result.end_reason, agent.governor_releases)
+    assert outcomes[0] == ("timeout", 0)
+    end, releases = outcomes[governed.governor.stuck_steps]
+    assert end == "goal" and releases >= 1
