@@ -185,10 +185,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--models", metavar="DIR", help="folder of trt.onnx, cva.onnx, single.onnx (default shipped)")
     bench.add_argument(
-        "--governor",
-        action="store_true",
-        help="fly the dual agent with the deviation governor and its 0.40 m switch cone (off by default: "
-        "docs/RESULTS.md)",
+        "--no-governor",
+        dest="governor",
+        action="store_false",
+        help="fly the dual agent without the deviation governor and with pi_cva's rejoin point uncapped: the "
+        "decision core as shipped before the governor (docs/RESULTS.md)",
     )
     bench.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     bench.set_defaults(func=_cmd_bench)

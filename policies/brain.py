@@ -40,6 +40,7 @@ from perception.level import LevelCloud, LevelConfig, preprocess
 from policies.governor import GovernorConfig, GovernorMemory, govern
 from policies.guard import GuardConfig, GuardMemory, guard_command
 from policies.observations import (
+    REJOIN_LEAD_M,
     ObservationConfig,
     _clipped,
     apply_action,
@@ -156,16 +157,6 @@ def _response_step(velocity, command, gain, max_change_mps, out):
 # 99.5 % at 0.45 m, all with w = 25 (docs/BENCHMARKS.md, "The switch's collision cone").
 SWITCH_RADIUS_M = 0.45
 SWITCH_HEURISTIC = HeuristicConfig(vehicle_radius_m=SWITCH_RADIUS_M)
-# With the deviation governor (policies.governor, pass radius 0.35 m) the cone is 0.40 m: at 0.45 m the
-# governor held the vehicle beside an obstacle where the switch still saw pi_trt's heading as blocked,
-# pi_cva backed off and crossed to the other side, and in the warehouse one of five seeds ended in a
-# rack (docs/BENCHMARKS.md, "The switch's collision cone").
-GOVERNOR_SWITCH_RADIUS_M = 0.40
-# With the governor, pi_cva's rejoin point runs at most 4 m ahead of the vehicle's nearest path point with
-# the clock (policies.observations.rejoin_point): with no cap, a vehicle the governor keeps close behind a
-# rack in the warehouse's U was sent across it towards the clock's point (2 of 5 seeds on JSBSim); a 1 m
-# cap made pi_cva hug obstacles (docs/BENCHMARKS.md, "The rejoin point's lead").
-GOVERNOR_REJOIN_LEAD_M = 4.0
 # After how many rollout states the look-ahead tests the new ones for S_col (and the last, w).
 LOOKAHEAD_CHECKS = (5, 12)
 
@@ -186,10 +177,10 @@ class BrainConfig:
     yaw_rad: the heading held throughout (the LiDAR sees all around; turning would only smear it).
     guard: the brake guard applied to every policy command (policies.guard), or None to fly the
     policies' commands as they are (the ablation). The look-ahead rollout flies pi_trt without it.
-    governor: the deviation governor (policies.governor) on the dual agent's commands, or None (the
-    default: it puts the dual agent's M_dev under the paper's in all six scenarios on `simple`, but on
-    the JSBSim vehicle it collided in warehouse in 2 of 5 seeds and in 2 of 100 worlds at the paper's
-    clutter; docs/RESULTS.md). `with_governor` turns it on with the cone it was measured with.
+    governor: the deviation governor (policies.governor) on the dual agent's commands (GovernorConfig(),
+    the default: it ends each detour where the path clears, and puts the dual agent's M_dev under the
+    paper's in all six scenarios on `simple`; docs/RESULTS.md), or None: `without_governor` gives the
+    configuration shipped before it, the ablation.
     heuristic: the switch's collision heuristic, SWITCH_HEURISTIC: Algorithm 1 with a collision cone of
     SWITCH_RADIUS_M, the 0.25 m collision distance plus a margin (see there). pi_cva's reward keeps the
     plain 0.25 m cone (policies.envs).
@@ -205,17 +196,24 @@ class BrainConfig:
     max_speed_mps: float = 1.5
     yaw_rad: float = 0.0
     guard: GuardConfig | None = field(default_factory=GuardConfig)
-    governor: GovernorConfig | None = None
+    governor: GovernorConfig | None = field(default_factory=GovernorConfig)
 
 
 def with_governor(config: BrainConfig, governor: GovernorConfig | None = None) -> BrainConfig:
-    """`config` with the deviation governor on (GovernorConfig() unless given), and the switch cone
-    (GOVERNOR_SWITCH_RADIUS_M) and the rejoin point's lead (GOVERNOR_REJOIN_LEAD_M) it was measured with."""
+    """`config` with the deviation governor on (GovernorConfig() unless given) and pi_cva's rejoin point
+    held within the shipped lead (ObservationConfig.rejoin_lead_m), as the default is."""
     return dataclasses.replace(
         config,
         governor=governor or GovernorConfig(),
-        heuristic=dataclasses.replace(config.heuristic, vehicle_radius_m=GOVERNOR_SWITCH_RADIUS_M),
-        observation=dataclasses.replace(config.observation, rejoin_lead_m=GOVERNOR_REJOIN_LEAD_M),
+        observation=dataclasses.replace(config.observation, rejoin_lead_m=REJOIN_LEAD_M),
+    )
+
+
+def without_governor(config: BrainConfig) -> BrainConfig:
+    """`config` without the deviation governor and with pi_cva's rejoin point uncapped: the decision core
+    as shipped before the governor (the ablation; `dualtrack bench --no-governor`)."""
+    return dataclasses.replace(
+        config, governor=None, observation=dataclasses.replace(config.observation, rejoin_lead_m=None)
     )
 
 
@@ -332,7 +330,6 @@ class Brain:
         self.cva = cva
         self.config = config or BrainConfig()
         self._timer = timer
-        self._uncapped = dataclasses.replace(self.config.observation, rejoin_lead_m=None)  # while released
         self.reset()
         warm_up()
 
@@ -382,23 +379,22 @@ class Brain:
             target = None  # pi_trt's is q(t): the governor's alone, computed only when it is on
         else:
             encoding = encode(points, cfg.observation.encoding)
-            released = self._governor_memory is not None and self._governor_memory.released
-            target = rejoin_point(
-                self.reference, obs.reference_time_s, position, self._uncapped if released else cfg.observation
-            )
+            target = rejoin_point(self.reference, obs.reference_time_s, position, cfg.observation)
             x = cva_observation(encoding, position, velocity, self._command, target, cfg.observation)
             action = self.cva.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
         governed = False
-        if cfg.governor is not None and not self._governor_memory.released:
+        memory = self._governor_memory
+        if memory is not None:
             _, arc_m = self.reference.nearest(position)
+        if memory is not None and not memory.released:
             offset = position - self.reference.position_at_arc_length(arc_m)
             tangent = self.reference.tangent_at_arc_length(arc_m)
             if target is None:
                 target = self.reference.position(obs.reference_time_s)
             command, governed = govern(command, offset, tangent, points, cfg.governor, target - position)
-        if self._governor_memory is not None:
-            self._governor_memory.note(float(np.linalg.norm(velocity)), acting)
+        if memory is not None:
+            memory.note(float(arc_m), acting)
         command, guarded = apply_guard(self._guard_memory, obs, command, velocity, points, cfg.max_speed_mps)
         self._command = command
         self._last = acting

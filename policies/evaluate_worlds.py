@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from flight.reference import Reference
-from policies.brain import SWITCH_HEURISTIC, BrainConfig, with_governor
+from policies.brain import SWITCH_HEURISTIC, BrainConfig, with_governor, without_governor
 from policies.governor import GovernorConfig
 from policies.guard import GuardConfig
 from policies.runtime import PolicyLoadError
@@ -173,8 +173,7 @@ def main(argv: list[str] | None = None) -> int:
         "--switch-radius",
         type=float,
         default=None,
-        help="the switch's collision cone, metres (default policies.brain.SWITCH_RADIUS_M, or "
-        "GOVERNOR_SWITCH_RADIUS_M with --governor on)",
+        help="the switch's collision cone, metres (default policies.brain.SWITCH_RADIUS_M)",
     )
     parser.add_argument(
         "--guard", choices=("on", "off"), default="on", help="the brake guard (policies.guard) on every command"
@@ -182,9 +181,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--governor",
         choices=("on", "off"),
-        default="off",
-        help="the deviation governor (policies.governor) on the dual agent's commands, with its 0.40 m switch "
-        "cone unless --switch-radius is given",
+        default="on",
+        help="the deviation governor (policies.governor) on the dual agent's commands and pi_cva's rejoin lead "
+        "capped (the default), or neither (the decision core as shipped before the governor)",
     )
     parser.add_argument(
         "--pass-radius",
@@ -210,8 +209,10 @@ def main(argv: list[str] | None = None) -> int:
         naive_switch=args.switch == "naive",
         guard=GuardConfig() if args.guard == "on" else None,
     )
-    if args.governor == "on":  # with its own switch cone, unless --switch-radius names one
+    if args.governor == "on":
         config = with_governor(config, GovernorConfig(pass_radius_m=args.pass_radius))
+    else:
+        config = without_governor(config)
     if args.switch_radius is not None:
         config = dataclasses.replace(
             config, heuristic=dataclasses.replace(SWITCH_HEURISTIC, vehicle_radius_m=args.switch_radius)

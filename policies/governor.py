@@ -58,10 +58,10 @@ class GovernorConfig:
     reaction_s, decel_mps2: the stopping model of the bound (the brake guard's: PX4's dead time and part
     of its lag, and MPC_ACC_HOR). min_offset_m: an offset part shorter than this gives no direction.
 
-    The release (see `GovernorMemory`): after stuck_steps consecutive steps in which the vehicle moved
-    slower than stuck_speed_mps, the governor and the rejoin point's cap stand aside for release_steps
-    steps, so that neither holds the vehicle in a standstill that the policies alone leave (25 steps: 1 s
-    at 25 Hz, then 2 s).
+    The release (see `GovernorMemory`): after stuck_steps steps in which the vehicle's nearest point on
+    the reference got no stuck_progress_m further than it had been, the governor stands aside for
+    release_steps steps and then until pi_trt has control again, so that it never holds the vehicle
+    where the policies alone move on (75 steps: 3 s at 25 Hz; then at least 2 s).
     """
 
     pass_radius_m: float = 0.35
@@ -71,8 +71,8 @@ class GovernorConfig:
     reaction_s: float = 0.3
     decel_mps2: float = 2.0
     min_offset_m: float = 0.05
-    stuck_speed_mps: float = 0.2
-    stuck_steps: int = 25
+    stuck_progress_m: float = 0.5
+    stuck_steps: int = 75
     release_steps: int = 50
 
     def __post_init__(self):
@@ -84,8 +84,8 @@ class GovernorConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"GovernorConfig.{name} must be a finite number >= 0, got {value}")
-        if not (math.isfinite(self.stuck_speed_mps) and self.stuck_speed_mps >= 0.0):
-            raise ValueError(f"GovernorConfig.stuck_speed_mps must be a finite number >= 0, got {self.stuck_speed_mps}")
+        if not (math.isfinite(self.stuck_progress_m) and self.stuck_progress_m > 0.0):
+            raise ValueError(f"GovernorConfig.stuck_progress_m must be finite and > 0, got {self.stuck_progress_m}")
         for name in ("stuck_steps", "release_steps"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
@@ -93,42 +93,50 @@ class GovernorConfig:
 
 
 class GovernorMemory:
-    """The governor's state across one flight's steps: the release from a standstill.
+    """The governor's state across one flight's steps: the release when the vehicle makes no progress.
 
     A bound on outward speed cannot stop a vehicle by itself, but beside an obstacle it can leave next to
     nothing of a command that is mostly outward (pi_cva backing away from a box beside a path that is
-    clear straight ahead, while the switch still sees pi_trt's way back as blocked), step after step; and
-    pi_cva can come to rest with its rejoin point held near the vehicle (`rejoin_lead_m`) on the far side
-    of an obstacle. Both hold the vehicle still until the time limit, where the policies alone move on.
-    So after stuck_steps consecutive steps under stuck_speed_mps, the governor and the rejoin point's cap
-    stand aside for release_steps steps, and after those until pi_trt next has control (the end of that
-    detour): the decision core then flies as it does without the governor. (A release of a fixed 2 s left
-    the vehicle in seed 6032 of the paper's clutter cycling: out while released, back when governed.)
-    A step at or over that speed (or with a NaN speed) resets the count. stuck_steps = 0 never releases."""
+    clear straight ahead, while the switch still sees pi_trt's way back as blocked), step after step, and
+    hold the vehicle until the time limit where pi_cva alone moves on (seeds 6013 and 6031 of the paper's
+    clutter; 7015 of its validation set, where pi_cva swings from side to side in front of a box).
+
+    So the memory keeps the furthest arc length of the vehicle's nearest reference point so far. When
+    stuck_steps steps pass without it growing by stuck_progress_m, the governor stands aside for
+    release_steps steps, and after those until pi_trt next has control (the end of that detour). A
+    release of a fixed 2 s left the vehicle cycling: out while released, back when governed. The rejoin
+    point's cap stays: lifting it too sent the vehicle in the warehouse back across its U (the failure
+    the cap is for). stuck_steps = 0 never releases."""
 
     def __init__(self, config: GovernorConfig):
         self.config = config
-        self.slow_steps = 0
+        self.furthest_m = -math.inf
+        self.steps_without_progress = 0
         self.release_left = 0
         self.releases = 0
 
     @property
     def released(self) -> bool:
-        """Whether the governor and the rejoin cap stand aside this step."""
+        """Whether the governor stands aside this step."""
         return self.release_left > 0
 
-    def note(self, speed_mps: float, acting: str) -> None:
-        """Record one step a policy flew: the vehicle's measured speed, and the policy (trt or cva)."""
+    def note(self, arc_m: float, acting: str) -> None:
+        """Record one step a policy flew: the arc length of the vehicle's nearest reference point, metres,
+        and the policy that acted (trt or cva)."""
         cfg = self.config
+        if arc_m >= self.furthest_m + cfg.stuck_progress_m:  # progress (a NaN never is)
+            self.furthest_m = arc_m
+            self.steps_without_progress = 0
+        else:
+            self.steps_without_progress += 1
         if self.release_left > 0:
             if self.release_left > 1 or acting != "trt":
                 self.release_left = max(self.release_left - 1, 1)
             else:
                 self.release_left = 0
             return
-        self.slow_steps = self.slow_steps + 1 if speed_mps < cfg.stuck_speed_mps else 0
-        if cfg.stuck_steps > 0 and self.slow_steps >= cfg.stuck_steps:
-            self.slow_steps = 0
+        if cfg.stuck_steps > 0 and self.steps_without_progress >= cfg.stuck_steps:
+            self.steps_without_progress = 0
             self.release_left = cfg.release_steps
             self.releases += 1
 

@@ -43,6 +43,13 @@ KINDS: tuple[str, ...] = ("trt", "cva", "single")
 ACT_DIM = 3
 
 
+# pi_cva's rejoin point runs at most this far ahead of the vehicle's nearest path point with the clock
+# (`rejoin_point`). With no cap, a vehicle the deviation governor keeps close behind a rack in the
+# warehouse's U was sent across it towards the clock's point (2 of 5 seeds on JSBSim); a 1 m cap made
+# pi_cva hug obstacles (docs/BENCHMARKS.md, "The rejoin point's lead").
+REJOIN_LEAD_M = 4.0
+
+
 @dataclass(frozen=True)
 class ObservationConfig:
     """The observation layouts and the action's meaning. Change `version` with any change here that
@@ -55,8 +62,9 @@ class ObservationConfig:
     velocity_scale_mps: the measured velocity is divided by this (the vehicle's top speed).
     rejoin_ahead_m: pi_cva's target is this far along the path beyond where the vehicle is (`rejoin_point`).
     rejoin_lead_m: the most that the target's base point may run ahead of the vehicle's nearest path point
-    with the reference clock, metres, or None (no limit). The target does not change a policy's layout, and
-    no policy was trained on it (training steers to the episode's goal): it is not part of `version`.
+    with the reference clock, metres (REJOIN_LEAD_M), or None (no limit). The target does not change a
+    policy's layout, and no policy was trained on it (training steers to the episode's goal): it is not
+    part of `version`.
     max_speed_mps, max_accel_mps2, period_s: the paper's vehicle (1.5 m/s, 2 m/s^2, 0.04 s).
     encoding: the range image's grid (perception.encoding).
     """
@@ -67,7 +75,7 @@ class ObservationConfig:
     error_clip_m: float = 3.0
     velocity_scale_mps: float = 1.5
     rejoin_ahead_m: float = 2.0
-    rejoin_lead_m: float | None = None
+    rejoin_lead_m: float | None = REJOIN_LEAD_M
     max_speed_mps: float = 1.5
     max_accel_mps2: float = 2.0
     period_s: float = 0.04

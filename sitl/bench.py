@@ -53,7 +53,7 @@ import numpy as np
 from flight.mission import Mission, MissionError, Problem, load_mission
 from flight.reference import Reference
 from policies.baselines import make_baseline
-from policies.brain import Brain, BrainConfig, SingleAgent, load_agent, with_governor
+from policies.brain import Brain, BrainConfig, SingleAgent, load_agent, without_governor
 from policies.runtime import PolicyLoadError
 from sitl.episode import Agent, EpisodeResult, fly
 from sitl.generate import format_spec, generate, parse_generate_spec
@@ -134,7 +134,7 @@ class BenchResult:
     runs: list[BenchRun] = field(default_factory=list)
     tracks: dict[tuple[str, str], FlownTrack] = field(default_factory=dict)
     wall_s: float = 0.0
-    governor: bool = False  # the dual agent flew with the deviation governor (`--governor`)
+    governor: bool = True  # the dual agent flew with the deviation governor (the default; `--no-governor`)
 
     @property
     def simulated_s(self) -> float:
@@ -359,7 +359,7 @@ def run_bench(
     if seeds < 1:
         raise ValueError(f"seeds must be >= 1, got {seeds}")
     jitter_m = START_JITTER_M if seeds > 1 else 0.0
-    governor = maker.base is not None and maker.base.governor is not None
+    governor = (maker.base or BrainConfig()).governor is not None
     result = BenchResult(list(missions), list(agents), seeds, fdm, governor=governor)
     start = time.perf_counter()
     with _progress(progress, len(missions) * len(agents) * seeds) as advance:
@@ -454,7 +454,7 @@ def bench_command(args: argparse.Namespace) -> int:
             raise BenchInputError(f"--fdm must be one of {', '.join(FDMS)}, got {args.fdm!r}")
         _check_outputs(args)
         missions = collect_missions(args.missions, args.generate or [])
-        base = with_governor(BrainConfig()) if getattr(args, "governor", False) else None
+        base = None if getattr(args, "governor", True) else without_governor(BrainConfig())
         maker = AgentMaker(agents, args.models, missions[0].mission, base)
     except BenchInputError as exc:
         print(f"dualtrack bench: error: {exc}", file=sys.stderr)

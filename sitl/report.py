@@ -285,9 +285,9 @@ def write_report(
         f"Agents {', '.join(result.agents)}; {result.seeds} seed{'s' if result.seeds > 1 else ''} per mission and "
         f"agent; the `{result.fdm}` vehicle model; {len(result.runs)} runs."
         + (
-            " The dual agent flew with the deviation governor and its 0.40 m switch cone (`--governor`; "
-            "not the shipped default)."
-            if result.governor
+            " The dual agent flew without the deviation governor and with its rejoin point uncapped "
+            "(`--no-governor`: the decision core as shipped before the governor; not the default)."
+            if not result.governor
             else ""
         ),
         "",

@@ -231,20 +231,22 @@ def test_report_compares_the_first_agent_with_each_other_on_the_same_worlds(tmp_
     assert code == 0 and "against" not in (tmp_path / "one" / "results.md").read_text()
 
 
-def test_governor_flag_flies_the_governed_dual_agent_and_says_so(tmp_path, capsys):
-    """`--governor` flies the shipped dual agent with the deviation governor, and the report says so; a box
-    on the line makes the governor act, so the governed run differs from the default one."""
+def test_no_governor_flag_flies_the_ungoverned_dual_agent_and_says_so(tmp_path, capsys):
+    """`--no-governor` flies the shipped dual agent without the deviation governor (the decision core as
+    shipped before it), and the report says so; a box on the line makes the governor act, so the default
+    (governed) run differs from the ungoverned one."""
     mission = line(tmp_path, obstacles="[{kind: box, center: [3.0, 0.0, -2.0], size: [0.8, 0.8, 2.5]}]")
     flown = {}
-    for flag in ((), ("--governor",)):
+    for flag in ((), ("--no-governor",)):
         out, report = tmp_path / f"bench{len(flag)}.json", tmp_path / f"report{len(flag)}"
         code, _, _ = bench(
             capsys, mission, "--agents", "dual", *flag, "--json", out, "--report", report, "--no-progress"
         )
         assert code == 0
         flown[flag] = json.loads(out.read_text())["runs"][0]
-        said = "deviation governor" in (report / "results.md").read_text()
+        said = "without the deviation governor" in (report / "results.md").read_text()
         assert said == bool(flag)
-    governed, default = flown[("--governor",)], flown[()]
+    ungoverned, governed = flown[("--no-governor",)], flown[()]
     assert governed["success"] and not governed["collided"]
-    assert governed["M_dev_m"] != default["M_dev_m"]
+    assert ungoverned["success"] and not ungoverned["collided"]
+    assert governed["M_dev_m"] < ungoverned["M_dev_m"]

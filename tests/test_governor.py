@@ -11,7 +11,7 @@ import pytest
 
 from flight.mission import load_mission
 from flight.reference import Reference
-from policies.brain import GOVERNOR_SWITCH_RADIUS_M, BrainConfig, load_agent, with_governor
+from policies.brain import BrainConfig, load_agent, with_governor, without_governor
 from policies.governor import (
     GovernorConfig,
     GovernorMemory,
@@ -159,34 +159,31 @@ def test_the_config_refuses_nonsense():
         GovernorConfig(stuck_steps=-1)
     with pytest.raises(ValueError, match="release_steps"):
         GovernorConfig(release_steps=2.5)
-    with pytest.raises(ValueError, match="stuck_speed_mps"):
-        GovernorConfig(stuck_speed_mps=math.inf)
+    with pytest.raises(ValueError, match="stuck_progress_m"):
+        GovernorConfig(stuck_progress_m=0.0)
 
 
-def test_a_standstill_releases_the_governor_until_the_detour_ends():
-    cfg = GovernorConfig(stuck_speed_mps=0.2, stuck_steps=3, release_steps=2)
+def test_no_progress_releases_the_governor_until_the_detour_ends():
+    cfg = GovernorConfig(stuck_progress_m=0.5, stuck_steps=3, release_steps=2)
     memory = GovernorMemory(cfg)
-    for _ in range(2):
-        memory.note(0.05, "cva")
+    for arc in (0.0, 0.1, 0.2):  # the first step sets the mark; two steps without 0.5 m more
+        memory.note(arc, "cva")
     assert not memory.released
-    memory.note(0.05, "cva")  # the third step at a standstill
+    memory.note(0.4, "cva")  # the third step without progress
     assert memory.released and memory.releases == 1
-    memory.note(0.0, "trt")
+    memory.note(0.4, "trt")
     assert memory.released  # at least two steps released, whoever acts
     for _ in range(5):  # then while pi_cva keeps control
-        memory.note(0.0, "cva")
+        memory.note(0.4, "cva")
         assert memory.released
-    memory.note(1.0, "trt")  # pi_trt has control again: the detour is over
+    memory.note(0.4, "trt")  # pi_trt has control again: the detour is over
     assert not memory.released
-    # moving, or a NaN speed (never a standstill), resets the count
-    for speed in (0.05, 0.05, 0.5, 0.05, 0.05, math.nan, 0.05, 0.05):
-        memory.note(speed, "cva")
+    # progress of 0.5 m resets the count; going back and forth does not; a NaN arc length is no progress
+    for arc in (0.6, 1.2, 0.9, 1.5, 1.8, math.nan, 1.9):
+        memory.note(arc, "cva")
     assert not memory.released and memory.releases == 1
-    memory.note(0.05, "trt")
+    memory.note(1.9, "trt")
     assert memory.released and memory.releases == 2
-    memory.note(0.05, "trt")
-    memory.note(0.05, "trt")
-    assert not memory.released  # the two steps, and pi_trt acting
     # stuck_steps = 0 never releases
     never = GovernorMemory(dataclasses.replace(cfg, stuck_steps=0))
     for _ in range(10):
@@ -201,15 +198,15 @@ def test_the_governor_tightens_the_detour_round_the_moving_box():
     mission = load_mission(MISSIONS_DIR / "dynamic_obstacle.yaml")
     reference = Reference.from_mission(mission)
     flown = {}
-    for name, config in (("on", with_governor(config_for(mission))), ("off", config_for(mission))):
+    for name, config in (("on", config_for(mission)), ("off", without_governor(config_for(mission)))):
         result = fly(mission, load_agent("dual", reference, None, config), "simple", seed=0)
         assert result.end_reason == "goal" and not result.metrics.collided
         flown[name] = result.metrics
     assert flown["on"].M_dev_m < flown["off"].M_dev_m - 0.1
     assert flown["on"].min_clearance_m >= CFG.pass_radius_m - 0.1
     assert flown["on"].M_dev_m < 0.79  # under the paper's dual agent
-    assert BrainConfig().governor is None  # off by default (docs/RESULTS.md: collisions on JSBSim)
-    assert with_governor(BrainConfig()).heuristic.vehicle_radius_m == GOVERNOR_SWITCH_RADIUS_M
+    assert BrainConfig() == with_governor(BrainConfig())  # on by default, with the capped rejoin point
+    assert without_governor(BrainConfig()).observation.rejoin_lead_m is None
 
 
 def test_the_release_frees_a_vehicle_the_governor_holds_in_a_standstill():
@@ -220,7 +217,7 @@ def test_the_release_frees_a_vehicle_the_governor_holds_in_a_standstill():
     (item,) = generated_missions("mixed:seed=6013,count=1,density=5.4,size_min=1.0,size_max=1.6")
     mission = item.mission
     reference = Reference.from_mission(mission)
-    governed = with_governor(config_for(mission))
+    governed = config_for(mission)
     outcomes = {}
     for stuck_steps in (governed.governor.stuck_steps, 0):
         config = dataclasses.replace(governed, governor=dataclasses.replace(governed.governor, stuck_steps=stuck_steps))
