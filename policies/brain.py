@@ -387,13 +387,12 @@ class Brain:
         memory = self._governor_memory
         if memory is not None:
             _, arc_m = self.reference.nearest(position)
-        if memory is not None and not memory.released:
-            offset = position - self.reference.position_at_arc_length(arc_m)
-            tangent = self.reference.tangent_at_arc_length(arc_m)
-            if target is None:
-                target = self.reference.position(obs.reference_time_s)
-            command, governed = govern(command, offset, tangent, points, cfg.governor, target - position)
-        if memory is not None:
+            if not memory.released:
+                offset = position - self.reference.position_at_arc_length(arc_m)
+                tangent = self.reference.tangent_at_arc_length(arc_m)
+                if target is None:
+                    target = self.reference.position(obs.reference_time_s)
+                command, governed = govern(command, offset, tangent, points, cfg.governor, target - position)
             memory.note(float(arc_m), acting)
         command, guarded = apply_guard(self._guard_memory, obs, command, velocity, points, cfg.max_speed_mps)
         self._command = command

@@ -3,7 +3,7 @@
 M_dev, the largest distance from the reference, is set by how far a detour swings out. pi_cva steers
 away from what it sees until the switch's look-ahead hands control back, and it hands back with the
 vehicle still moving outwards; at the 2 m/s^2 limit that outward speed alone carries the vehicle
-another 0.2-0.3 m out (docs/RESULTS.md, "Why M_dev stays above the paper"). pi_cva also climbs round
+another 0.2-0.3 m out (docs/RESULTS.md, "How M_dev came under the paper"). pi_cva also climbs round
 5 m boxes that no climb can clear. The governor bounds the command's speed *away from the reference*
 by what the obstacles still require.
 

@@ -46,7 +46,7 @@ ACT_DIM = 3
 # pi_cva's rejoin point runs at most this far ahead of the vehicle's nearest path point with the clock
 # (`rejoin_point`). With no cap, a vehicle the deviation governor keeps close behind a rack in the
 # warehouse's U was sent across it towards the clock's point (2 of 5 seeds on JSBSim); a 1 m cap made
-# pi_cva hug obstacles (docs/BENCHMARKS.md, "The rejoin point's lead").
+# pi_cva hug obstacles (docs/BENCHMARKS.md, "The governor's release and the rejoin point's lead").
 REJOIN_LEAD_M = 4.0
 
 
