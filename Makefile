@@ -6,7 +6,10 @@ STAMP  := $(VENV)/.installed-stamp
 
 .PHONY: install test demo lint clean system-deps
 
+# After the packages, the decision core's compiled kernels go into numba's cache (seconds the first time,
+# a fraction of one after): the first flight then loads them instead of compiling (docs/companion.md).
 install: system-deps $(STAMP)
+	@$(BIN)/python flight/main.py --warm-up
 
 system-deps:
 	@./deploy/install-system-deps.sh

@@ -27,6 +27,12 @@ sent: use `--latency-s` for the time from capture to hand-over when the driver g
 
 The sensor's mounting (`--mount-translation`, `--mount-quaternion`: where the sensor sits on the body, FRD,
 and the rotation from the sensor frame to the body frame) travels in every datagram.
+
+Each scan is sent as version 2 of the stream: its azimuth (sensor frame) cut into `--sectors` equal sectors
+(default 72, 5 degrees each), each sector one datagram or a few, so that a lost datagram costs the flight
+process that sector, not the scan. A real driver that hands over columns or packets as they come may send
+each sector as soon as the sensor has swept it; the flight process needs the sectors of one scan to share
+its id, capture time and mount. The flight process refuses version 1 (the old point-order chunking).
 """
 
 from __future__ import annotations
@@ -46,7 +52,15 @@ if __package__ in (None, ""):  # run as a script: the repository root goes on sy
 
 import numpy as np  # noqa: E402
 
-from flight.cloud_wire import MAX_DATAGRAM_BYTES, encode_scan  # noqa: E402
+from flight.cloud_wire import (  # noqa: E402
+    DEFAULT_SECTORS,
+    HEADER_BYTES,
+    MAX_DATAGRAM_BYTES,
+    MAX_SECTORS,
+    MAX_UDP_PAYLOAD_BYTES,
+    POINT_BYTES,
+    encode_scan,
+)
 from flight.udp_url import UrlError, parse_udp_url  # noqa: E402
 from perception.cloud import Cloud, SensorMount  # noqa: E402
 
@@ -167,6 +181,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mount-translation", default="0,0,0", metavar="X,Y,Z", help="sensor origin, body FRD (m)")
     p.add_argument("--mount-quaternion", default="1,0,0,0", metavar="W,X,Y,Z", help="sensor-to-body rotation")
     p.add_argument("--datagram-bytes", type=int, default=MAX_DATAGRAM_BYTES, help="largest datagram (%(default)s)")
+    p.add_argument(
+        "--sectors",
+        type=int,
+        default=DEFAULT_SECTORS,
+        metavar="N",
+        help=f"azimuth sectors a scan is cut into, 1 to {MAX_SECTORS} (default %(default)s: 5 degrees each)",
+    )
     return p
 
 
@@ -182,6 +203,13 @@ def main(argv: list[str] | None = None) -> int:
         )
         if not args.rate > 0:
             raise ValueError(f"--rate must be positive, got {args.rate}")
+        if not 1 <= args.sectors <= MAX_SECTORS:
+            raise ValueError(f"--sectors must be in [1, {MAX_SECTORS}], got {args.sectors}")
+        if not HEADER_BYTES + POINT_BYTES <= args.datagram_bytes <= MAX_UDP_PAYLOAD_BYTES:
+            raise ValueError(
+                f"--datagram-bytes must be in [{HEADER_BYTES + POINT_BYTES}, {MAX_UDP_PAYLOAD_BYTES}], "
+                f"got {args.datagram_bytes}"
+            )
         scans = StubDriver().scans() if args.source == "stub" else file_scans(Path(args.source), loop=True)
     except (UrlError, ValueError, OSError) as exc:
         print(f"cloud_sender_example: error: {exc}", file=sys.stderr)
@@ -206,14 +234,14 @@ def main(argv: list[str] | None = None) -> int:
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 * 1024 * 1024)
     period = 1.0 / args.rate
     start, sent = time.monotonic(), 0
-    print(f"cloud_sender_example: {args.source} at {args.rate:g} Hz to {args.to}", flush=True)
+    print(f"cloud_sender_example: {args.source} at {args.rate:g} Hz in {args.sectors} sectors to {args.to}", flush=True)
     try:
         for scan_id, points in enumerate(scans):
             if args.count and scan_id >= args.count:
                 break
             capture = clock.now() - args.latency_s  # a real driver: its scan's own stamp, on the vehicle clock
             cloud = Cloud(points_sensor=points, capture_time_s=capture, scan_id=scan_id & 0xFFFFFFFF, mount=mount)
-            for datagram in encode_scan(cloud, args.datagram_bytes):
+            for datagram in encode_scan(cloud, args.datagram_bytes, args.sectors):
                 sock.sendto(datagram, (to.host, to.port))
             sent += 1
             wait = start + sent * period - time.monotonic()

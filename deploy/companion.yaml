@@ -32,6 +32,10 @@ ready_timeout_s: 60
 cloud_timeout_s: 10
 land_timeout_s: 90
 
+# The farthest the mission's start may be from the vehicle when it is about to arm, metres (PX4's local
+# frame; docs/companion.md, "The mission's origin"). Farther: not arming, exit status 2.
+max_start_distance_m: 5.0
+
 # The watchdogs (flight/loop.py LoopLimits; DESIGN.md's safety behaviour). Keep stall_s well under
 # PX4's COM_OF_LOSS_T, so that PX4's offboard-loss failsafe is what takes over from a stalled loop.
 limits:

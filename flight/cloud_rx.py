@@ -1,12 +1,15 @@
 """The cloud receiver of the flight process: an asyncio UDP endpoint on `udpin://HOST:PORT` that feeds every
-datagram to a `flight.cloud_wire.Reassembler` and keeps the newest complete scan.
+datagram to a `flight.cloud_wire.Reassembler` and keeps the newest scan it delivered, whole or with the
+sectors that arrived (its `coverage` names the others).
 
 The reassembler is pure and does the judging (docs/cloud-stream.md): garbage, corrupted, duplicated, late
-and out-of-order datagrams are counted in its `stats` and never produce a cloud. This module adds only the
-socket and the time each scan completed here (monotonic, for the flight process's own bookkeeping; the
-Brain judges a cloud's age by its capture time on the vehicle's clock, not by this).
+and out-of-order datagrams are counted in its `stats` and never produce a cloud. This module adds the
+socket, the receiver's clock (monotonic: a scan with datagrams missing is delivered once no datagram of it
+has come for `settle_s`, by a timer on the event loop, if no newer scan settles it first) and the time
+each scan was delivered here (for the flight process's own bookkeeping; the Brain judges a cloud's age by
+its capture time on the vehicle's clock, not by this).
 
-A full scan is a burst of 185 datagrams (272 kB), more than Linux's default receive buffer of 208 kB: the
+A full scan is a burst of about 220 datagrams (275 kB), more than Linux's default receive buffer of 208 kB: the
 socket asks for 4 MiB, so that a burst that arrives while the event loop is busy with a control tick
 waits in the kernel instead of being dropped there, where nothing would count it.
 """
@@ -25,7 +28,7 @@ RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 
 
 class CloudReceiver(asyncio.DatagramProtocol):
-    """Datagrams in, the newest complete `Cloud` out. Use `await CloudReceiver.open(url)`; read `latest`,
+    """Datagrams in, the newest delivered `Cloud` out. Use `await CloudReceiver.open(url)`; read `latest`,
     `latest_received_s` (monotonic) and `stats`; wait for the first scan with `first_scan`; `close()`."""
 
     def __init__(self, url: UdpUrl, reassembler: Reassembler | None = None):
@@ -37,6 +40,7 @@ class CloudReceiver(asyncio.DatagramProtocol):
         self.first_scan = asyncio.Event()
         self.receive_buffer_bytes = 0
         self._transport: asyncio.DatagramTransport | None = None
+        self._timer: asyncio.TimerHandle | None = None
 
     @classmethod
     async def open(cls, url: str) -> CloudReceiver:
@@ -66,11 +70,28 @@ class CloudReceiver(asyncio.DatagramProtocol):
         self._transport = transport
 
     def datagram_received(self, data: bytes, addr) -> None:
-        for cloud in self.reassembler.feed(data):
+        self._take(self.reassembler.feed(data, time.monotonic()))
+        self._arm_settle_timer()
+
+    def _take(self, clouds: list[Cloud]) -> None:
+        for cloud in clouds:
             self.latest = cloud
             self.latest_received_s = time.monotonic()
             self.scans += 1
             self.first_scan.set()
+
+    def _arm_settle_timer(self) -> None:
+        """A timer at the held scan's settle time, so that a scan with datagrams missing is delivered then,
+        not when the next scan begins (a sensor period later)."""
+        deadline = self.reassembler.next_deadline_s()
+        if deadline is None or self._timer is not None or self._transport is None:
+            return
+        self._timer = asyncio.get_running_loop().call_later(max(0.0, deadline - time.monotonic()), self._settle)
+
+    def _settle(self) -> None:
+        self._timer = None
+        self._take(self.reassembler.expire(time.monotonic()))
+        self._arm_settle_timer()
 
     def error_received(self, exc: Exception) -> None:  # e.g. ICMP errors: UDP carries on
         pass
@@ -86,6 +107,9 @@ class CloudReceiver(asyncio.DatagramProtocol):
         return self._transport.get_extra_info("sockname")[1]
 
     def close(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
         if self._transport is not None:
             self._transport.close()
             self._transport = None

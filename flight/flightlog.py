@@ -15,9 +15,11 @@ reads it as it is, without protobuf):
   x, y, z, base64 `data`), posed in "ned" at the sensor's pose (the vehicle's estimate at the tick that
   first saw it, composed with the mount);
 - `/telemetry` (dualtrack.Telemetry), every tick: the observation's summary, phase, how the Brain was
-  used ("step", "reset+step" or null), the watchdog flags and the command sent;
+  used ("step", "reset+step", "transit" or null), the watchdog flags and the command sent;
 - `/loop/timing` (dualtrack.LoopTiming), every tick: deadline, lateness, period, skipped ticks, work time;
-- `/brain/input` (dualtrack.BrainInput), every Brain step: exactly what Brain.step got (below);
+- `/brain/input` (dualtrack.BrainInput), every Brain step: exactly what Brain.step got (below), and for
+  a step on the way to the mission's start, `transit`: the point and the ground's z that `Brain.transit`
+  was given (null for a `Brain.step`);
 - `/brain/decision` (dualtrack.BrainDecision), every Brain step: velocity, yaw, acting policy, heuristic,
   reason, dropped points, cloud age, timings, whether the brake guard lowered the command;
 - `/events` (dualtrack.Event), each event: phases, watchdog trips, PX4's STATUSTEXT, counters, the exit.
@@ -69,7 +71,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from flight.frames import quat_multiply
-from perception.cloud import Cloud, SensorMount
+from perception.cloud import Cloud, Coverage, SensorMount
 from policies.brain import Decision, Observation
 
 FLIGHT_FILE = "flight.mcap"
@@ -262,6 +264,8 @@ def _own_schemas() -> dict[str, dict]:
         points=_INTEGER,
         points_f32le_b64={"type": ["string", "null"], "contentEncoding": "base64"},
         same_points=_BOOL,
+        sector_count={"type": ["integer", "null"]},
+        sectors_missing={"type": ["array", "null"], "items": _INTEGER},
     )
     obs = {
         "t_s": _REAL,
@@ -269,6 +273,7 @@ def _own_schemas() -> dict[str, dict]:
         "position_ned": _VEC,
         "velocity_ned": _VEC,
         "quaternion_wxyz": _VEC,
+        "link_round_trip_s": _REAL,
     }
     return {
         "dualtrack.BrainInput": _obj(
@@ -277,6 +282,7 @@ def _own_schemas() -> dict[str, dict]:
             reset_before=_BOOL,
             **obs,
             cloud={"oneOf": [cloud_in, {"type": "null"}]},
+            transit={"oneOf": [_obj("dualtrack.Transit", target_ned=_VEC, ground_z_ned=_REAL), {"type": "null"}]},
         ),
         "dualtrack.BrainDecision": _obj(
             "dualtrack.BrainDecision",
@@ -292,6 +298,7 @@ def _own_schemas() -> dict[str, dict]:
             timings_ms=_obj("dualtrack.StepTimings", perception=_REAL, switch=_REAL, policy=_REAL, total=_REAL),
             guarded=_BOOL,
             governed=_BOOL,
+            sectors_unknown=_INTEGER,
         ),
         "dualtrack.Telemetry": _obj(
             "dualtrack.Telemetry",
@@ -644,6 +651,7 @@ class FlightLog:
             "position_ned": _vec(obs.position_ned),
             "velocity_ned": _vec(obs.velocity_ned),
             "quaternion_wxyz": _vec(obs.quaternion_wxyz),
+            "link_round_trip_s": float(obs.link_round_trip_s),
         }
         summary = None
         if cloud is not None:
@@ -672,7 +680,9 @@ class FlightLog:
                 self._add(T_POINTS, self._point_cloud(cloud, obs, bool(pose_ok), ns), ns)
                 self._last_points_cloud = cloud
             if decision is not None:
-                self._add(T_INPUT, self._brain_input(tick, obs, state, fields.get("brain") == "reset+step"), ns)
+                brain_input = self._brain_input(tick, obs, state, fields.get("brain") == "reset+step")
+                brain_input["transit"] = fields.get("transit")
+                self._add(T_INPUT, brain_input, ns)
                 self._add(T_DECISION, {"tick": tick, "t_s": state["t_s"], **_decision_dict(decision)}, ns)
             self.ticks += 1
             if time.monotonic() - self._last_flush >= FLUSH_INTERVAL_S:
@@ -741,6 +751,9 @@ class FlightLog:
                 "points": int(len(cloud.points_sensor)),
                 "points_f32le_b64": None if same else base64.b64encode(self._points(cloud).tobytes()).decode("ascii"),
                 "same_points": same,
+                # Which sectors arrived (perception.cloud.Coverage; null: a whole scan with no sectors).
+                "sector_count": None if cloud.coverage is None else int(cloud.coverage.sector_count),
+                "sectors_missing": None if cloud.coverage is None else [int(i) for i in cloud.coverage.missing],
             }
             self._last_input_cloud = cloud
         return {"tick": tick, "reset_before": reset_before, **state, "cloud": cloud_in}
@@ -770,6 +783,7 @@ def _decision_dict(d: Decision) -> dict:
         },
         "guarded": bool(d.guarded),
         "governed": bool(d.governed),
+        "sectors_unknown": int(d.sectors_unknown),
     }
 
 
@@ -908,6 +922,8 @@ class LoggedStep:
     acting: str
     yaw_rad: float = 0.0
     decision: dict = field(default_factory=dict)
+    transit_target_ned: np.ndarray | None = None  # set: a `Brain.transit` step to this point, not `Brain.step`
+    transit_ground_z_ned: float | None = None  # that step's ground under the arming point
 
 
 def _cloud_from_input(c: dict, previous: Cloud | None) -> Cloud:
@@ -923,7 +939,13 @@ def _cloud_from_input(c: dict, previous: Cloud | None) -> Cloud:
     if len(raw) != n * 3 * _POINT_DTYPE.itemsize:
         raise LogReadError(f"scan {scan_id}: {len(raw)} bytes of points for {n} points")
     points = np.frombuffer(raw, dtype=_POINT_DTYPE).reshape(n, 3).astype(np.float32)
-    return Cloud(points_sensor=points, capture_time_s=capture, scan_id=scan_id, mount=mount)
+    coverage = None
+    if c.get("sector_count") is not None:
+        try:
+            coverage = Coverage(int(c["sector_count"]), tuple(int(i) for i in c.get("sectors_missing") or ()))
+        except (TypeError, ValueError) as exc:
+            raise LogReadError(f"scan {scan_id}: a bad sector coverage: {exc}") from exc
+    return Cloud(points_sensor=points, capture_time_s=capture, scan_id=scan_id, mount=mount, coverage=coverage)
 
 
 def steps_from_log(log: McapLog) -> list[LoggedStep]:
@@ -943,6 +965,7 @@ def steps_from_log(log: McapLog) -> list[LoggedStep]:
             velocity_ned=_nums(m["velocity_ned"]),
             quaternion_wxyz=_nums(m["quaternion_wxyz"]),
             cloud=cloud,
+            link_round_trip_s=_num(m.get("link_round_trip_s", 0.0)),  # 0: a log from before it was measured
         )
         steps.append(
             LoggedStep(
@@ -953,6 +976,8 @@ def steps_from_log(log: McapLog) -> list[LoggedStep]:
                 acting=d["acting"],
                 yaw_rad=_num(d["yaw_rad"]),
                 decision=d,
+                transit_target_ned=None if m.get("transit") is None else _nums(m["transit"]["target_ned"]),
+                transit_ground_z_ned=None if m.get("transit") is None else _num(m["transit"]["ground_z_ned"]),
             )
         )
     return steps

@@ -390,7 +390,8 @@ def evaluate(mission, out: Path, seed: int) -> FlightResult:
     keep[0] = True
     t, p = truth.t_s[keep], truth.position_ned[keep]
     start = t0 if t0 is not None else float(t[-1]) + 1.0  # never reached the start: an empty metric window
-    decisions = [d for d in decisions if float(d["t_s"]) <= t_end + 1e-9]
+    # Brain.step's decisions (the way to the start, `Brain.transit`, is not tracking: the bench has none)
+    decisions = [d for d in decisions if float(d["t_s"]) <= t_end + 1e-9 and d["acting"] != "transit"]
     policy = [d["acting"] for d in decisions]
     step_ms = [float(d["timings_ms"]["total"]) for d in decisions]
     metrics = compute_metrics(

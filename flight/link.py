@@ -32,6 +32,7 @@ leave the lock to be released only when the stalled loop resumes).
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import sys
 import threading
@@ -95,6 +96,42 @@ class VehicleClock:
         return monotonic_s - self._window[0][1] if self._window else math.nan
 
 
+class RoundTrip:
+    """The link's round trip, from MAVLink TIMESYNC: the flight process sends TIMESYNC(tc1 = 0, ts1 = its
+    monotonic clock in ns), the autopilot answers TIMESYNC(tc1 = its clock, ts1 = the same ts1), as PX4's
+    mavlink module does (and the SITL), and the round trip is the time between. Only answers to requests
+    of its own count (a ts1 it sent within the last 5 s; a forged or stray TIMESYNC is ignored). The
+    estimate is the median of the last `window` round trips, seconds (nan before the first)."""
+
+    def __init__(self, window: int = 9, max_pending: int = 32):
+        self.window = window
+        self.max_pending = max_pending
+        self._pending: deque[int] = deque()
+        self._samples: deque[float] = deque(maxlen=window)
+        self.replies = 0
+        self.ignored = 0
+
+    def sent(self, ts1_ns: int) -> None:
+        self._pending.append(ts1_ns)
+        while len(self._pending) > self.max_pending:
+            self._pending.popleft()
+
+    def reply(self, ts1_ns: int, now_ns: int) -> float | None:
+        """The round trip (s) of an answer to one of our requests, or None (not ours, or too old)."""
+        if ts1_ns not in self._pending or not 0 <= now_ns - ts1_ns <= 5_000_000_000:
+            self.ignored += 1
+            return None
+        self._pending.remove(ts1_ns)
+        rtt_s = (now_ns - ts1_ns) / 1e9
+        self._samples.append(rtt_s)
+        self.replies += 1
+        return rtt_s
+
+    @property
+    def estimate_s(self) -> float:
+        return float(np.median(self._samples)) if self._samples else math.nan
+
+
 @dataclass
 class Telemetry:
     """The latest of each telemetry stream and when it arrived (monotonic seconds; -inf: never)."""
@@ -111,6 +148,7 @@ class Telemetry:
     health: Any = None
     connected: bool = False
     received_at_s: float = -math.inf  # the last message of any stream
+    round_trip_s: float = math.nan  # the link's round trip (RoundTrip.estimate_s); nan until measured
 
     def position_age_s(self, now_s: float) -> float:
         return now_s - self.position_at_s
@@ -138,6 +176,8 @@ class Link:
         self._tasks: list[asyncio.Task] = []
         self.stream_cut = False
         self.setpoints_sent = 0
+        self._direct = None  # MAVSDK's MavlinkDirect plugin, for TIMESYNC (the round trip)
+        self.round_trip = RoundTrip()
         self.url = ""
 
     # ---- connection ------------------------------------------------------------------------------
@@ -213,6 +253,47 @@ class Link:
         for name, agen, handler in streams:
             self._tasks.append(asyncio.create_task(self._consume(name, agen, handler), name=f"telemetry:{name}"))
         self._tasks.append(asyncio.create_task(self._connection(system), name="telemetry:connection"))
+        self._tasks.append(asyncio.create_task(self._round_trips(system), name="telemetry:timesync"))
+
+    async def _round_trips(self, system, period_s: float = 0.5) -> None:
+        """Measure the link's round trip with TIMESYNC every period_s (RoundTrip), into telemetry.round_trip_s.
+        The brake guard adds it to the vehicle's dead time: a state that arrives late and a command that
+        arrives late are both time the vehicle flies on (policies.guard)."""
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        direct = MavlinkDirectAsync(system)
+        self._direct = direct
+        trips = self.round_trip = RoundTrip()
+
+        async def listen() -> None:
+            async for message in direct.subscribe_message("TIMESYNC"):
+                now_ns = time.monotonic_ns()
+                try:
+                    fields = json.loads(message.fields_json)
+                    if int(fields.get("tc1", 0)) == 0:
+                        continue  # a request (the autopilot syncing to us), not an answer
+                    if trips.reply(int(fields["ts1"]), now_ns) is not None:
+                        self.telemetry.round_trip_s = trips.estimate_s
+                except (ValueError, KeyError, TypeError):
+                    trips.ignored += 1
+
+        listener = asyncio.create_task(listen(), name="telemetry:timesync-listen")
+        try:
+            while True:
+                ts1 = time.monotonic_ns()
+                trips.sent(ts1)
+                request = MavlinkMessage("TIMESYNC", 0, 0, 1, 1, json.dumps({"tc1": 0, "ts1": ts1}))
+                try:
+                    await direct.send_message(request)
+                except Exception as exc:  # no TIMESYNC: the guard flies without the link's round trip
+                    self._log("telemetry_error", stream="timesync", error=repr(exc))
+                    return
+                await asyncio.sleep(period_s)
+        except asyncio.CancelledError:
+            raise
+        finally:
+            listener.cancel()
 
     async def _consume(self, name: str, agen, handler) -> None:
         try:
@@ -320,6 +401,9 @@ class Link:
             plugin, self._offboard = self._offboard, None
         if plugin is not None:
             plugin.destroy()
+        direct, self._direct = self._direct, None
+        if direct is not None:
+            direct.destroy()
         if self._mavsdk is not None:
             self._mavsdk.destroy()
             self._mavsdk = None

@@ -19,8 +19,10 @@ One tick, in order:
 5. telemetry stale (no position for `telemetry_stale_s`, 0.5 s): a zero velocity is commanded (PX4
    brakes and hovers) instead of stepping the Brain on an old state; the Brain is reset before its next
    step (it would otherwise continue from a command that was never sent);
-6. the phase's command: climb (a position setpoint at the mission's start, until within 0.15 m of it
-   and slower than 0.2 m/s, as the bench's episodes fly it: that instant starts the reference clock),
+6. the phase's command: climb (`Brain.transit`: a velocity towards the mission's start, at most 1 m/s,
+   bounded by the same brake guard as every policy command, straight up first when the start is more than
+   0.3 m aside; until within 0.15 m of the start and slower than 0.2 m/s, as the bench's episodes arrive:
+   that instant starts the reference clock. A stale cloud makes the Brain hold here too),
    track (`Brain.step` on the latest telemetry and the latest complete cloud; a cloud older than 0.3 s
    makes the Brain itself hold, and its zero velocity is what is sent), hold at the goal (a position
    setpoint at the last reference point for `goal_hold_s` once within the goal radius), then the landing
@@ -47,6 +49,7 @@ the last setpoint is a position or a zero velocity, which PX4 holds.
 from __future__ import annotations
 
 import asyncio
+import gc
 import math
 import sys
 import threading
@@ -59,6 +62,7 @@ from mavsdk.plugins.telemetry import FlightMode
 
 from flight.landing import LandingMap
 from flight.mission import Mission
+from perception import jit as kernels
 from perception.level import preprocess
 from policies.brain import Brain, Decision, Observation
 
@@ -206,6 +210,63 @@ class StallWatchdog:
                     print(f"flight: stall watchdog action failed: {exc!r}", file=sys.stderr, flush=True)
 
 
+class TickCollector:
+    """Python's garbage collector, run between ticks instead of inside them.
+
+    The cyclic collector runs when allocations pass a threshold, wherever that happens: inside a decision
+    step, a full collection of the flight process's heap (numba, onnxruntime, MAVSDK, numpy) took 56 ms on the
+    2-core development machine, more than a control period. So for the loop's duration the long-lived heap is
+    frozen (`gc.freeze`: what exists at offboard start is never scanned again), automatic collection is off,
+    and the loop collects itself right after a tick's command has been sent: the youngest generation every
+    tick, the middle one every second, everything (the unfrozen part: what the flight allocated) every ten
+    seconds, each only when at least half a period is left before the next deadline (the youngest always: it
+    takes well under a millisecond). Memory stays bounded (reference counting frees almost everything; cycles
+    wait at most ten seconds). `summary()` gives the collections and the longest one, logged
+    as the `gc` event."""
+
+    def __init__(self, period_s: float, clock: Callable[[], float] = time.monotonic):
+        self.period_s = period_s
+        self._clock = clock
+        self._was_enabled = True
+        self.collections = [0, 0, 0]
+        self.longest_ms = 0.0
+        self.deferred = 0
+        self._pending = 0
+
+    def start(self) -> None:
+        self._was_enabled = gc.isenabled()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+
+    def after_tick(self, timing: TickTiming) -> None:
+        k = timing.index
+        due = 2 if k % 250 == 249 else 1 if k % 25 == 24 else 0
+        generation = max(due, self._pending)
+        if generation > 0 and self._clock() > timing.deadline_s + 0.5 * self.period_s:
+            self._pending, generation = generation, 0  # a late tick: the older generations wait for slack
+            self.deferred += 1
+        else:
+            self._pending = 0
+        begin = self._clock()
+        gc.collect(generation)
+        self.longest_ms = max(self.longest_ms, (self._clock() - begin) * 1e3)
+        self.collections[generation] += 1
+
+    def stop(self) -> None:
+        gc.unfreeze()
+        if self._was_enabled:
+            gc.enable()
+
+    def summary(self) -> dict:
+        return {
+            "collections": list(self.collections),
+            "longest_ms": round(self.longest_ms, 3),
+            "deferred": self.deferred,
+            "objects_tracked": len(gc.get_objects()),
+        }
+
+
 @dataclass(frozen=True)
 class Outcome:
     """How the loop ended. kind: "goal", "timeout", "offboard_left", "disarmed", "stalled",
@@ -275,6 +336,10 @@ class FlightLoop:
         self._landing_scan_id: int | None = None
         self._landing_spot: np.ndarray | None = None
         self._relocate_until_s: float | None = None
+        # Kernels compiled after warming (perception.jit): each is a step that waited for numba.
+        self._signatures = kernels.signature_count()
+        self._signature_names = kernels.signatures()
+        self.compiled_in_flight: list[str] = []
 
     # ---- the stall watchdog's action (its own thread) -----------------------------------------------
 
@@ -292,6 +357,8 @@ class FlightLoop:
 
     async def run(self) -> Outcome:
         ticker = FixedRateTicker(self.period_s)
+        collector = TickCollector(self.period_s)
+        collector.start()  # a full collection first (tenths of a second on a busy machine): before the watchdog
         self.watchdog.start()
         self.log.log_event("phase", phase=self.phase, target_ned=self.climb_target())
         try:
@@ -299,10 +366,14 @@ class FlightLoop:
                 timing = await ticker.tick()
                 outcome = self._tick(timing)
                 self.watchdog.beat()
+                self._watch_compiles(timing)
                 if outcome is not None:
                     return outcome
+                collector.after_tick(timing)
         finally:
+            collector.stop()
             self.watchdog.stop()
+            self.log.log_event("gc", **collector.summary())
             self.log.log_event(
                 "loop_summary",
                 ticks=len(self.periods_s) + 1,
@@ -313,6 +384,23 @@ class FlightLoop:
                 lateness_ms_p99=percentile(self.lateness_s, 99) * 1e3,
                 lateness_ms_max=max(self.lateness_s, default=math.nan) * 1e3,
             )
+
+    def _watch_compiles(self, timing: TickTiming) -> None:
+        """Log a kernel compiled (or loaded) during this tick: warming missed its signature."""
+        count = kernels.signature_count()
+        if count == self._signatures:
+            return
+        now = kernels.signatures()
+        new = [
+            f"{name}{sig}"
+            for name, sigs in now.items()
+            for sig in sigs
+            if sig not in self._signature_names.get(name, [])
+        ]
+        self._signatures, self._signature_names = count, now
+        self.compiled_in_flight += new
+        self.log.log_event("compiled_in_flight", tick=timing.index, phase=self.phase, signatures=new)
+        print(f"flight: WARNING compiled in flight (warming missed it): {'; '.join(new)}", file=sys.stderr, flush=True)
 
     def climb_target(self) -> list[float]:
         """Where the climb goes now: straight up first when the start is not above the arming point."""
@@ -379,8 +467,18 @@ class FlightLoop:
                 self._vertical_first = False
                 target = self.start_ned
                 self.log.log_event("phase", phase="climb", target_ned=self.climb_target())
-            link.set_position_ned(target, self.yaw_rad)
-            self._log(timing, obs, None, _position_command(target, self.yaw_rad), brain=None)
+            if stale:  # no position: brake and hover, as in tracking
+                zero = np.zeros(3)
+                link.set_velocity_ned(zero, self.yaw_rad)
+                self._log(timing, obs, None, _velocity_command(zero, self.yaw_rad, "telemetry stale"), brain=None)
+            else:  # the way to the start, under the brake guard (a stale cloud: the Brain holds)
+                ground_z = float(self._arm_position[2])
+                decision = self.brain.transit(obs, target, ground_z)
+                link.set_velocity_ned(decision.velocity_ned, decision.yaw_rad)
+                self._watch_cloud(decision)
+                command = _velocity_command(decision.velocity_ned, decision.yaw_rad)
+                transit = {"target_ned": [float(x) for x in target], "ground_z_ned": ground_z}
+                self._log(timing, obs, decision, command, brain="transit", transit=transit)
             arrived = (
                 not stale
                 and not self._vertical_first
@@ -501,6 +599,7 @@ class FlightLoop:
             velocity_ned=tel.velocity_ned.copy(),
             quaternion_wxyz=tel.quaternion_wxyz.copy(),
             cloud=self.clouds.latest,
+            link_round_trip_s=tel.round_trip_s if math.isfinite(tel.round_trip_s) else 0.0,
         )
 
     def _watch_cloud(self, decision: Decision) -> None:
@@ -514,7 +613,7 @@ class FlightLoop:
                 cloud_age_s=decision.cloud_age_s,
             )
 
-    def _log(self, timing: TickTiming, obs: Observation, decision, command: dict, brain: str | None) -> None:
+    def _log(self, timing: TickTiming, obs: Observation, decision, command: dict, brain: str | None, **fields) -> None:
         done = TickTiming(**{**asdict(timing), "work_s": time.monotonic() - timing.start_s})
         self.log.log_tick(
             obs,
@@ -525,6 +624,7 @@ class FlightLoop:
             brain=brain,
             telemetry_stale=self._telemetry_stale,
             stream_cut=self.link.stream_cut,
+            **fields,
         )
 
     def _debug_stall(self, reference_time_s: float) -> None:

@@ -9,15 +9,18 @@ offboard velocity mode at 25 Hz.
 The sequence:
 1. Everything given is validated before anything is opened: the mission (`load_mission`), the policies
    (`load_agent("dual", ...)`: missing or mismatched files are refused), the addresses, the config file.
-   Any of them wrong: a clear message and exit status 2, before connecting, let alone arming.
+   Any of them wrong: a clear message and exit status 2, before connecting, let alone arming. Then the
+   decision core is warmed (every compiled kernel compiled or loaded for every signature a flight gives
+   it, both policies run: `Brain.rehearse`), and the process says how long that took.
 2. Listen for the cloud and connect to the autopilot; wait for the telemetry, the vehicle's health (local
    position, home, armable; on the ground, disarmed) and a first fresh cloud. No cloud: no arming; each
    wait has a timeout with its own message, and exit status 1.
-3. Arm; set a position setpoint at the mission's start (offboard needs a setpoint before it starts, as
-   PX4 requires); start OFFBOARD and wait until the vehicle reports it.
-4. The loop (flight/loop.py): climb to the start, track with the Brain until within the goal radius,
-   hold the goal 1 s, check what stands under it (flight/landing.py) and, if something does, move to a
-   clear spot beside it. The watchdogs are there.
+   A mission's start farther than `max_start_distance_m` (5 m) from the vehicle: not arming, exit 2.
+3. Arm; set a zero velocity setpoint (offboard needs a setpoint before it starts, as PX4 requires);
+   start OFFBOARD and wait until the vehicle reports it.
+4. The loop (flight/loop.py): climb to the start under the brake guard (`Brain.transit`), track with
+   the Brain until within the goal radius, hold the goal 1 s, check what stands under it
+   (flight/landing.py) and, if something does, move to a clear spot beside it. The watchdogs are there.
 5. Land and wait until the vehicle is on the ground and disarmed: exit status 0. No clear spot to land
    on: hold (HOLD mode, no landing) and exit 1, leaving the vehicle to the pilot. A mission timeout also
    lands, with status 1. The vehicle leaving OFFBOARD (the pilot, a failsafe) and a lost link end with
@@ -28,8 +31,9 @@ The log (flight/flightlog.py) goes to --log DIR/flight.mcap (default runs/flight
 
 --config FILE is a YAML mapping of any of: mission, mavlink (udpin://, udpout:// or serial://DEVICE:BAUD, e.g.
 serial:///dev/ttyAMA0:921600), cloud, log (`{timestamp}` in it is replaced by the start time), models (paths
-relative to the file's folder), connect_timeout_s, ready_timeout_s, cloud_timeout_s, land_timeout_s, and
-`limits` (flight.loop.LoopLimits' fields: stall_s, telemetry_stale_s, link_lost_s, offboard_loss_wait_s,
+relative to the file's folder), connect_timeout_s, ready_timeout_s, cloud_timeout_s, land_timeout_s,
+max_start_distance_m (the farthest the mission's start may be from the vehicle when it arms: 5 m by default),
+and `limits` (flight.loop.LoopLimits' fields: stall_s, telemetry_stale_s, link_lost_s, offboard_loss_wait_s,
 goal_hold_s). Options on the command line win over the file. deploy/companion.yaml is an example.
 
 The process ends with os._exit once its log is closed and MAVSDK released, so that a MAVSDK call still
@@ -65,6 +69,7 @@ import yaml  # noqa: E402
 from pydantic import BaseModel, ConfigDict, Field, ValidationError  # noqa: E402
 
 from flight.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK  # noqa: E402
+from flight.cloud_wire import VERSION as CLOUD_STREAM_VERSION  # noqa: E402
 from flight.loop import LoopLimits  # noqa: E402
 from flight.udp_url import UrlError, parse_udp_url  # noqa: E402
 
@@ -100,6 +105,7 @@ class _ConfigFile(BaseModel):
     ready_timeout_s: PositiveReal = 20.0
     cloud_timeout_s: PositiveReal = 10.0
     land_timeout_s: PositiveReal = 60.0
+    max_start_distance_m: PositiveReal = 5.0
     limits: _LimitsFile = Field(default_factory=_LimitsFile)
 
 
@@ -118,6 +124,7 @@ class FlightSettings:
     land_timeout_s: float
     limits: LoopLimits
     debug_stall_at_s: float | None = None
+    max_start_distance_m: float = 5.0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -130,6 +137,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", metavar="DIR", help="log folder (default runs/flights/<timestamp>)")
     p.add_argument("--config", metavar="FILE", help="YAML settings (see the module docstring)")
     p.add_argument("--models", metavar="DIR", help="folder of trt.onnx and cva.onnx (default the shipped ones)")
+    p.add_argument(
+        "--max-start-distance",
+        type=float,
+        metavar="M",
+        help="refuse to arm when the mission's start is farther than this from the vehicle (default 5 m)",
+    )
+    p.add_argument(
+        "--warm-up",
+        action="store_true",
+        help="only compile (or load) the decision core's kernels into the cache and run the policies once, then "
+        "exit: run it after an install or an upgrade, as the service's user (docs/companion.md)",
+    )
     p.add_argument("--debug-stall-at", type=float, metavar="S", help=argparse.SUPPRESS)  # test hook
     return p
 
@@ -168,6 +187,10 @@ def resolve_settings(args: argparse.Namespace) -> FlightSettings:
         raise UrlError(f"--cloud {cloud!r}: the flight process listens for the cloud; expected udpin://HOST:PORT")
     log_dir = expand_log_dir(Path(args.log) if args.log else from_file(cfg.log) or default_log_dir())
     models = Path(args.models) if args.models else from_file(cfg.models)
+    if args.max_start_distance is not None and not (
+        math.isfinite(args.max_start_distance) and args.max_start_distance > 0
+    ):
+        raise ConfigError("--max-start-distance: expected a positive distance in metres")
     if args.debug_stall_at is not None and not math.isfinite(args.debug_stall_at):
         raise ConfigError("--debug-stall-at: expected a finite time in seconds")
     return FlightSettings(
@@ -182,6 +205,9 @@ def resolve_settings(args: argparse.Namespace) -> FlightSettings:
         land_timeout_s=cfg.land_timeout_s,
         limits=LoopLimits(**cfg.limits.model_dump()),
         debug_stall_at_s=args.debug_stall_at,
+        max_start_distance_m=args.max_start_distance
+        if args.max_start_distance is not None
+        else cfg.max_start_distance_m,
     )
 
 
@@ -339,12 +365,8 @@ class Flight:
                 cloud_scans=self.clouds.scans if self.clouds is not None else 0,
                 setpoints_sent=self.link.setpoints_sent,
             )
-            if stats is not None and (stats.malformed or stats.duplicates or stats.late):
-                print(
-                    f"flight: cloud stream: {stats.scans_completed} scans, {stats.malformed} malformed, "
-                    f"{stats.duplicates} duplicate and {stats.late} late datagrams dropped",
-                    flush=True,
-                )
+            if stats is not None:
+                print(f"flight: {cloud_stream_summary(stats)}", flush=True)
             await self.link.close()
             if self.clouds is not None:
                 self.clouds.close()
@@ -391,11 +413,30 @@ class Flight:
                 "ground, disarmed"
             )
 
-        await self.until(
-            lambda: self.clouds.latest is not None,
-            s.cloud_timeout_s,
-            f"a first LiDAR cloud on {s.cloud} (no cloud: not arming)",
-        )
+        start_distance_m = float(np.linalg.norm(self.mission.start_ned - tel.position_ned))
+        if start_distance_m > s.max_start_distance_m:
+            self.warn(
+                f"error: the mission's start {np.round(self.mission.start_ned, 2).tolist()} is "
+                f"{start_distance_m:.1f} m from the vehicle at {np.round(tel.position_ned, 2).tolist()} "
+                f"(PX4's local frame), more than max_start_distance_m = {s.max_start_distance_m:g} m: not "
+                "arming. Place the vehicle below the start, or check the mission's origin (docs/companion.md)",
+                start_distance_m=start_distance_m,
+            )
+            return EXIT_BAD_INPUT
+        try:
+            await self.until(
+                lambda: self.clouds.latest is not None,
+                s.cloud_timeout_s,
+                f"a first LiDAR cloud on {s.cloud} (no cloud: not arming)",
+            )
+        except FlightFailure as exc:
+            if self.clouds.stats.wrong_version:
+                raise FlightFailure(
+                    f"{exc}: {self.clouds.stats.wrong_version} datagrams of another version of the cloud stream "
+                    f"came (an old sender?); this flight process reads version {CLOUD_STREAM_VERSION} only "
+                    "(docs/cloud-stream.md): update the LiDAR bridge"
+                ) from None
+            raise
         stale_s = self.brain.config.stale_cloud_s
         await self.until(
             lambda: self._cloud_age_s() <= stale_s,
@@ -421,7 +462,9 @@ class Flight:
             debug_stall_at_s=s.debug_stall_at_s,
         )
         target = np.array(flight_loop.climb_target())
-        self.link.set_position_ned(target, flight_loop.yaw_rad)
+        # Offboard needs a setpoint before it starts (PX4): a zero velocity, so that nothing moves the
+        # vehicle before the loop's first guarded command (a position setpoint would fly it unguarded).
+        self.link.set_velocity_ned(np.zeros(3), flight_loop.yaw_rad)
         first_setpoint_s = time.monotonic() - PROCESS_START_S
         self.log.log_event("first_setpoint", since_process_start_s=round(first_setpoint_s, 3), target_ned=target)
         try:
@@ -544,13 +587,24 @@ def prepare(args: argparse.Namespace):
     """Validate every input; (settings, mission, brain, meta) or raise the error that means status 2."""
     from flight.mission import load_mission
     from flight.reference import Reference
+    from perception import jit as kernels
     from policies.brain import BrainConfig, load_agent
 
     settings = resolve_settings(args)
     mission = load_mission(settings.mission)
     reference = Reference.from_mission(mission)
     config = dataclasses.replace(BrainConfig(), max_speed_mps=mission.vehicle.max_speed_mps)
+    # Warming: every compiled kernel compiled (empty cache) or loaded, for every signature a flight gives
+    # it, and both policies run once, before anything is opened, let alone armed (perception.jit).
+    warm_start_s, signatures_before = time.monotonic(), kernels.signature_count()
     brain = load_agent("dual", reference, settings.models_dir, config)
+    rehearsal = brain.rehearse()
+    warm = {
+        "seconds": round(time.monotonic() - warm_start_s, 3),
+        "signatures": rehearsal.signatures,
+        "compiled_or_loaded": rehearsal.signatures - signatures_before,
+        "numba_cache_dir": os.environ.get("NUMBA_CACHE_DIR") or "__pycache__ beside the sources",
+    }
     meta = {
         "argv": sys.argv,
         "mission": mission.name,
@@ -561,8 +615,53 @@ def prepare(args: argparse.Namespace):
         "python": platform.python_version(),
         "versions": _versions(),
         "started": datetime.now().isoformat(timespec="seconds"),
+        "warm_up": warm,
     }
     return settings, mission, brain, meta
+
+
+def warm_up_only(args: argparse.Namespace) -> int:
+    """`--warm-up`: build the decision core with the policies (--models, or the shipped ones) on a straight
+    line, rehearse it (every kernel compiled or loaded into numba's cache, NUMBA_CACHE_DIR or __pycache__
+    beside the sources), say how long it took; exit 0, or 2 for policies that cannot be loaded."""
+    from flight.reference import Reference
+    from perception import jit as kernels
+    from policies.brain import load_agent
+    from policies.runtime import PolicyLoadError
+
+    begin, before = time.monotonic(), kernels.signature_count()
+    line = Reference(np.array([[0.0, 0.0, -2.0], [10.0, 0.0, -2.0]]))
+    try:
+        report = load_agent("dual", line, args.models).rehearse()
+    except PolicyLoadError as exc:
+        print(f"flight: error: invalid policy: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    cache = os.environ.get("NUMBA_CACHE_DIR") or "__pycache__ beside the sources"
+    print(
+        f"flight: warmed up in {time.monotonic() - begin:.2f} s: {report.signatures - before} kernel signatures "
+        f"compiled or loaded ({cache})",
+        flush=True,
+    )
+    return EXIT_OK
+
+
+def cloud_stream_summary(stats) -> str:
+    """One line for the pilot: what the cloud stream delivered and lost (flight.cloud_wire counters)."""
+    line = (
+        f"cloud stream: {stats.scans_delivered} scans ({stats.scans_completed} whole, {stats.scans_partial} with "
+        f"{stats.sectors_missing} sectors missing in all), {stats.scans_dropped} dropped, {stats.datagrams} datagrams"
+    )
+    dropped = [
+        f"{n} {what}"
+        for n, what in (
+            (stats.malformed, "malformed"),
+            (stats.wrong_version, "of another stream version"),
+            (stats.duplicates, "duplicate"),
+            (stats.late, "late"),
+        )
+        if n
+    ]
+    return line + (f"; {', '.join(dropped)} datagrams dropped" if dropped else "")
 
 
 def _versions() -> dict:
@@ -583,6 +682,8 @@ def main(argv: list[str] | None = None) -> int:
     from policies.runtime import PolicyLoadError
 
     args = build_parser().parse_args(argv)
+    if args.warm_up:
+        return warm_up_only(args)
     try:
         settings, mission, brain, meta = prepare(args)
     except KeyboardInterrupt:
@@ -603,6 +704,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"flight: error: cannot write the log to {settings.log_dir}: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     print(f"flight: {mission.name}: log in {settings.log_dir}", flush=True)
+    warm = meta["warm_up"]
+    print(
+        f"flight: warmed up in {warm['seconds']:.2f} s: {warm['compiled_or_loaded']} kernel signatures compiled or "
+        f"loaded, {warm['signatures']} in all, both policies run",
+        flush=True,
+    )
     loop = asyncio.new_event_loop()
     try:
         return loop.run_until_complete(Flight(settings, mission, brain, log, meta).run())

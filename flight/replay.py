@@ -154,7 +154,10 @@ def replay_steps(brain, steps: list[LoggedStep], tolerance: float) -> ReplayResu
     for i, step in enumerate(steps):
         if step.reset_before:
             brain.reset()
-        d = brain.step(step.observation)
+        if step.transit_target_ned is not None:
+            d = brain.transit(step.observation, step.transit_target_ned, step.transit_ground_z_ned)
+        else:
+            d = brain.step(step.observation)
         velocity = np.asarray(d.velocity_ned, dtype=float)
         error = max(
             float(np.max(np.abs(velocity - step.velocity_ned)))

@@ -19,15 +19,44 @@ class SensorMount:
 
 
 @dataclass(frozen=True)
+class Coverage:
+    """Which azimuth sectors of a scan arrived (the cloud stream loses datagrams, and each datagram is a
+    sector: docs/cloud-stream.md).
+
+    sector_count: n sectors tiling the sensor's azimuth, sector i spanning [-pi + 2 pi i / n,
+    -pi + 2 pi (i + 1) / n) rad in the sensor frame (azimuth atan2(y, x): x forward, y right, so positive
+    is to the right). missing: the indices of the sectors that did not arrive whole, increasing (empty:
+    the whole scan). A cloud without a Coverage (None: a simulated scan, a log from before sectors) is
+    whole and says nothing of its sectors.
+    """
+
+    sector_count: int
+    missing: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.sector_count <= 65535:
+            raise ValueError(f"Coverage: sector_count must be in [1, 65535], got {self.sector_count}")
+        if any(not 0 <= i < self.sector_count for i in self.missing) or list(self.missing) != sorted(set(self.missing)):
+            raise ValueError("Coverage: missing must be increasing sector indices below sector_count")
+
+    @property
+    def complete(self) -> bool:
+        return not self.missing
+
+
+@dataclass(frozen=True)
 class Cloud:
     """One LiDAR scan.
 
     points_sensor: (N, 3) float32, metres, in the sensor frame; may hold NaN or infinite rows from a
     real driver (perception drops and counts them). capture_time_s: when the scan was taken, on the
     vehicle's clock (MAVLink time_boot_ms / 1000). scan_id: increasing per scan, for loss accounting.
+    coverage: which azimuth sectors arrived (None: the whole scan, no sectors known); for the sectors that
+    did not, the decision core keeps what it last saw there (perception.sectors).
     """
 
     points_sensor: np.ndarray
     capture_time_s: float
     scan_id: int = 0
     mount: SensorMount = field(default_factory=SensorMount)
+    coverage: Coverage | None = None

@@ -184,7 +184,7 @@ def blocked_along(
     if coordinates.shape[1] == 0:
         return out
     return _blocked_states(
-        coordinates,
+        np.ascontiguousarray(coordinates),  # within_box's slice is C-contiguous only when nothing was cut
         offsets,
         velocities,
         config.trigger_range_m,

@@ -22,6 +22,7 @@ One step (the paper's Fig. 1 and "Mechanism"):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -32,11 +33,12 @@ from typing import Literal, Protocol
 import numpy as np
 
 from flight.reference import Reference
-from perception.cloud import Cloud
+from perception.cloud import Cloud, Coverage
 from perception.encoding import encode
 from perception.heuristic import HeuristicConfig, blocked_along, collision_heuristic
 from perception.jit import jit
 from perception.level import LevelCloud, LevelConfig, preprocess
+from perception.sectors import Filled, SectorConfig, SectorMemory
 from policies.governor import GovernorConfig, GovernorMemory, govern
 from policies.guard import GuardConfig, GuardMemory, guard_command
 from policies.observations import (
@@ -52,7 +54,13 @@ from policies.observations import (
     trt_observation_from_points,
 )
 
-Acting = Literal["trt", "cva", "single", "apf", "optim", "hold"]
+Acting = Literal["trt", "cva", "single", "apf", "optim", "transit", "hold"]
+
+# The way to the mission's start (`Brain.transit`): a proportional approach at this gain (1/s), at most
+# this speed, under the brake guard.
+TRANSIT_GAIN_PER_S = 1.0
+TRANSIT_SPEED_MPS = 1.0
+TRANSIT_GROUND_BAND_M = 0.3  # points this close above the ground under the arming point are that ground
 
 
 class Policy(Protocol):
@@ -71,7 +79,10 @@ class Observation:
     t_s: the vehicle's clock (MAVLink time_boot_ms / 1000, the clock of the cloud's capture time).
     reference_time_s: the reference clock (0 when the vehicle reached the mission's start).
     position_ned (3,) m, velocity_ned (3,) m/s, quaternion_wxyz (4,) body-to-NED: the vehicle's estimate.
-    cloud: the latest complete scan, or None before the first one.
+    cloud: the latest scan (whole, or with the sectors that arrived), or None before the first one.
+    link_round_trip_s: the MAVLink round trip the flight process measured (TIMESYNC), seconds: the state
+    arrived about half of it late and the command will arrive the other half late, so the brake guard
+    adds it to the vehicle's dead time. 0 in the bench (no link) and before it is measured.
     """
 
     t_s: float
@@ -80,6 +91,7 @@ class Observation:
     velocity_ned: np.ndarray
     quaternion_wxyz: np.ndarray
     cloud: Cloud | None
+    link_round_trip_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -96,13 +108,15 @@ class StepTimings:
 class Decision:
     """What to command: velocity_ned (3,) m/s and yaw_rad, and why.
 
-    acting: the policy that produced the command ("hold" when no policy may act).
+    acting: the policy that produced the command ("hold" when no policy may act, "transit" on the way to
+    the mission's start: `Brain.transit`).
     heuristic: the collision heuristic's value for the measured velocity (nan when not computed).
     reason: why the vehicle holds, or "" when a policy acted.
     dropped_points: non-finite points removed from this step's cloud.
     guarded: the brake guard lowered the policy's command (policies.guard).
     governed: the deviation governor lowered the command's speed away from the reference
-    (policies.governor).
+    (policies.governor). sectors_unknown: sectors of the scan that neither arrived nor were seen
+    lately (perception.sectors): the guard braked towards them.
     """
 
     velocity_ned: np.ndarray
@@ -115,6 +129,7 @@ class Decision:
     timings: StepTimings = field(default_factory=StepTimings)
     guarded: bool = False
     governed: bool = False
+    sectors_unknown: int = 0
 
 
 @dataclass(frozen=True)
@@ -181,6 +196,8 @@ class BrainConfig:
     the default: it ends each detour where the path clears, and puts the dual agent's M_dev under the
     paper's in all six scenarios on `simple`; docs/RESULTS.md), or None: `without_governor` gives the
     configuration shipped before it, the ablation.
+    sectors: the memory of the scan's sectors that did not arrive (perception.sectors): how old a
+    remembered sector may be, and the guard's virtual wall across one that is older.
     heuristic: the switch's collision heuristic, SWITCH_HEURISTIC: Algorithm 1 with a collision cone of
     SWITCH_RADIUS_M, the 0.25 m collision distance plus a margin (see there). pi_cva's reward keeps the
     plain 0.25 m cone (policies.envs).
@@ -197,6 +214,7 @@ class BrainConfig:
     yaw_rad: float = 0.0
     guard: GuardConfig | None = field(default_factory=GuardConfig)
     governor: GovernorConfig | None = field(default_factory=GovernorConfig)
+    sectors: SectorConfig = field(default_factory=SectorConfig)
 
 
 def with_governor(config: BrainConfig, governor: GovernorConfig | None = None) -> BrainConfig:
@@ -217,15 +235,18 @@ def without_governor(config: BrainConfig) -> BrainConfig:
     )
 
 
-def refuse_or_perceive(obs: Observation, config: BrainConfig) -> tuple[str, float, LevelCloud | None]:
+def refuse_or_perceive(
+    obs: Observation, config: BrainConfig, needs_reference_time: bool = True
+) -> tuple[str, float, LevelCloud | None]:
     """The refusals and the perception every agent shares (DESIGN.md's safety behaviour):
     (reason, cloud age s, level cloud). A non-empty reason means hold, and then the level cloud is None:
     a non-finite state, no cloud yet, a cloud older than `config.stale_cloud_s`, or a cloud that
     `preprocess` refuses. Otherwise the reason is "" and the level cloud is the scan in the level frame,
-    motion compensated, cropped and voxel filtered (its non-finite points dropped and counted)."""
+    motion compensated, cropped and voxel filtered (its non-finite points dropped and counted).
+    needs_reference_time=False: the reference clock may be NaN (the way to the start, before it runs)."""
     state = (obs.position_ned, obs.velocity_ned, obs.quaternion_wxyz)
     if not all(np.all(np.isfinite(np.asarray(x, dtype=float))) for x in state) or not (
-        math.isfinite(obs.t_s) and math.isfinite(obs.reference_time_s)
+        math.isfinite(obs.t_s) and (math.isfinite(obs.reference_time_s) or not needs_reference_time)
     ):
         return "non-finite state", math.nan, None
     if obs.cloud is None:
@@ -240,6 +261,11 @@ def refuse_or_perceive(obs: Observation, config: BrainConfig) -> tuple[str, floa
     return "", age_s, level
 
 
+def fill_sectors(memory: SectorMemory, obs: Observation, level: LevelCloud) -> Filled:
+    """The step's level-frame cloud with the scan's missing sectors filled from memory (perception.sectors)."""
+    return memory.fill(obs.cloud, level.points, obs.position_ned, obs.quaternion_wxyz, obs.velocity_ned, level.age_s)
+
+
 def new_guard_memory(config: BrainConfig) -> GuardMemory | None:
     """A fresh memory for the brake guard of a new flight, or None when config.guard is None (no guard)."""
     return None if config.guard is None else GuardMemory(config.guard)
@@ -252,19 +278,56 @@ def apply_guard(
     velocity: np.ndarray,
     points_level: np.ndarray,
     max_speed_mps: float,
+    unknown_points: np.ndarray | None = None,
 ) -> tuple[np.ndarray, bool]:
     """The brake guard on a policy's clamped command (policies.guard), with its slide out of a standoff:
     the command to send and whether the guard changed it. memory: the agent's GuardMemory (it holds the
-    guard's config and state); None: no guard. The guard's brake can push a command back past the speed
-    limit (by the measured velocity's excess over its bound); the result is clamped to max_speed_mps
-    again, keeping its direction, so that no command exceeds the mission's limit (DESIGN.md: the output
-    is clamped to the vehicle's limits before it is sent)."""
+    guard's config and state: the commands it sent, the stopping model's pipeline; the tracker of moving
+    clusters, whose predicted points are bounded against too); None: no guard. The guard keeps its
+    brake within max_speed_mps (its component along the bound, less speed across it); the result is
+    clamped to max_speed_mps again, keeping its direction, so that no command exceeds the mission's
+    limit (DESIGN.md: the output is clamped to the vehicle's limits before it is sent).
+    unknown_points: the virtual wall across the scan's unknown sectors (perception.sectors), bounded
+    against like the points out of view. The observation's link_round_trip_s is added to the stopping
+    model's dead time (`guard_with_round_trip`)."""
     if memory is None:
         return command, False
-    hidden = memory.hidden(obs.cloud.scan_id, points_level, obs.position_ned)
-    guarded, changed = guard_command(command, velocity, points_level, memory.config, hidden)
-    out, changed = memory.slide(command, guarded, changed, velocity, points_level, hidden)
-    return clip_norm(out, max_speed_mps), changed
+    base = memory.config
+    if obs.link_round_trip_s > 0.0:  # a late state and a late command: both are dead time of the loop
+        memory.config = guard_with_round_trip(base, obs.link_round_trip_s)
+    try:
+        return _apply_guard(memory, obs, command, velocity, points_level, max_speed_mps, unknown_points)
+    finally:
+        memory.config = base
+
+
+@functools.lru_cache(maxsize=64)
+def _guard_with_round_trip(config: GuardConfig, round_trip_ms: int) -> GuardConfig:
+    return dataclasses.replace(config, dead_time_s=config.dead_time_s + round_trip_ms / 1e3)
+
+
+def guard_with_round_trip(config: GuardConfig, round_trip_s: float) -> GuardConfig:
+    """The guard's config with the link's round trip (rounded up to the millisecond) added to the vehicle's
+    dead time: the state arrived half of it late, and the command arrives the other half late."""
+    if not (round_trip_s > 0.0 and math.isfinite(round_trip_s)):
+        return config
+    return _guard_with_round_trip(config, math.ceil(min(round_trip_s, 2.0) * 1e3))
+
+
+def _apply_guard(memory, obs, command, velocity, points_level, max_speed_mps, unknown_points):
+    hidden = memory.hidden(obs.cloud.scan_id, points_level, obs.position_ned, obs.cloud.capture_time_s, velocity)
+    moving = memory.moving_points(obs.t_s, obs.position_ned, velocity)
+    if moving.shape[0]:
+        hidden = np.concatenate([hidden, moving])
+    if unknown_points is not None and unknown_points.shape[0]:  # sectors not seen lately (perception.sectors)
+        hidden = np.concatenate([hidden, unknown_points])
+    issued = memory.issued(obs.t_s)
+    memory.max_speed_mps = max_speed_mps
+    guarded, changed = guard_command(command, velocity, points_level, memory.config, hidden, issued, max_speed_mps)
+    out, changed = memory.slide(command, guarded, changed, velocity, points_level, hidden, issued)
+    out = clip_norm(out, max_speed_mps)
+    memory.sent(obs.t_s, out)
+    return out, changed
 
 
 _warm = False
@@ -295,10 +358,44 @@ def warm_up() -> None:
             encode(cloud)
             collision_heuristic(cloud, np.array([1.0, 0.0, 0.0]))
             blocked_along(cloud, np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]]))
-            hidden = GuardMemory(guard).hidden(0, cloud, np.zeros(3))
+            hidden = GuardMemory(guard).hidden(0, cloud, np.array([0.0, 0.0, -2.0]), 0.0)  # and the tracker's
             guard_command(np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]), cloud, guard, hidden)
             govern(north, np.array([0.0, 0.3, 0.0]), north, cloud, governor, np.array([1.0, -0.3, 0.0]))
     _warm = True
+
+
+@dataclass(frozen=True)
+class WarmUpReport:
+    """What `Brain.rehearse` did: seconds it took, the compiled (kernel, signature) pairs in the process
+    after it, and how many of them it added (0 when everything was compiled or loaded already)."""
+
+    seconds: float
+    signatures: int
+    added: int
+
+
+def rehearsal_clouds(dtype) -> list[Cloud]:
+    """The synthetic scans of a rehearsal (sensor frame, identity mount; `dtype` float32 as the wire gives
+    them, float64 as a test may): a wall 1.2 m ahead with a NaN row, the wall moved out of reach (the
+    look-ahead's hand-back), a box top below the vehicle (the guard's memory of what drops out of view),
+    an empty scan, and the wall as a stream's scan with sectors missing."""
+    ys, zs = np.meshgrid(np.arange(-1.0, 1.01, 0.06), np.arange(-0.6, 0.61, 0.06))
+    wall = np.column_stack([np.full(ys.size, 1.2), ys.ravel(), zs.ravel()])
+    far = np.array([[3.5, 2.0, 0.0], [-3.0, -2.5, 0.3], [0.0, 3.8, -0.5]])
+    gx, gy = np.meshgrid(np.arange(-0.6, 0.61, 0.08), np.arange(-0.6, 0.61, 0.08))
+    below = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, 0.45)])
+    clouds = [
+        np.vstack([wall, far, [[np.nan, 0.0, 0.0]]]),
+        np.vstack([wall + [0.5, 0.0, 0.0], far]),
+        np.vstack([wall + [2.5, 1.5, 0.0], far]),
+        np.vstack([below, far]),
+        np.zeros((0, 3)),
+    ]
+    out = [Cloud(c.astype(dtype), 0.0, i) for i, c in enumerate(clouds)]
+    # The wall again, as a scan of the cloud stream with sectors missing (perception.sectors): remembered
+    # and unknown sectors, and the guard's virtual wall.
+    out.append(Cloud(out[0].points_sensor, 0.0, len(out), coverage=Coverage(72, tuple(range(20, 50)))))
+    return out
 
 
 def hold_decision(reason: str, yaw_rad: float, elapsed_ms: float, age_s: float = math.nan) -> Decision:
@@ -333,11 +430,43 @@ class Brain:
         self.reset()
         warm_up()
 
+    def rehearse(self) -> WarmUpReport:
+        """Step this Brain through synthetic scenes (`rehearsal_clouds`, in float32 and float64), then
+        reset it: every compiled kernel gets the signatures it meets at its real call sites in flight
+        (dtypes, layouts, contiguity; `warm_up`'s direct calls cover the branches a rehearsal may not
+        reach), and both ONNX sessions have run. The flight process calls it before it arms, so that no
+        control step waits for a compiler or a first inference; a test flies whole missions afterwards
+        with compiling turned off (perception.jit.sealed). Deterministic, and it leaves no trace: the
+        Brain is reset at the end."""
+        from perception import jit as kernels
+
+        begin, count = time.perf_counter(), kernels.signature_count()
+        warm_up()  # already done when the Brain was built, unless compiling was turned off since
+        start = np.asarray(self.reference.position(0.0), dtype=float)
+        tangent = np.asarray(self.reference.position(0.5), dtype=float) - start
+        heading = tangent / max(float(np.linalg.norm(tangent)), 1e-9)
+        quaternion = np.array([math.cos(math.atan2(heading[1], heading[0]) / 2), 0.0, 0.0, 0.0])
+        quaternion[3] = math.sin(math.atan2(heading[1], heading[0]) / 2)
+        for dtype in (np.float32, np.float64):
+            self.reset()
+            t_s = 10.0
+            for k, cloud in enumerate([c for c in rehearsal_clouds(dtype) for _ in range(4)]):
+                t_s += self.config.observation.period_s
+                scan = dataclasses.replace(cloud, capture_time_s=t_s - 0.02, scan_id=k)
+                for speed, at in ((1.0, 0.0), (0.1, 0.3)):  # moving, then nearly at a standstill
+                    obs = Observation(t_s, at + 0.04 * k, start, heading * speed, quaternion, scan)
+                    self.step(obs)
+                self.transit(obs, start + heading, float(start[2]) + 0.45)  # the way to the start, its ground
+            self.step(Observation(t_s, 0.0, start, heading, quaternion, None))  # no cloud yet: hold
+        self.reset()
+        return WarmUpReport(time.perf_counter() - begin, kernels.signature_count(), kernels.signature_count() - count)
+
     def reset(self) -> None:
         """Forget the last command, the last acting policy and the guard's memory (a new flight)."""
         self._command = np.zeros(3)
         self._last: Acting = "hold"
         self._guard_memory = new_guard_memory(self.config)
+        self._sectors = SectorMemory(self.config.sectors)
         self._governor_memory = GovernorMemory(self.config.governor) if self.config.governor is not None else None
 
     @property
@@ -356,7 +485,8 @@ class Brain:
         reason, age_s, level = refuse_or_perceive(obs, cfg)
         if level is None:
             return self._hold(reason, start, age_s)
-        points = level.points
+        filled = fill_sectors(self._sectors, obs, level)
+        points = filled.points
         position = np.asarray(obs.position_ned, dtype=float)
         velocity = np.asarray(obs.velocity_ned, dtype=float)
         heuristic = collision_heuristic(points, velocity, cfg.heuristic)
@@ -394,7 +524,9 @@ class Brain:
                     target = self.reference.position(obs.reference_time_s)
                 command, governed = govern(command, offset, tangent, points, cfg.governor, target - position)
             memory.note(float(arc_m), acting)
-        command, guarded = apply_guard(self._guard_memory, obs, command, velocity, points, cfg.max_speed_mps)
+        command, guarded = apply_guard(
+            self._guard_memory, obs, command, velocity, points, cfg.max_speed_mps, filled.unknown_points
+        )
         self._command = command
         self._last = acting
         end = self._timer()
@@ -415,6 +547,56 @@ class Brain:
             timings,
             guarded,
             governed,
+            len(filled.unknown),
+        )
+
+    def transit(self, obs: Observation, target_ned: np.ndarray, ground_z_ned: float | None = None) -> Decision:
+        """The way to a point (the mission's start: the climb from the arming point and the move beside
+        it), with no policy: a velocity towards target_ned (3,) NED m, proportional to the distance
+        (TRANSIT_GAIN_PER_S) and at most TRANSIT_SPEED_MPS, changed by at most the acceleration limit per
+        step as a policy's command is, then bounded by the brake guard against the cloud exactly as a
+        policy's command is. The same refusals as `step` (no cloud, a stale one, a non-finite state:
+        hold). ground_z_ned: the ground's z under the arming point (NED, m), or None: points within
+        TRANSIT_GROUND_BAND_M above it are the ground the vehicle takes off from, not an obstacle, and
+        the guard does not see them (on the ground, wind slides the vehicle over its own ground points:
+        the guard would brake it back and forth instead of letting it climb). Pure and deterministic like
+        `step`; the flight log records the target and the ground, so that replay re-runs it. The state
+        it leaves (the last command, the guard's memory) is the flight's: the flight process resets the
+        Brain when tracking begins."""
+        start = self._timer()
+        cfg = self.config
+        reason, age_s, level = refuse_or_perceive(obs, cfg, needs_reference_time=False)  # no clock yet
+        target = np.asarray(target_ned, dtype=np.float64).reshape(3)
+        if level is None or not np.all(np.isfinite(target)):
+            return self._hold(reason or "non-finite transit target", start, age_s)
+        position = np.asarray(obs.position_ned, dtype=float)
+        velocity = np.asarray(obs.velocity_ned, dtype=float)
+        wanted = clip_norm(TRANSIT_GAIN_PER_S * (target - position), min(TRANSIT_SPEED_MPS, cfg.max_speed_mps))
+        oc = cfg.observation
+        command = self._command + clip_norm(wanted - self._command, oc.max_accel_mps2 * oc.period_s)
+        filled = fill_sectors(self._sectors, obs, level)
+        points = filled.points
+        if ground_z_ned is not None and math.isfinite(ground_z_ned):
+            # Level frame z = the point's z - the vehicle's (NED: down is positive).
+            points = points[points[:, 2] < float(ground_z_ned) - position[2] - TRANSIT_GROUND_BAND_M]
+        command, guarded = apply_guard(
+            self._guard_memory, obs, command, velocity, points, cfg.max_speed_mps, filled.unknown_points
+        )
+        self._command = command
+        self._last = "hold"  # the switch starts afresh: no policy has acted
+        elapsed_ms = (self._timer() - start) * 1e3
+        return Decision(
+            command.copy(),
+            cfg.yaw_rad,
+            "transit",
+            math.nan,
+            "",
+            level.dropped_nonfinite,
+            age_s,
+            StepTimings(perception_ms=elapsed_ms, total_ms=elapsed_ms),
+            guarded,
+            False,
+            len(filled.unknown),
         )
 
     def _lookahead_clear(self, obs: Observation, points_level: np.ndarray) -> bool:
@@ -494,6 +676,7 @@ class SingleAgent:
         """Forget the last command and the guard's memory (a new flight)."""
         self._command = np.zeros(3)
         self._guard_memory = new_guard_memory(self.config)
+        self._sectors = SectorMemory(self.config.sectors)
 
     def step(self, obs: Observation) -> Decision:
         start = self._timer()
@@ -503,15 +686,18 @@ class SingleAgent:
             return self._hold(reason, start, age_s)
         position = np.asarray(obs.position_ned, dtype=float)
         velocity = np.asarray(obs.velocity_ned, dtype=float)
-        heuristic = collision_heuristic(level.points, velocity, cfg.heuristic)
-        encoding = encode(level.points, cfg.observation.encoding)
+        filled = fill_sectors(self._sectors, obs, level)
+        heuristic = collision_heuristic(filled.points, velocity, cfg.heuristic)
+        encoding = encode(filled.points, cfg.observation.encoding)
         perceived = self._timer()
         x = single_observation(
             encoding, self.reference, obs.reference_time_s, position, velocity, self._command, cfg.observation
         )
         action = self.policy.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
-        command, guarded = apply_guard(self._guard_memory, obs, command, velocity, level.points, cfg.max_speed_mps)
+        command, guarded = apply_guard(
+            self._guard_memory, obs, command, velocity, filled.points, cfg.max_speed_mps, filled.unknown_points
+        )
         self._command = command
         end = self._timer()
         timings = StepTimings(
@@ -527,6 +713,8 @@ class SingleAgent:
             age_s,
             timings,
             guarded,
+            False,
+            len(filled.unknown),
         )
 
     def _hold(self, reason: str, start: float, age_s: float = math.nan) -> Decision:

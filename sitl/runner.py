@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from flight.cloud_wire import encode_scan
 from flight.mission import Mission
 from flight.udp_url import parse_udp_url
 from sitl.link import LinkFaults, UdpEndpoint
@@ -100,6 +101,22 @@ class Simulator:
             }
             self.truth = TruthLog(config.log_dir, meta)
         self._logged_events = 0
+        # The longest wall-clock gap between two passes of the loop (s), and the simulation time it ended at:
+        # the vehicle is silent (no MAVLink, no cloud) for that long.
+        self.longest_pause_s = 0.0
+        self.longest_pause_at_s = 0.0
+        self.warm_up_s = self._warm_up()
+
+    def _warm_up(self) -> float:
+        """Cast one scan, encode it and query the world's clearance once, unsent and unlogged, before the
+        clock starts: the first of each builds a structure (Open3D's ray-casting scene and its distance
+        query) or loads a library, which would otherwise silence the vehicle for a moment in its first
+        second. Returns the seconds it took."""
+        begin = time.monotonic()
+        s = self.px4.state
+        encode_scan(self.lidar.scan(s.position_ned, s.quaternion_wxyz, 0.0, 0))
+        self.world.clearance(s.position_ned, 0.0)
+        return time.monotonic() - begin
 
     def stop(self) -> None:
         self._stop.set()
@@ -134,8 +151,6 @@ class Simulator:
             self.mav_link.send(msg.pack(self.px4.mav), to)
 
     def _scan(self) -> None:
-        from flight.cloud_wire import encode_scan
-
         s = self.px4.state
         cloud = self.lidar.scan(s.position_ned, s.quaternion_wxyz, self.t_s, self._scan_id)
         for datagram in encode_scan(cloud):
@@ -158,11 +173,15 @@ class Simulator:
     def run(self, duration_s: float | None = None) -> None:
         """Run in real time until stop() (or for duration_s of simulated time)."""
         start = time.monotonic()
+        last_wall = 0.0
         try:
             while not self._stop.is_set():
                 if duration_s is not None and self.t_s >= duration_s:
                     break
                 wall = time.monotonic() - start
+                if wall - last_wall > self.longest_pause_s:
+                    self.longest_pause_s, self.longest_pause_at_s = wall - last_wall, self.t_s
+                last_wall = wall
                 steps = 0
                 while self.t_s + self.dt_s <= wall and steps < 50:  # catch up, but never spiral
                     self._receive()
@@ -205,11 +224,17 @@ def run_sitl(mission: Mission, config: SitlConfig) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     print(
         f"dualtrack sitl: {mission.name} on {config.fdm}; MAVLink {config.mavlink_url} "
-        f"(from {sim.mav_link.local_address[0]}:{sim.mav_link.local_address[1]}), cloud {config.cloud_url}",
+        f"(from {sim.mav_link.local_address[0]}:{sim.mav_link.local_address[1]}), cloud {config.cloud_url}; "
+        f"warmed up in {sim.warm_up_s:.2f} s",
         flush=True,
     )
     sim.run()
-    print(f"dualtrack sitl: stopped at t = {sim.t_s:.1f} s", file=sys.stderr, flush=True)
+    print(
+        f"dualtrack sitl: stopped at t = {sim.t_s:.1f} s; longest pause of the loop {sim.longest_pause_s * 1e3:.0f} ms "
+        f"(at t = {sim.longest_pause_at_s:.1f} s)",
+        file=sys.stderr,
+        flush=True,
+    )
     return 0
 
 

@@ -105,13 +105,12 @@ def test_the_brake_guard_brakes_a_vehicle_too_fast_for_the_wall_ahead(policies):
     free = make_brain(policies, guard=None).step(fast)
     assert guarded.acting == free.acting == "cva"
     assert guarded.guarded and not free.guarded
-    # pi_cva's sidestep east is kept; northwards the vehicle is commanded below the bound, to brake.
-    # (The bound of the raw wall: the Brain sees its voxel centroids, within a voxel of it.)
+    # Steady at 1.4 m/s the vehicle needs about 0.92 m to stop (policies.guard's stopping model), more
+    # than the 0.6 m it has: the hardest brake, full speed away; the speed limit leaves no sidestep.
     g = GuardConfig()
-    bound = speed_bound(free_distance(wall(0.9).astype(float), np.array([1.0, 0, 0]), g.radius_m), g)
-    assert guarded.velocity_ned[1] == pytest.approx(free.velocity_ned[1])
-    assert guarded.velocity_ned[0] == pytest.approx(free.velocity_ned[0] - (1.4 - bound), abs=0.05)
-    assert guarded.velocity_ned[0] < 0.0
+    free_m = free_distance(wall(0.9).astype(float), np.array([1.0, 0, 0]), g.radius_m)
+    assert 1.4 > speed_bound(free_m, g)
+    np.testing.assert_allclose(guarded.velocity_ned, [-g.max_speed_mps, 0.0, 0.0], atol=1e-9)
     # Slow, the same wall changes nothing.
     slow = obs(velocity=(0.3, 0.0, 0.0), points=wall(0.9))
     assert not make_brain(policies).step(slow).guarded

@@ -193,11 +193,13 @@ class CloudRelay:
 
 
 def garbage_datagrams(rng: np.random.Generator) -> list[bytes]:
-    """Datagrams the reassembler must refuse: random bytes, a truncated header, a scan with a bad CRC."""
-    real = encode_scan(Cloud(rng.normal(size=(50, 3)).astype(np.float32), 1.0, scan_id=7))[0]
+    """Datagrams the reassembler must refuse as malformed (docs/cloud-stream.md): random bytes, a truncated
+    header, a sector with a point flipped (bad CRC), garbage behind this version's magic and version byte."""
+    sectors = encode_scan(Cloud(rng.normal(size=(50, 3)).astype(np.float32), 1.0, scan_id=7))
+    real = max(sectors, key=len)  # a sector with points (most of the 72 are empty)
     flipped = bytearray(real)
-    flipped[80] ^= 0xFF
-    return [rng.bytes(int(rng.integers(1, 1400))), real[:40], bytes(flipped), b"DTLC" + rng.bytes(200)]
+    flipped[80] ^= 0xFF  # in its first point
+    return [rng.bytes(int(rng.integers(1, 1400))), real[:40], bytes(flipped), b"DTLC\x02" + rng.bytes(200)]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -341,14 +343,24 @@ def test_flies_to_the_goal_lands_and_ignores_garbage_on_the_cloud_port(tmp_path,
     assert any(e["event"] == "first_setpoint" for e in events)
 
     # Replay: the logged inputs through a fresh Brain give the same decisions, bit for bit.
+    # The climb is Brain.transit steps (with their target logged), tracking Brain.step from a reset.
     steps = read_flight_log(flight.log_dir)
-    assert len(steps) > 100 and steps[0].reset_before
+    transit = [s for s in steps if s.transit_target_ned is not None]
+    tracking = [s for s in steps if s.transit_target_ned is None]
+    assert len(transit) > 10 and {s.acting for s in transit} <= {"transit", "hold"}
+    assert [s.tick for s in steps[: len(transit)]] == [s.tick for s in transit]  # the climb comes first
+    assert len(tracking) > 100 and tracking[0].reset_before
+    np.testing.assert_array_equal(transit[0].transit_target_ned, mission.start_ned)
+    assert transit[0].transit_ground_z_ned == pytest.approx(0.0, abs=0.05)  # the ground it took off from
     config = dataclasses.replace(BrainConfig(), max_speed_mps=mission.vehicle.max_speed_mps)
     brain = load_agent("dual", Reference.from_mission(mission), models, config)
     for step in steps:
         if step.reset_before:
             brain.reset()
-        decision = brain.step(step.observation)
+        if step.transit_target_ned is not None:
+            decision = brain.transit(step.observation, step.transit_target_ned, step.transit_ground_z_ned)
+        else:
+            decision = brain.step(step.observation)
         assert decision.acting == step.acting
         assert np.array_equal(decision.velocity_ned, step.velocity_ned)
 
@@ -394,6 +406,18 @@ def test_no_cloud_no_arming(tmp_path, models, cleanup):
     cleanup.append(flight)
     assert flight.wait(30.0) == 1, flight.output
     assert "no cloud: not arming" in flight.output
+    assert "armed" not in sitl_kinds(sitl)
+
+
+def test_a_start_too_far_from_the_vehicle_is_refused_before_arming(tmp_path, models, cleanup):
+    """The SITL spawns the vehicle on the ground 2 m below the mission's start: with at most 1.5 m allowed
+    between the two, the flight process refuses to arm (exit 2) and says why; nothing is armed."""
+    sitl = start_sitl(MISSION, "simple")
+    cleanup.append(sitl)
+    flight = FlightProcess(tmp_path, sitl.mavlink_port, sitl.cloud_port, models, "--max-start-distance", "1.5")
+    cleanup.append(flight)
+    assert flight.wait(40.0) == 2, flight.output
+    assert "is 2.0 m from the vehicle" in flight.output and "max_start_distance_m = 1.5 m: not arming" in flight.output
     assert "armed" not in sitl_kinds(sitl)
 
 

@@ -134,7 +134,12 @@ def test_a_perturbed_model_diverges(flown, perturbed):
     result = dualtrack("replay", str(out), "--models", str(perturbed))
     assert result.returncode == 1, result.stdout + result.stderr
     text = result.stdout
-    assert "first divergence at Brain step 0" in text and "logged:" in text and "replayed:" in text
+    # The climb's Brain.transit steps fly no policy and agree; the first tracking step is the first to differ.
+    from flight.flightlog import read_flight_log
+
+    first_tracking = next(i for i, s in enumerate(read_flight_log(out)) if s.transit_target_ned is None)
+    assert first_tracking > 0
+    assert f"first divergence at Brain step {first_tracking}" in text and "logged:" in text and "replayed:" in text
     assert "steps differ" in text  # the summary of how many
 
 
@@ -199,8 +204,10 @@ def test_the_example_companion_config_is_accepted_by_the_flight_process():
     assert settings.limits.stall_s == 0.2 and settings.land_timeout_s == 90.0
 
 
-def test_the_example_cloud_sender_speaks_the_cloud_stream(tmp_path):
-    from flight.cloud_wire import Reassembler
+@pytest.mark.parametrize("sectors", [None, 36])
+def test_the_example_cloud_sender_speaks_the_cloud_stream(tmp_path, sectors):
+    from flight.cloud_wire import DEFAULT_SECTORS, VERSION, Reassembler, decode_datagram
+    from perception.cloud import Coverage
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
@@ -209,13 +216,20 @@ def test_the_example_cloud_sender_speaks_the_cloud_stream(tmp_path):
         port = sock.getsockname()[1]
         cmd = [sys.executable, str(REPO / "deploy" / "cloud_sender_example.py"), "--source", "stub", "--count", "3"]
         cmd += ["--rate", "20", "--boot-offset-s", "0", "--mount-translation", "0.1,0,-0.05"]
+        cmd += [] if sectors is None else ["--sectors", str(sectors)]
         proc = subprocess.Popen([*cmd, "--to", f"udpout://127.0.0.1:{port}"], stdout=subprocess.DEVNULL)
         try:
-            reassembler, clouds = Reassembler(), []
-            while len(clouds) < 3:
-                clouds += reassembler.feed(sock.recv(65535))
+            reassembler, clouds, first = Reassembler(), [], None
+            while len(clouds) < 3:  # no clock: each scan is delivered whole, or by the next one
+                data = sock.recv(65535)
+                first = first or data
+                clouds += reassembler.feed(data)
         finally:
             assert proc.wait(20) == 0
+    n = DEFAULT_SECTORS if sectors is None else sectors
+    assert first[4] == VERSION == 2 and decode_datagram(first).sector_count == n  # version 2, the sectors asked
     assert [c.scan_id for c in clouds] == [0, 1, 2] and all(len(c.points_sensor) > 1000 for c in clouds)
+    assert all(c.coverage == Coverage(n, ()) for c in clouds)  # loopback loses nothing: every sector whole
     assert clouds[0].mount.translation_m == pytest.approx((0.1, 0.0, -0.05))
-    assert reassembler.stats.malformed == 0
+    stats = reassembler.stats
+    assert stats.malformed == stats.wrong_version == stats.scans_partial == 0 and stats.scans_completed == 3

@@ -194,3 +194,6 @@ def test_warm_up_compiles_every_point_kernel_for_float32_and_float64_clouds():
     for kernel in (heuristic._blocked_states, observations._trt_features, observations._next_command):
         assert kernel.signatures, kernel
     assert brain._response_step.signatures and reference._nearest_kernel.signatures
+    from policies import tracks
+
+    assert {str(signature[0].dtype) for signature in tracks._cluster_grid.signatures} >= {"float32", "float64"}

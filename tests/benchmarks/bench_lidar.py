@@ -6,8 +6,11 @@ Measures, on this machine:
 - scans per second of `LidarSimulator.scan` in the mission's world, the vehicle level at the mission's start
   and facing along its reference; beside it the same rays through `World.cast_rays` alone, and through one
   bare Open3D RaycastingScene of the same meshes (the floor: what Open3D itself costs);
-- the cloud stream: `encode_scan` and `Reassembler.feed` of a full 21,600-point scan (185 datagrams), and
-  of the scan the simulator really returns there.
+- the cloud stream, version 2 (docs/cloud-stream.md: one datagram or a few per azimuth sector, 72 sectors):
+  `encode_scan` and `Reassembler.feed` of a full 21,600-point scan of random points (221 datagrams),
+  whole, and with 10 % of its datagrams lost (delivered with the sectors that arrived when the next scan's
+  first datagram comes, as the flight process gets it on a lossy link); encode and reassemble together, of
+  that scan and of the scan the simulator really returns there.
 
 Prints the machine and a markdown table (docs/BENCHMARKS.md holds the results). Timings are wall clock
 over back-to-back calls after a warm-up: throughput is calls / total time; p50 and p99 are per call.
@@ -30,7 +33,7 @@ import open3d as o3d
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))  # runnable as a plain script from anywhere
 
-from flight.cloud_wire import Reassembler, encode_scan  # noqa: E402
+from flight.cloud_wire import DEFAULT_SECTORS, Reassembler, encode_scan  # noqa: E402
 from flight.frames import euler_to_quat_wxyz  # noqa: E402
 from flight.mission import load_mission  # noqa: E402
 from perception.cloud import Cloud  # noqa: E402
@@ -114,6 +117,18 @@ def main(argv: list[str] | None = None) -> int:
             out = r.feed(d)
         return out
 
+    # 10 % of the datagrams lost (the same ones every call), then the next scan's first datagram settles it.
+    keep = np.random.default_rng(2).random(len(full_datagrams)) >= 0.1
+    lossy = [d for d, k in zip(full_datagrams, keep, strict=True) if k]
+    next_first = encode_scan(Cloud(full.points_sensor[:0], 1.1, 2))[0]
+
+    def reassemble_lossy(i: int) -> object:
+        r = Reassembler()
+        for d in lossy:
+            r.feed(d)
+        [out] = r.feed(next_first)
+        return out
+
     sec = args.seconds
     n_sim, n_full = len(cloud.points_sensor), len(full_datagrams)
     rows = [
@@ -135,6 +150,11 @@ def main(argv: list[str] | None = None) -> int:
         ("bare Open3D `RaycastingScene.cast_rays`", f"{n_rays} rays", measure(lambda i: scene.cast_rays(rays), sec)),
         ("`encode_scan`", f"{n_rays} points, {n_full} datagrams", measure(lambda i: encode_scan(full), sec)),
         ("`Reassembler.feed` x datagrams", f"{n_rays} points, {n_full} datagrams", measure(reassemble_only, sec)),
+        (
+            "`Reassembler.feed`, 10 % lost",
+            f"{len(lossy)} of {n_full} datagrams, then the next scan's first",
+            measure(reassemble_lossy, sec),
+        ),
         ("encode + reassemble", f"{n_rays} points", measure(round_trip(full), sec)),
         (
             "encode + reassemble (the simulated scan)",
@@ -151,9 +171,13 @@ def main(argv: list[str] | None = None) -> int:
     print("| --- | --- | ---: | ---: | ---: |")
     for name, size, m in rows:
         print(f"| {name} | {size} | {m['per_s']:.0f} | {m['p50_ms']:.3f} | {m['p99_ms']:.3f} |")
-    mb_s = rows[6][2]["per_s"] * sum(len(d) for d in full_datagrams) / 1e6
+    scan_bytes = sum(len(d) for d in full_datagrams)
+    mb_s = next(m for name, _, m in rows if name == "encode + reassemble")["per_s"] * scan_bytes / 1e6
     print()
-    print(f"cloud stream: {mb_s:.0f} MB/s of datagrams encoded and reassembled (a 10 Hz stream is 2.7 MB/s)")
+    print(
+        f"cloud stream (version 2, {DEFAULT_SECTORS} sectors): a full scan is {n_full} datagrams, {scan_bytes} bytes; "
+        f"{mb_s:.0f} MB/s of datagrams encoded and reassembled (a 10 Hz stream is {10 * scan_bytes / 1e6:.1f} MB/s)"
+    )
     return 0
 
 
