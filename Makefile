@@ -24,13 +24,15 @@ test: install
 	$(BIN)/ruff check flight perception policies sitl tests
 	$(BIN)/python -m pytest -p no:dash -q
 
-# Flies missions/five_obstacles.yaml end to end (the SITL and the flight process, over MAVLink) and says
+# Flies missions/five_obstacles.yaml end to end (the SITL and the flight process, over MAVLink; the JSBSim
+# vehicle, or `make demo FDM=simple`) and says
 # where the log, the plot and the metrics are. A mission that is flown but fails (exit 1: the shipped
 # policies may not reach this goal yet) is reported, not a make error; bad input or a broken run (exit 2,
 # anything else) is.
+FDM ?= jsbsim
 demo: install
 	rm -rf runs/demo
-	@rc=0; $(BIN)/dualtrack fly missions/five_obstacles.yaml --out runs/demo || rc=$$?; \
+	@rc=0; $(BIN)/dualtrack fly missions/five_obstacles.yaml --fdm $(FDM) --out runs/demo || rc=$$?; \
 	case $$rc in \
 	0) echo "demo: five_obstacles flown to its goal" ;; \
 	1) echo "demo: five_obstacles was flown, and the mission FAILED (see above); the make goes on" ;; \

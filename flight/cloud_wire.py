@@ -265,6 +265,8 @@ def decode_datagram(data: bytes) -> Chunk | None:
             return None
         if part_count == 0 or part_index >= part_count:
             return None
+        if chunk_points == 0 and part_count != 1:  # only a whole empty sector is a datagram without points
+            return None
         expected_start, expected_end = sector_span(sector_index, sector_count)
         # `not <=`: a NaN span is refused too.
         if not (
@@ -353,7 +355,9 @@ class Reassembler:
     that many are held, is dropped). A datagram of a scan older than the last delivered one is dropped (out of
     order, or late), unless it is more than `resync_gap` scans older: then the sender has restarted, and the
     receiver starts again from it. A scan's datagrams may carry at most `max_points_per_scan` points in all,
-    which bounds memory at about max_partial_scans x max_points_per_scan x 12 bytes (48 MiB at the defaults).
+    and be at most `max_datagrams_per_scan` (only a whole empty sector is a datagram without points), which
+    bounds memory at about max_partial_scans x (max_points_per_scan x 12 bytes + max_datagrams_per_scan x a
+    few hundred bytes): about 70 MiB at the defaults.
 
     Scan ids are compared as u32 serial numbers (RFC 1982), so the stream survives their wrap-around.
     """
@@ -365,6 +369,7 @@ class Reassembler:
         resync_gap: int = 64,
         finished_memory: int = 64,
         settle_s: float = 0.02,
+        max_datagrams_per_scan: int = 16384,
     ):
         if max_partial_scans < 1 or max_points_per_scan < 0 or resync_gap < 1 or finished_memory < 1:
             raise ValueError("need max_partial_scans >= 1, max_points_per_scan >= 0, resync_gap >= 1, memory >= 1")
@@ -374,6 +379,7 @@ class Reassembler:
         self.max_points_per_scan = max_points_per_scan
         self.resync_gap = resync_gap
         self.settle_s = settle_s
+        self.max_datagrams_per_scan = max_datagrams_per_scan
         self._finished_memory = finished_memory
         self._partials: dict[int, _Partial] = {}
         # Ids of recently finished scans (delivered or dropped), so that their stragglers are classified
@@ -499,8 +505,10 @@ class Reassembler:
             self._counts["duplicates"] += 1
             return out
         known = partial.part_counts.get(chunk.sector_index)
-        if (known is not None and known != chunk.part_count) or (
-            partial.points_held + chunk.n_points > self.max_points_per_scan
+        if (
+            (known is not None and known != chunk.part_count)
+            or partial.points_held + chunk.n_points > self.max_points_per_scan
+            or len(partial.parts) >= self.max_datagrams_per_scan
         ):
             self._counts["malformed"] += 1
             return out

@@ -15,7 +15,7 @@ reads it as it is, without protobuf):
   x, y, z, base64 `data`), posed in "ned" at the sensor's pose (the vehicle's estimate at the tick that
   first saw it, composed with the mount);
 - `/telemetry` (dualtrack.Telemetry), every tick: the observation's summary, phase, how the Brain was
-  used ("step", "reset+step", "transit" or null), the watchdog flags and the command sent;
+  used ("step", "reset+step", "transit", "reset+transit" or null), the watchdog flags and the command sent;
 - `/loop/timing` (dualtrack.LoopTiming), every tick: deadline, lateness, period, skipped ticks, work time;
 - `/brain/input` (dualtrack.BrainInput), every Brain step: exactly what Brain.step got (below), and for
   a step on the way to the mission's start, `transit`: the point and the ground's z that `Brain.transit`
@@ -295,7 +295,9 @@ def _own_schemas() -> dict[str, dict]:
             reason=_STRING,
             dropped_points=_INTEGER,
             cloud_age_s=_REAL,
-            timings_ms=_obj("dualtrack.StepTimings", perception=_REAL, switch=_REAL, policy=_REAL, total=_REAL),
+            timings_ms=_obj(
+                "dualtrack.StepTimings", perception=_REAL, switch=_REAL, policy=_REAL, total=_REAL, cpu=_REAL
+            ),
             guarded=_BOOL,
             governed=_BOOL,
             sectors_unknown=_INTEGER,
@@ -641,8 +643,8 @@ class FlightLog:
         """One control tick. `decision` is None when the Brain was not stepped (climb, goal hold, a hold the
         flight process imposed); `timing` is a loop.TickTiming (any dataclass with to_dict() works);
         `command` is what was sent ({"kind": "velocity" | "position" | "none", "ned": [...], "yaw_rad": ...});
-        `fields` are added as they are (phase, brain, watchdog states). fields["brain"] == "reset+step"
-        marks a step that reset the Brain first."""
+        `fields` are added as they are (phase, brain, watchdog states). fields["brain"] "reset+step" or
+        "reset+transit" marks a step that reset the Brain first."""
         obs = observation
         cloud = obs.cloud
         state = {
@@ -680,7 +682,9 @@ class FlightLog:
                 self._add(T_POINTS, self._point_cloud(cloud, obs, bool(pose_ok), ns), ns)
                 self._last_points_cloud = cloud
             if decision is not None:
-                brain_input = self._brain_input(tick, obs, state, fields.get("brain") == "reset+step")
+                brain_input = self._brain_input(
+                    tick, obs, state, fields.get("brain") in ("reset+step", "reset+transit")
+                )
                 brain_input["transit"] = fields.get("transit")
                 self._add(T_INPUT, brain_input, ns)
                 self._add(T_DECISION, {"tick": tick, "t_s": state["t_s"], **_decision_dict(decision)}, ns)
@@ -780,6 +784,7 @@ def _decision_dict(d: Decision) -> dict:
             "switch": t.switch_ms,
             "policy": t.policy_ms,
             "total": t.total_ms,
+            "cpu": t.cpu_ms,
         },
         "guarded": bool(d.guarded),
         "governed": bool(d.governed),

@@ -467,18 +467,24 @@ class FlightLoop:
                 self._vertical_first = False
                 target = self.start_ned
                 self.log.log_event("phase", phase="climb", target_ned=self.climb_target())
-            if stale:  # no position: brake and hover, as in tracking
+            if stale:  # no position: brake and hover, as in tracking, and start afresh after it
+                self._reset_pending = True
                 zero = np.zeros(3)
                 link.set_velocity_ned(zero, self.yaw_rad)
                 self._log(timing, obs, None, _velocity_command(zero, self.yaw_rad, "telemetry stale"), brain=None)
             else:  # the way to the start, under the brake guard (a stale cloud: the Brain holds)
+                tag = "transit"
+                if self._reset_pending:  # the zero sent while stale, not the Brain's last command, was flown
+                    self.brain.reset()
+                    self._reset_pending = False
+                    tag = "reset+transit"
                 ground_z = float(self._arm_position[2])
                 decision = self.brain.transit(obs, target, ground_z)
                 link.set_velocity_ned(decision.velocity_ned, decision.yaw_rad)
                 self._watch_cloud(decision)
                 command = _velocity_command(decision.velocity_ned, decision.yaw_rad)
                 transit = {"target_ned": [float(x) for x in target], "ground_z_ned": ground_z}
-                self._log(timing, obs, decision, command, brain="transit", transit=transit)
+                self._log(timing, obs, decision, command, brain=tag, transit=transit)
             arrived = (
                 not stale
                 and not self._vertical_first

@@ -397,6 +397,7 @@ class Flight:
                 and h.is_home_position_ok
                 and h.is_armable
                 and tel.position_age_s(now) < s.limits.telemetry_stale_s
+                and bool(np.all(np.isfinite(tel.position_ned)) and np.all(np.isfinite(tel.quaternion_wxyz)))
                 and now - tel.attitude_at_s < s.limits.telemetry_stale_s
                 and self.link.clock.synced
                 and tel.flight_mode is not None
@@ -414,7 +415,7 @@ class Flight:
             )
 
         start_distance_m = float(np.linalg.norm(self.mission.start_ned - tel.position_ned))
-        if start_distance_m > s.max_start_distance_m:
+        if not start_distance_m <= s.max_start_distance_m:  # `not <=`: a NaN position is refused too
             self.warn(
                 f"error: the mission's start {np.round(self.mission.start_ned, 2).tolist()} is "
                 f"{start_distance_m:.1f} m from the vehicle at {np.round(tel.position_ned, 2).tolist()} "

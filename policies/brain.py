@@ -96,12 +96,22 @@ class Observation:
 
 @dataclass(frozen=True)
 class StepTimings:
-    """Milliseconds spent in each part of a step (measured by the Brain's timer; not part of a decision)."""
+    """Milliseconds spent in each part of a step (measured by the Brain's timer; not part of a decision).
+
+    cpu_ms: the processor time the step's thread used (its cpu_timer, time.thread_time): what the step's
+    own work cost, without the time the thread waited (another process on its core, the virtual
+    machine's steal time, the GIL held by another thread). A compile shows in both; a preemption only
+    in total_ms. nan when not measured."""
 
     perception_ms: float = 0.0
     policy_ms: float = 0.0
     switch_ms: float = 0.0
     total_ms: float = 0.0
+    cpu_ms: float = math.nan
+
+
+def with_cpu_ms(decision: Decision, cpu_ms: float) -> Decision:
+    return dataclasses.replace(decision, timings=dataclasses.replace(decision.timings, cpu_ms=cpu_ms))
 
 
 @dataclass(frozen=True)
@@ -419,6 +429,7 @@ class Brain:
         cva: Policy,
         config: BrainConfig | None = None,
         timer: Callable[[], float] = time.perf_counter,
+        cpu_timer: Callable[[], float] = time.thread_time,
     ):
         if trt.kind != "trt" or cva.kind != "cva":
             raise ValueError(f"Brain needs a trt and a cva policy, got {trt.kind!r} and {cva.kind!r}")
@@ -427,6 +438,7 @@ class Brain:
         self.cva = cva
         self.config = config or BrainConfig()
         self._timer = timer
+        self._cpu_timer = cpu_timer
         self.reset()
         warm_up()
 
@@ -479,12 +491,17 @@ class Brain:
         return self._governor_memory.releases if self._governor_memory is not None else 0
 
     def step(self, obs: Observation) -> Decision:
+        cpu = self._cpu_timer()
+        decision = self._step(obs)
+        return with_cpu_ms(decision, (self._cpu_timer() - cpu) * 1e3)
+
+    def _step(self, obs: Observation) -> Decision:
         start = self._timer()
         cfg = self.config
         # Refusals, then perception: the cloud in the level frame, and what the policies see of it.
         reason, age_s, level = refuse_or_perceive(obs, cfg)
         if level is None:
-            return self._hold(reason, start, age_s)
+            return self._hold(reason, start, age_s, obs.t_s)
         filled = fill_sectors(self._sectors, obs, level)
         points = filled.points
         position = np.asarray(obs.position_ned, dtype=float)
@@ -563,12 +580,17 @@ class Brain:
         `step`; the flight log records the target and the ground, so that replay re-runs it. The state
         it leaves (the last command, the guard's memory) is the flight's: the flight process resets the
         Brain when tracking begins."""
+        cpu = self._cpu_timer()
+        decision = self._transit(obs, target_ned, ground_z_ned)
+        return with_cpu_ms(decision, (self._cpu_timer() - cpu) * 1e3)
+
+    def _transit(self, obs: Observation, target_ned: np.ndarray, ground_z_ned: float | None = None) -> Decision:
         start = self._timer()
         cfg = self.config
         reason, age_s, level = refuse_or_perceive(obs, cfg, needs_reference_time=False)  # no clock yet
         target = np.asarray(target_ned, dtype=np.float64).reshape(3)
         if level is None or not np.all(np.isfinite(target)):
-            return self._hold(reason or "non-finite transit target", start, age_s)
+            return self._hold(reason or "non-finite transit target", start, age_s, obs.t_s)
         position = np.asarray(obs.position_ned, dtype=float)
         velocity = np.asarray(obs.velocity_ned, dtype=float)
         wanted = clip_norm(TRANSIT_GAIN_PER_S * (target - position), min(TRANSIT_SPEED_MPS, cfg.max_speed_mps))
@@ -641,10 +663,14 @@ class Brain:
                 tested = k + 1
         return True
 
-    def _hold(self, reason: str, start: float, age_s: float = math.nan) -> Decision:
-        """Brake to a hover: a zero velocity command (PX4 brakes within its acceleration limit)."""
+    def _hold(self, reason: str, start: float, age_s: float = math.nan, t_s: float = math.nan) -> Decision:
+        """Brake to a hover: a zero velocity command (PX4 brakes within its acceleration limit). The guard's
+        model of the commands in the pipeline notes the zero, so that it does not count on the brake it
+        sent last (policies.guard.GuardMemory.issued)."""
         self._command = np.zeros(3)
         self._last = "hold"
+        if self._guard_memory is not None and math.isfinite(t_s):
+            self._guard_memory.sent(t_s, self._command)
         return hold_decision(reason, self.config.yaw_rad, (self._timer() - start) * 1e3, age_s)
 
 

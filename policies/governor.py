@@ -55,8 +55,10 @@ class GovernorConfig:
     pass_radius_m: the clearance the parallel path must keep from every point in the window, metres
     (the 0.25 m collision distance plus a margin). ahead_m, behind_m: the window along the reference,
     metres ahead of and behind the vehicle's nearest point. search_m: the farthest outward move tried.
-    reaction_s, decel_mps2: the stopping model of the bound (the brake guard's: PX4's dead time and part
-    of its lag, and MPC_ACC_HOR). min_offset_m: an offset part shorter than this gives no direction.
+    reaction_s, decel_mps2: the stopping model of the bound: a reaction time (PX4's dead time and part of
+    its lag) and MPC_ACC_HOR. It was the brake guard's model; the guard now has a measured one of its own
+    (policies.guard), and the governor keeps this simpler one, which its figures were measured with.
+    min_offset_m: an offset part shorter than this gives no direction.
 
     The release (see `GovernorMemory`): after stuck_steps steps in which the vehicle's nearest point on
     the reference got no stuck_progress_m further than it had been, the governor stands aside for

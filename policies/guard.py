@@ -471,7 +471,11 @@ class GuardMemory:
         command (3,) NED m/s), ...], oldest first: the one acting at t_s (sent at or before
         t_s - dead_time_s) and those sent since."""
         dead = self.config.dead_time_s
-        out = [(t - t_s, c) for t, c in self._sent if t <= t_s]
+        # Only what was sent within the dead time and two periods: after a gap (the flight process
+        # held, or did not step the Brain), the last command noted is no longer what the vehicle flies,
+        # and the vehicle's own speed stands for it (pipeline_state).
+        oldest = t_s - dead - 2.0 * self.config.period_s
+        out = [(t - t_s, c) for t, c in self._sent if oldest <= t <= t_s]
         while len(out) > 1 and out[1][0] <= -dead:
             out = out[1:]
         return out

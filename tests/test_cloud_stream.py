@@ -1028,3 +1028,17 @@ def test_a_span_a_few_float32_steps_off_is_accepted():
     off = float(np.nextafter(np.float32(start), np.float32(0)))
     chunk = decode_datagram(craft(sector=1, sectors=4, azimuth=(off, end)))
     assert chunk is not None and chunk.sector_index == 1
+
+
+def test_empty_parts_cannot_pile_up_in_a_scan():
+    """Only a whole empty sector is a datagram without points (part_count 1): a forged stream of empty
+    parts of 65,535-part sectors is refused, and a scan takes at most max_datagrams_per_scan datagrams."""
+    assert decode_datagram(craft(sector=0, sectors=1, part=0, parts=1)) is not None  # the empty sector
+    assert decode_datagram(craft(sector=0, sectors=1, part=3, parts=65535)) is None
+    r = Reassembler(max_datagrams_per_scan=10)
+    one = np.ones((1, 3), np.float32)
+    for part in range(50):
+        r.feed(craft(points=one, sector=0, sectors=1, part=part, parts=65535), 0.0)
+    assert r.stats.malformed == 40 and r.partial_scans == 1
+    [out] = r.expire(1.0)
+    assert len(out.points_sensor) == 10 and out.coverage.missing == (0,)

@@ -8,7 +8,7 @@ from the cache), and the stall watchdog then hands the vehicle to PX4's failsafe
   rehearsal (perception.jit.sealed): a signature the rehearsal misses raises instead of compiling;
 - `dualtrack fly` of the demo's mission, in fresh processes with an empty NUMBA_CACHE_DIR (what a fresh
   install or an upgrade is), reaches its goal, logs no kernel compiled in flight, and no decision step
-  takes 20 ms (a compile takes hundreds; a step takes one or two); the SITL's loop never paused for a
+  takes 20 ms of processor time (a compile takes hundreds; a step takes one or two); the SITL's loop never paused for a
   second (it warms its ray caster before its clock starts).
 """
 
@@ -78,9 +78,14 @@ def test_a_first_flight_with_an_empty_kernel_cache_never_waits_for_a_compiler(tm
     events = read_events(out / "flight.mcap")
     assert not [e for e in events if e["event"] == "compiled_in_flight"]
     assert not [e for e in events if e["event"] == "watchdog" and e.get("check") == "stall"]
-    steps = [t["decision"]["timings_ms"]["total"] for t in read_ticks(out / "flight.mcap") if t["decision"]]
-    assert len(steps) > 100
-    assert max(steps) < STEP_LIMIT_MS, sorted(steps)[-5:]
+    # A step's processor time, not its wall time: on this shared 2-core virtual machine a step can wait
+    # tens of milliseconds for its core (the hypervisor's steal time, the SITL beside it), which is not
+    # the flight process's doing; a compile is hundreds of milliseconds of processor time.
+    timings = [t["decision"]["timings_ms"] for t in read_ticks(out / "flight.mcap") if t["decision"]]
+    assert len(timings) > 100
+    cpu = [float(t["cpu"]) for t in timings]
+    assert max(cpu) < STEP_LIMIT_MS, sorted(cpu)[-5:]
+    assert max(float(t["total"]) for t in timings) < 200.0  # the stall watchdog's limit, on the wall clock
     # The SITL was never silent for long either (MAVSDK gives a link up after 3 s without a heartbeat).
     sitl = (out / "sitl_output.txt").read_text(encoding="utf-8")
     pause_ms = float(re.search(r"longest pause of the loop (\d+) ms", sitl).group(1))

@@ -9,6 +9,7 @@ import pytest
 
 from policies.guard import (
     GuardConfig,
+    GuardMemory,
     bounded_command,
     free_distance,
     guard_command,
@@ -374,3 +375,14 @@ def test_the_links_round_trip_is_dead_time_of_the_loop():
             decision = brain.transit(obs, np.array([5.0, 0.0, 0.0]))
         speeds.append(float(decision.velocity_ned[0]))
     assert speeds[0] == pytest.approx(1.0) and speeds[1] < 0.0, speeds
+
+
+def test_the_pipeline_forgets_a_command_sent_before_a_gap():
+    """After the flight process held (or did not step the Brain) the last command noted is no longer what
+    the vehicle flies: `issued` keeps only what was sent within the dead time and two periods."""
+    memory = GuardMemory(GuardConfig())
+    memory.sent(10.0, np.array([-1.5, 0.0, 0.0]))  # a full brake away, then nothing for a second
+    assert memory.issued(10.04) and memory.issued(11.0) == []
+    memory.sent(11.0, np.zeros(3))
+    [(dt, command)] = memory.issued(11.0)
+    assert dt == 0.0 and np.array_equal(command, np.zeros(3))

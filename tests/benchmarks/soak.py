@@ -175,8 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     files = {m: mission_file(m, out) for m in joined}
     seeds = [int(s) for s in args.seeds.split(",")]
     fdms = [f.strip() for f in args.fdm.split(",")]
-    total = len(cells) * len(joined) * len(fdms) * len(seeds)
-    print(f"soak: {total} flights ({len(have)} done) on {cpu_model()}", flush=True)
+    wanted = {(c, m, f, s) for c, _ in cells for f in fdms for m in joined for s in seeds}
+    total, flown = len(wanted), len(wanted & have)
+    print(f"soak: {total} flights ({flown} done) on {cpu_model()}", flush=True)
     for cell, options in cells:
         for fdm in fdms:
             for mission in joined:
@@ -190,11 +191,12 @@ def main(argv: list[str] | None = None) -> int:
                     row["folder"] = str(out / "flights" / slug)
                     done.append(row)
                     have.add(key)
+                    flown += 1
                     with results.open("a", encoding="utf-8") as f:
                         f.write(json.dumps(row) + "\n")
                     flags = [k for k in ("collided", "failsafe", "stall", "process_crash") if row[k]]
                     print(
-                        f"soak: [{len(done)}/{total}] {cell} | {fdm} | {mission} | seed {seed}: "
+                        f"soak: [{flown}/{total}] {cell} | {fdm} | {mission} | seed {seed}: "
                         f"{'success' if row['success'] else 'FAILED'} {' '.join(flags)} ({row['wall_s']} s)",
                         flush=True,
                     )
