@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from perception.cloud import Cloud, Coverage, SensorMount
+from perception.cloud import Cloud, Coverage, SensorMount, sector_of
 
 MAGIC = b"DTLC"  # "dualtrack LiDAR cloud"
 VERSION = 2
@@ -69,18 +69,6 @@ def sector_span(index: int, count: int) -> tuple[float, float]:
     carries it (float32): start = -pi + 2 pi index / count, end = -pi + 2 pi (index + 1) / count."""
     width = 2.0 * math.pi / count
     return float(np.float32(-math.pi + width * index)), float(np.float32(-math.pi + width * (index + 1)))
-
-
-def sector_of(points: np.ndarray, count: int) -> np.ndarray:
-    """The sector (N,) int64 of each point (N, 3): floor((atan2(y, x) + pi) / (2 pi / count)), in
-    [0, count); a point whose x or y is not finite has no azimuth and goes in sector 0."""
-    p = np.asarray(points, dtype=np.float64)
-    with np.errstate(invalid="ignore"):
-        azimuth = np.arctan2(p[:, 1], p[:, 0])
-    index = np.floor((azimuth + math.pi) / (2.0 * math.pi / count))
-    # Not np.isfinite(index): atan2 of an infinity is finite (atan2(inf, 1) = pi / 2), yet it is no azimuth.
-    index = np.where(np.isfinite(p[:, 0]) & np.isfinite(p[:, 1]), index, 0.0)
-    return np.clip(index, 0, count - 1).astype(np.int64)
 
 
 @dataclass(frozen=True)

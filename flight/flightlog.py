@@ -643,8 +643,8 @@ class FlightLog:
         """One control tick. `decision` is None when the Brain was not stepped (climb, goal hold, a hold the
         flight process imposed); `timing` is a loop.TickTiming (any dataclass with to_dict() works);
         `command` is what was sent ({"kind": "velocity" | "position" | "none", "ned": [...], "yaw_rad": ...});
-        `fields` are added as they are (phase, brain, watchdog states). fields["brain"] "reset+step" or
-        "reset+transit" marks a step that reset the Brain first."""
+        `fields` are added as they are (phase, brain, watchdog states). fields["brain"] "reset+..." (step,
+        transit) marks a step that reset the Brain first."""
         obs = observation
         cloud = obs.cloud
         state = {
@@ -682,9 +682,8 @@ class FlightLog:
                 self._add(T_POINTS, self._point_cloud(cloud, obs, bool(pose_ok), ns), ns)
                 self._last_points_cloud = cloud
             if decision is not None:
-                brain_input = self._brain_input(
-                    tick, obs, state, fields.get("brain") in ("reset+step", "reset+transit")
-                )
+                reset_before = str(fields.get("brain") or "").startswith("reset+")
+                brain_input = self._brain_input(tick, obs, state, reset_before)
                 brain_input["transit"] = fields.get("transit")
                 self._add(T_INPUT, brain_input, ns)
                 self._add(T_DECISION, {"tick": tick, "t_s": state["t_s"], **_decision_dict(decision)}, ns)

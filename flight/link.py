@@ -264,7 +264,7 @@ class Link:
 
         direct = MavlinkDirectAsync(system)
         self._direct = direct
-        trips = self.round_trip = RoundTrip()
+        trips = self.round_trip
 
         async def listen() -> None:
             async for message in direct.subscribe_message("TIMESYNC"):

@@ -339,7 +339,6 @@ class FlightLoop:
         # Kernels compiled after warming (perception.jit): each is a step that waited for numba.
         self._signatures = kernels.signature_count()
         self._signature_names = kernels.signatures()
-        self.compiled_in_flight: list[str] = []
 
     # ---- the stall watchdog's action (its own thread) -----------------------------------------------
 
@@ -398,7 +397,6 @@ class FlightLoop:
             if sig not in self._signature_names.get(name, [])
         ]
         self._signatures, self._signature_names = count, now
-        self.compiled_in_flight += new
         self.log.log_event("compiled_in_flight", tick=timing.index, phase=self.phase, signatures=new)
         print(f"flight: WARNING compiled in flight (warming missed it): {'; '.join(new)}", file=sys.stderr, flush=True)
 
@@ -473,11 +471,7 @@ class FlightLoop:
                 link.set_velocity_ned(zero, self.yaw_rad)
                 self._log(timing, obs, None, _velocity_command(zero, self.yaw_rad, "telemetry stale"), brain=None)
             else:  # the way to the start, under the brake guard (a stale cloud: the Brain holds)
-                tag = "transit"
-                if self._reset_pending:  # the zero sent while stale, not the Brain's last command, was flown
-                    self.brain.reset()
-                    self._reset_pending = False
-                    tag = "reset+transit"
+                tag = self._reset_if_pending("transit")
                 ground_z = float(self._arm_position[2])
                 decision = self.brain.transit(obs, target, ground_z)
                 link.set_velocity_ned(decision.velocity_ned, decision.yaw_rad)
@@ -539,11 +533,7 @@ class FlightLoop:
             link.set_velocity_ned(zero, self.yaw_rad)
             self._log(timing, obs, None, _velocity_command(zero, self.yaw_rad, "telemetry stale"), brain=None)
         else:
-            tag = "step"
-            if self._reset_pending:
-                self.brain.reset()
-                self._reset_pending = False
-                tag = "reset+step"
+            tag = self._reset_if_pending("step")
             decision = self.brain.step(obs)
             link.set_velocity_ned(decision.velocity_ned, decision.yaw_rad)
             if self.first_track_setpoint_s is None:
@@ -558,6 +548,16 @@ class FlightLoop:
             return Outcome("timeout", f"the goal was not reached within the mission's {self.mission.timeout_s:g} s")
         self._debug_stall(reference_time_s)
         return None
+
+    def _reset_if_pending(self, kind: str) -> str:
+        """Reset the Brain before this step if a reset is pending (tracking begins, or the zero sent while
+        telemetry was stale was flown, not the Brain's last command); the step's log tag: `kind`, or
+        "reset+" `kind` (replay resets where the log says)."""
+        if not self._reset_pending:
+            return kind
+        self.brain.reset()
+        self._reset_pending = False
+        return f"reset+{kind}"
 
     def _remember(self, obs: Observation) -> None:
         """Add a new cloud to the landing map once the goal is within the sensor's reach."""

@@ -588,24 +588,14 @@ def prepare(args: argparse.Namespace):
     """Validate every input; (settings, mission, brain, meta) or raise the error that means status 2."""
     from flight.mission import load_mission
     from flight.reference import Reference
-    from perception import jit as kernels
-    from policies.brain import BrainConfig, load_agent
+    from policies.brain import BrainConfig
 
     settings = resolve_settings(args)
     mission = load_mission(settings.mission)
     reference = Reference.from_mission(mission)
     config = dataclasses.replace(BrainConfig(), max_speed_mps=mission.vehicle.max_speed_mps)
-    # Warming: every compiled kernel compiled (empty cache) or loaded, for every signature a flight gives
-    # it, and both policies run once, before anything is opened, let alone armed (perception.jit).
-    warm_start_s, signatures_before = time.monotonic(), kernels.signature_count()
-    brain = load_agent("dual", reference, settings.models_dir, config)
-    rehearsal = brain.rehearse()
-    warm = {
-        "seconds": round(time.monotonic() - warm_start_s, 3),
-        "signatures": rehearsal.signatures,
-        "compiled_or_loaded": rehearsal.signatures - signatures_before,
-        "numba_cache_dir": os.environ.get("NUMBA_CACHE_DIR") or "__pycache__ beside the sources",
-    }
+    # Warming, before anything is opened, let alone armed.
+    brain, warm = warmed_agent(reference, settings.models_dir, config)
     meta = {
         "argv": sys.argv,
         "mission": mission.name,
@@ -621,26 +611,41 @@ def prepare(args: argparse.Namespace):
     return settings, mission, brain, meta
 
 
-def warm_up_only(args: argparse.Namespace) -> int:
-    """`--warm-up`: build the decision core with the policies (--models, or the shipped ones) on a straight
-    line, rehearse it (every kernel compiled or loaded into numba's cache, NUMBA_CACHE_DIR or __pycache__
-    beside the sources), say how long it took; exit 0, or 2 for policies that cannot be loaded."""
-    from flight.reference import Reference
+def warmed_agent(reference, models_dir, config=None):
+    """The dual agent for `reference`, warmed: built (every compiled kernel compiled, from an empty cache,
+    or loaded) and rehearsed (every signature a flight gives a kernel, both policies run once;
+    `Brain.rehearse`, perception.jit). (brain, what the warming took: seconds, the kernel signatures in
+    the process and how many of them it compiled or loaded, numba's cache). Raises PolicyLoadError."""
     from perception import jit as kernels
     from policies.brain import load_agent
-    from policies.runtime import PolicyLoadError
 
     begin, before = time.monotonic(), kernels.signature_count()
+    brain = load_agent("dual", reference, models_dir, config)
+    signatures = brain.rehearse().signatures
+    return brain, {
+        "seconds": round(time.monotonic() - begin, 3),
+        "signatures": signatures,
+        "compiled_or_loaded": signatures - before,
+        "numba_cache_dir": os.environ.get("NUMBA_CACHE_DIR") or "__pycache__ beside the sources",
+    }
+
+
+def warm_up_only(args: argparse.Namespace) -> int:
+    """`--warm-up`: warm the decision core with the policies (--models, or the shipped ones) on a straight
+    line (`warmed_agent`: the kernels go into numba's cache, NUMBA_CACHE_DIR or __pycache__ beside the
+    sources) and say how long it took; exit 0, or 2 for policies that cannot be loaded."""
+    from flight.reference import Reference
+    from policies.runtime import PolicyLoadError
+
     line = Reference(np.array([[0.0, 0.0, -2.0], [10.0, 0.0, -2.0]]))
     try:
-        report = load_agent("dual", line, args.models).rehearse()
+        _, warm = warmed_agent(line, args.models)
     except PolicyLoadError as exc:
         print(f"flight: error: invalid policy: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    cache = os.environ.get("NUMBA_CACHE_DIR") or "__pycache__ beside the sources"
     print(
-        f"flight: warmed up in {time.monotonic() - begin:.2f} s: {report.signatures - before} kernel signatures "
-        f"compiled or loaded ({cache})",
+        f"flight: warmed up in {warm['seconds']:.2f} s: {warm['compiled_or_loaded']} kernel signatures "
+        f"compiled or loaded ({warm['numba_cache_dir']})",
         flush=True,
     )
     return EXIT_OK

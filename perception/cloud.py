@@ -3,6 +3,7 @@ were captured and how the sensor is mounted on the body. Pure data; no I/O."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -16,6 +17,20 @@ class SensorMount:
 
     translation_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     quaternion_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+
+
+def sector_of(points: np.ndarray, count: int) -> np.ndarray:
+    """The azimuth sector (N,) int64 of each point (N, 3) of a scan, sensor frame, among `count` equal
+    sectors (Coverage): floor((atan2(y, x) + pi) / (2 pi / count)), in [0, count); a point whose x or y is
+    not finite has no azimuth and goes in sector 0. The one definition of a point's sector: the cloud
+    stream's sender (flight.cloud_wire) and the decision core's memory of sectors (perception.sectors)."""
+    p = np.asarray(points, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        azimuth = np.arctan2(p[:, 1], p[:, 0])
+    index = np.floor((azimuth + math.pi) / (2.0 * math.pi / count))
+    # Not np.isfinite(index): atan2 of an infinity is finite (atan2(inf, 1) = pi / 2), yet it is no azimuth.
+    index = np.where(np.isfinite(p[:, 0]) & np.isfinite(p[:, 1]), index, 0.0)
+    return np.clip(index, 0, count - 1).astype(np.int64)
 
 
 @dataclass(frozen=True)

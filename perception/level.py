@@ -68,6 +68,8 @@ class LevelCloud:
     `points`.
     in_range_count: finite rows within the range bounds, before de-duplication and downsampling.
     age_s: how old the scan was at now_s, seconds, clamped at 0 (see `preprocess`).
+    sensor_to_level: (A (3, 3), b (3,)), the map p_level = A @ p_sensor + b the points were made with
+    (`sensor_to_level_transform`): how to take a level point back to the sensor's azimuth.
     """
 
     points: np.ndarray
@@ -75,6 +77,7 @@ class LevelCloud:
     dropped_nonfinite: int
     in_range_count: int
     age_s: float
+    sensor_to_level: tuple[np.ndarray, np.ndarray]
 
 
 def sensor_to_level_transform(
@@ -160,6 +163,7 @@ def preprocess(
         dropped_nonfinite=raw_count - finite_count,
         in_range_count=in_range_count,
         age_s=age_s,
+        sensor_to_level=(a, b),
     )
 
 

@@ -23,8 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from perception.cloud import Cloud
-from perception.level import sensor_to_level_transform
+from perception.cloud import Cloud, sector_of
+from perception.level import LevelCloud
 
 
 @dataclass(frozen=True)
@@ -82,18 +82,11 @@ class SectorMemory:
         self._seen_s: list[float] = []  # per sector, the capture time of the scan those points came from
         self._scan_id: int | None = None
 
-    def fill(
-        self,
-        cloud: Cloud,
-        points_level: np.ndarray,
-        position_ned: np.ndarray,
-        quaternion_wxyz: np.ndarray,
-        velocity_ned: np.ndarray,
-        age_s: float,
-    ) -> Filled:
-        """The step's cloud: points_level (M, 3), the scan in the level frame (perception.level.preprocess
-        with this quaternion, velocity and age), with the missing sectors filled. The first step of a
-        new scan (a new scan id) also stores its arrived sectors; later steps on the same scan only fill."""
+    def fill(self, cloud: Cloud, level: LevelCloud, position_ned: np.ndarray) -> Filled:
+        """The step's cloud: `level` (perception.level.preprocess of `cloud`) with the missing sectors filled,
+        the vehicle at position_ned. The first step of a new scan (a new scan id) also stores its arrived
+        sectors; later steps on the same scan only fill."""
+        points_level = level.points
         coverage = cloud.coverage
         if coverage is None:
             return Filled(points_level, 0, (), _NONE)
@@ -104,7 +97,7 @@ class SectorMemory:
             self._world = [_NONE] * n
             self._seen_s = [-math.inf] * n
         position = np.asarray(position_ned, dtype=np.float64).reshape(3)
-        a, b = _sensor_to_level(cloud, quaternion_wxyz, velocity_ned, age_s)
+        a, b = level.sensor_to_level
         missing = set(coverage.missing)
         t_s = float(cloud.capture_time_s)
         if cloud.scan_id != self._scan_id:
@@ -129,7 +122,7 @@ class SectorMemory:
         n = self._count
         points = np.asarray(points_level, dtype=np.float64)
         sensor = (points - b) @ a  # A is a rotation: A^T (p - b), row by row
-        sectors = _sector_index(sensor, n)
+        sectors = sector_of(sensor, n)
         order = np.argsort(sectors, kind="stable")
         bounds = np.searchsorted(sectors[order], np.arange(n + 1))
         world = points[order] + position
@@ -148,20 +141,3 @@ class SectorMemory:
         azimuth = np.concatenate([-math.pi + width * (s + np.linspace(0.0, 1.0, steps)) for s in unknown])
         rays = np.column_stack([np.cos(azimuth), np.sin(azimuth), np.zeros_like(azimuth)])
         return (self.config.unknown_range_m * rays) @ a.T
-
-
-def _sensor_to_level(cloud: Cloud, quaternion_wxyz, velocity_ned, age_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """The A and b of p_level = A p_sensor + b that perception.level.preprocess used for this cloud."""
-    return sensor_to_level_transform(
-        np.asarray(quaternion_wxyz, dtype=float),
-        np.asarray(velocity_ned, dtype=float),
-        max(0.0, float(age_s)),
-        np.asarray(cloud.mount.translation_m, dtype=float),
-        np.asarray(cloud.mount.quaternion_wxyz, dtype=float),
-    )
-
-
-def _sector_index(points_sensor: np.ndarray, n: int) -> np.ndarray:
-    """flight.cloud_wire.sector_of, for finite points (the wire's sector of each)."""
-    azimuth = np.arctan2(points_sensor[:, 1], points_sensor[:, 0])
-    return np.clip(np.floor((azimuth + math.pi) / (2.0 * math.pi / n)), 0, n - 1).astype(np.int64)

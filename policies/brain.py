@@ -32,13 +32,14 @@ from typing import Literal, Protocol
 
 import numpy as np
 
+from flight.frames import euler_to_quat_wxyz
 from flight.reference import Reference
 from perception.cloud import Cloud, Coverage
 from perception.encoding import encode
 from perception.heuristic import HeuristicConfig, blocked_along, collision_heuristic
 from perception.jit import jit
 from perception.level import LevelCloud, LevelConfig, preprocess
-from perception.sectors import Filled, SectorConfig, SectorMemory
+from perception.sectors import SectorConfig, SectorMemory
 from policies.governor import GovernorConfig, GovernorMemory, govern
 from policies.guard import GuardConfig, GuardMemory, guard_command
 from policies.observations import (
@@ -271,11 +272,6 @@ def refuse_or_perceive(
     return "", age_s, level
 
 
-def fill_sectors(memory: SectorMemory, obs: Observation, level: LevelCloud) -> Filled:
-    """The step's level-frame cloud with the scan's missing sectors filled from memory (perception.sectors)."""
-    return memory.fill(obs.cloud, level.points, obs.position_ned, obs.quaternion_wxyz, obs.velocity_ned, level.age_s)
-
-
 def new_guard_memory(config: BrainConfig) -> GuardMemory | None:
     """A fresh memory for the brake guard of a new flight, or None when config.guard is None (no guard)."""
     return None if config.guard is None else GuardMemory(config.guard)
@@ -457,8 +453,7 @@ class Brain:
         start = np.asarray(self.reference.position(0.0), dtype=float)
         tangent = np.asarray(self.reference.position(0.5), dtype=float) - start
         heading = tangent / max(float(np.linalg.norm(tangent)), 1e-9)
-        quaternion = np.array([math.cos(math.atan2(heading[1], heading[0]) / 2), 0.0, 0.0, 0.0])
-        quaternion[3] = math.sin(math.atan2(heading[1], heading[0]) / 2)
+        quaternion = euler_to_quat_wxyz(0.0, 0.0, math.atan2(heading[1], heading[0]))
         for dtype in (np.float32, np.float64):
             self.reset()
             t_s = 10.0
@@ -502,7 +497,7 @@ class Brain:
         reason, age_s, level = refuse_or_perceive(obs, cfg)
         if level is None:
             return self._hold(reason, start, age_s, obs.t_s)
-        filled = fill_sectors(self._sectors, obs, level)
+        filled = self._sectors.fill(obs.cloud, level, obs.position_ned)
         points = filled.points
         position = np.asarray(obs.position_ned, dtype=float)
         velocity = np.asarray(obs.velocity_ned, dtype=float)
@@ -596,7 +591,7 @@ class Brain:
         wanted = clip_norm(TRANSIT_GAIN_PER_S * (target - position), min(TRANSIT_SPEED_MPS, cfg.max_speed_mps))
         oc = cfg.observation
         command = self._command + clip_norm(wanted - self._command, oc.max_accel_mps2 * oc.period_s)
-        filled = fill_sectors(self._sectors, obs, level)
+        filled = self._sectors.fill(obs.cloud, level, obs.position_ned)
         points = filled.points
         if ground_z_ned is not None and math.isfinite(ground_z_ned):
             # Level frame z = the point's z - the vehicle's (NED: down is positive).
@@ -712,7 +707,7 @@ class SingleAgent:
             return self._hold(reason, start, age_s)
         position = np.asarray(obs.position_ned, dtype=float)
         velocity = np.asarray(obs.velocity_ned, dtype=float)
-        filled = fill_sectors(self._sectors, obs, level)
+        filled = self._sectors.fill(obs.cloud, level, obs.position_ned)
         heuristic = collision_heuristic(filled.points, velocity, cfg.heuristic)
         encoding = encode(filled.points, cfg.observation.encoding)
         perceived = self._timer()

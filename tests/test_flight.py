@@ -223,6 +223,22 @@ async def test_ticker_keeps_its_schedule_and_skips_what_an_overrun_missed():
     assert ticker.skipped_total == sum(t.skipped for t in ticks)
 
 
+def test_round_trip_counts_only_answers_to_its_own_timesync_requests():
+    from flight.link import RoundTrip
+
+    trips = RoundTrip(window=3)
+    assert math.isnan(trips.estimate_s)
+    for k in range(4):
+        trips.sent(k * 1_000_000_000)
+    assert trips.reply(123, 10**9) is None  # a TIMESYNC we did not ask for (forged, or someone else's)
+    assert trips.reply(0, 300_000_000) == pytest.approx(0.3)
+    assert trips.reply(0, 400_000_000) is None  # answered already
+    assert trips.reply(1_000_000_000, 7_000_000_000) is None  # older than 5 s
+    trips.reply(2_000_000_000, 2_100_000_000)
+    trips.reply(3_000_000_000, 3_500_000_000)
+    assert trips.estimate_s == pytest.approx(0.3) and trips.replies == 3 and trips.ignored == 3
+
+
 def test_vehicle_clock_takes_the_least_delayed_stamp():
     clock = VehicleClock(window_s=2.0)
     assert math.isnan(clock.now(1.0))

@@ -20,11 +20,19 @@ from flight.cloud_wire import Reassembler, encode_scan
 from flight.mission import load_mission
 from flight.reference import Reference
 from perception.cloud import Cloud, Coverage
+from perception.level import LevelCloud, sensor_to_level_transform
 from perception.sectors import SectorConfig, SectorMemory
 from policies.brain import Observation, load_agent
 from tests.conftest import DUALTRACK, MISSIONS_DIR, REPO
 
 LEVEL = np.array([1.0, 0.0, 0.0, 0.0])  # body = NED, sensor = body
+
+
+def level_cloud(points: np.ndarray) -> LevelCloud:
+    """points as the level cloud of a level vehicle at rest with a centred sensor (the level frame is then
+    the sensor's), with the transform preprocess would have used."""
+    transform = sensor_to_level_transform(LEVEL, np.zeros(3), 0.0, np.zeros(3), LEVEL)
+    return LevelCloud(points, len(points), 0, len(points), 0.0, transform)
 
 
 def wall(x_m: float, spread_m: float = 0.6) -> np.ndarray:
@@ -43,13 +51,13 @@ def test_a_missing_sector_is_filled_with_what_was_seen_there_moved_to_where_the_
     memory = SectorMemory()
     points = wall(2.0)
     whole = Cloud(points, 10.0, 1, coverage=Coverage(72, ()))
-    filled = memory.fill(whole, points, np.zeros(3), LEVEL, np.zeros(3), 0.0)
+    filled = memory.fill(whole, level_cloud(points), np.zeros(3))
     assert filled.points is points and filled.remembered == 0 and filled.unknown == ()
     # The next scan lost the wall's sectors; the vehicle flew 0.5 m north meanwhile.
     lost = sectors_of_wall(72, points)
     empty = np.zeros((0, 3), dtype=np.float32)
     partial = Cloud(empty, 10.1, 2, coverage=Coverage(72, lost))
-    filled = memory.fill(partial, empty, np.array([0.5, 0.0, -0.0]), LEVEL, np.zeros(3), 0.0)
+    filled = memory.fill(partial, level_cloud(empty), np.array([0.5, 0.0, -0.0]))
     assert filled.remembered == len(lost) and filled.unknown == ()
     assert filled.points.dtype == np.float32  # the level cloud's own dtype
     np.testing.assert_allclose(np.sort(filled.points[:, 0]), np.full(len(points), 1.5), atol=1e-6)
@@ -60,13 +68,11 @@ def test_a_sector_not_seen_for_longer_than_the_bound_is_unknown_and_walled_for_t
     config = SectorConfig()
     memory = SectorMemory(config)
     points = wall(2.0)
-    memory.fill(Cloud(points, 10.0, 1, coverage=Coverage(72, ())), points, np.zeros(3), LEVEL, np.zeros(3), 0.0)
+    memory.fill(Cloud(points, 10.0, 1, coverage=Coverage(72, ())), level_cloud(points), np.zeros(3))
     lost = sectors_of_wall(72, points)
     empty = np.zeros((0, 3), dtype=np.float32)
     late = 10.0 + config.max_age_s + 0.05
-    filled = memory.fill(
-        Cloud(empty, late, 2, coverage=Coverage(72, lost)), empty, np.zeros(3), LEVEL, np.zeros(3), 0.0
-    )
+    filled = memory.fill(Cloud(empty, late, 2, coverage=Coverage(72, lost)), level_cloud(empty), np.zeros(3))
     assert filled.remembered == 0 and filled.unknown == lost
     assert filled.points.shape == (0, 3)  # nothing remembered is used
     ranges = np.linalg.norm(filled.unknown_points, axis=1)
@@ -76,9 +82,7 @@ def test_a_sector_not_seen_for_longer_than_the_bound_is_unknown_and_walled_for_t
     low, high = -math.pi + width * lost[0], -math.pi + width * (lost[-1] + 1)
     assert np.all((azimuth >= low - 1e-9) & (azimuth <= high + 1e-9))
     # A sector that arrived again is known again.
-    again = memory.fill(
-        Cloud(points, late + 0.1, 3, coverage=Coverage(72, ())), points, np.zeros(3), LEVEL, np.zeros(3), 0.0
-    )
+    again = memory.fill(Cloud(points, late + 0.1, 3, coverage=Coverage(72, ())), level_cloud(points), np.zeros(3))
     assert again.unknown == () and again.unknown_points.shape == (0, 3)
 
 
