@@ -356,7 +356,7 @@ class Reassembler:
         max_points_per_scan: int = 1 << 20,
         resync_gap: int = 64,
         finished_memory: int = 64,
-        settle_s: float = 0.02,
+        settle_s: float = 0.05,
         max_datagrams_per_scan: int = 16384,
     ):
         if max_partial_scans < 1 or max_points_per_scan < 0 or resync_gap < 1 or finished_memory < 1:

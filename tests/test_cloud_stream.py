@@ -620,7 +620,7 @@ def test_a_scan_is_delivered_whole_the_moment_its_last_part_arrives():
     r = Reassembler()
     for i in order[:-1]:
         assert r.feed(d[i], 0.0) == []
-    assert r.partial_scans == 1 and r.next_deadline_s() == pytest.approx(0.02)
+    assert r.partial_scans == 1 and r.next_deadline_s() == pytest.approx(0.05)
     [out] = r.feed(d[order[-1]], 0.0)
     assert out.coverage == Coverage(SECTORS, ()) and same_bits(out.points_sensor, grouped(cloud.points_sensor, SECTORS))
     assert (out.scan_id, out.capture_time_s, out.mount) == (1, 0.1, MOUNT_F32)
