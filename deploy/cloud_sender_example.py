@@ -28,11 +28,17 @@ sent: use `--latency-s` for the time from capture to hand-over when the driver g
 The sensor's mounting (`--mount-translation`, `--mount-quaternion`: where the sensor sits on the body, FRD,
 and the rotation from the sensor frame to the body frame) travels in every datagram.
 
-Each scan is sent as version 2 of the stream: its azimuth (sensor frame) cut into `--sectors` equal sectors
+Every datagram is signed with the cloud stream's key (`--key-file PATH`: 64 hex characters in a file only
+its owner can read; the flight process is given the same file with `--cloud-key-file`, or the key inline
+as `cloud_key:` in its config): the flight process believes only datagrams whose MAC verifies, and only
+from the first address that sent it some (docs/cloud-stream.md). `--insecure` sends unsigned, for a
+flight process run with `--insecure-cloud` only.
+
+Each scan is sent as version 3 of the stream: its azimuth (sensor frame) cut into `--sectors` equal sectors
 (default 72, 5 degrees each), each sector one datagram or a few, so that a lost datagram costs the flight
 process that sector, not the scan. A real driver that hands over columns or packets as they come may send
 each sector as soon as the sensor has swept it; the flight process needs the sectors of one scan to share
-its id, capture time and mount. The flight process refuses version 1 (the old point-order chunking).
+its id, capture time and mount. The flight process refuses versions 1 and 2 (unsigned).
 """
 
 from __future__ import annotations
@@ -55,12 +61,14 @@ import numpy as np  # noqa: E402
 from flight.cloud_wire import (  # noqa: E402
     DEFAULT_SECTORS,
     HEADER_BYTES,
+    MAC_BYTES,
     MAX_DATAGRAM_BYTES,
     MAX_SECTORS,
     MAX_UDP_PAYLOAD_BYTES,
     POINT_BYTES,
     encode_scan,
 )
+from flight.keys import describe, load_key_file  # noqa: E402
 from flight.udp_url import UrlError, parse_udp_url  # noqa: E402
 from perception.cloud import Cloud, SensorMount  # noqa: E402
 
@@ -177,6 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--count", type=int, default=0, help="stop after this many scans (default: run until stopped)")
     p.add_argument("--mavlink", metavar="URL", help="MAVLink stream to take the vehicle's clock from (udpin://...)")
     p.add_argument("--boot-offset-s", type=float, help="vehicle clock = this computer's monotonic clock + S")
+    p.add_argument("--key-file", metavar="PATH", help="the cloud stream's key (64 hex characters, mode 600)")
+    p.add_argument("--insecure", action="store_true", help="send unsigned (a flight process with --insecure-cloud)")
     p.add_argument("--latency-s", type=float, default=0.0, help="capture to hand-over time to subtract (s)")
     p.add_argument("--mount-translation", default="0,0,0", metavar="X,Y,Z", help="sensor origin, body FRD (m)")
     p.add_argument("--mount-quaternion", default="1,0,0,0", metavar="W,X,Y,Z", help="sensor-to-body rotation")
@@ -205,11 +215,14 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--rate must be positive, got {args.rate}")
         if not 1 <= args.sectors <= MAX_SECTORS:
             raise ValueError(f"--sectors must be in [1, {MAX_SECTORS}], got {args.sectors}")
-        if not HEADER_BYTES + POINT_BYTES <= args.datagram_bytes <= MAX_UDP_PAYLOAD_BYTES:
+        if not HEADER_BYTES + MAC_BYTES + POINT_BYTES <= args.datagram_bytes <= MAX_UDP_PAYLOAD_BYTES:
             raise ValueError(
-                f"--datagram-bytes must be in [{HEADER_BYTES + POINT_BYTES}, {MAX_UDP_PAYLOAD_BYTES}], "
+                f"--datagram-bytes must be in [{HEADER_BYTES + MAC_BYTES + POINT_BYTES}, {MAX_UDP_PAYLOAD_BYTES}], "
                 f"got {args.datagram_bytes}"
             )
+        if bool(args.key_file) == bool(args.insecure):
+            raise ValueError("give --key-file PATH (the key the flight process reads the stream with), or --insecure")
+        key = load_key_file(args.key_file) if args.key_file else None  # KeyFileError is a ValueError
         scans = StubDriver().scans() if args.source == "stub" else file_scans(Path(args.source), loop=True)
     except (UrlError, ValueError, OSError) as exc:
         print(f"cloud_sender_example: error: {exc}", file=sys.stderr)
@@ -234,14 +247,18 @@ def main(argv: list[str] | None = None) -> int:
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 * 1024 * 1024)
     period = 1.0 / args.rate
     start, sent = time.monotonic(), 0
-    print(f"cloud_sender_example: {args.source} at {args.rate:g} Hz in {args.sectors} sectors to {args.to}", flush=True)
+    signed = f"signed with key {describe(key)}" if key is not None else "UNSIGNED (--insecure)"
+    print(
+        f"cloud_sender_example: {args.source} at {args.rate:g} Hz in {args.sectors} sectors to {args.to}, {signed}",
+        flush=True,
+    )
     try:
         for scan_id, points in enumerate(scans):
             if args.count and scan_id >= args.count:
                 break
             capture = clock.now() - args.latency_s  # a real driver: its scan's own stamp, on the vehicle clock
             cloud = Cloud(points_sensor=points, capture_time_s=capture, scan_id=scan_id & 0xFFFFFFFF, mount=mount)
-            for datagram in encode_scan(cloud, args.datagram_bytes, args.sectors):
+            for datagram in encode_scan(cloud, args.datagram_bytes, args.sectors, key=key):
                 sock.sendto(datagram, (to.host, to.port))
             sent += 1
             wait = start + sent * period - time.monotonic()

@@ -12,12 +12,24 @@ mission: ../missions/five_obstacles.yaml
 # the companion's UART (Raspberry Pi 5: /dev/ttyAMA0 on GPIO 14/15 with `dtparam=uart0=on`; a USB-serial
 # adapter: /dev/ttyUSB0; Jetson Orin: /dev/ttyTHS1). The baud rate must equal PX4's SER_TEL2_BAUD.
 mavlink: serial:///dev/ttyAMA0:921600
-# A flight controller on Ethernet (Pixhawk 6X, ...) with a MAVLink instance sending to this computer:
-# mavlink: udpin://0.0.0.0:14540
+# A flight controller on Ethernet (Pixhawk 6X, ...) with a MAVLink instance sending to this computer: listen
+# on the interface it is wired to only (never 0.0.0.0 on a network others share), and firewall the port
+# (docs/companion.md, Security). Over UDP the flight process's gate believes only the autopilot below, from
+# the endpoint it first heard it on; with a key, only validly signed MAVLink 2.
+# mavlink: udpin://10.41.10.2:14540
+# The autopilot the gate believes (PX4: MAV_SYS_ID, and component 1).
+autopilot_system_id: 1
+autopilot_component_id: 1
+# MAVLink 2 signing (UDP only; the same key in PX4, a build with message signing): a file only the service's
+# user can read, made with `dualtrack keygen /etc/dualtrack/mavlink.key`.
+# mavlink_key_file: /etc/dualtrack/mavlink.key
 
 # Where the LiDAR bridge (deploy/cloud_sender_example.py, or your driver's) sends the cloud stream
 # (docs/cloud-stream.md). Loopback: the bridge runs on this computer.
 cloud: udpin://127.0.0.1:15000
+# The cloud stream's key (required): the bridge signs every datagram with it (its --key-file). Make it once
+# with `dualtrack keygen /etc/dualtrack/cloud.key`, owned by the service's user, mode 600.
+cloud_key_file: /etc/dualtrack/cloud.key
 
 # One folder per flight: flight.mcap (Foxglove opens it; `dualtrack replay` checks it).
 log: /var/lib/dualtrack/flights/{timestamp}

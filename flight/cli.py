@@ -59,6 +59,12 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
 
     try:
         config = config_from_args(args)
+        if args.cloud_key_file:  # KeyFileError is a ValueError: one line, exit 2
+            import dataclasses
+
+            from flight.keys import load_key_file
+
+            config = dataclasses.replace(config, cloud_key=load_key_file(args.cloud_key_file))
     except ValueError as exc:
         print(f"dualtrack sitl: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -87,6 +93,22 @@ def _add_sitl_faults(parser: argparse.ArgumentParser) -> None:
     faults.add_argument("--cloud-delay-ms", type=float, default=0.0, metavar="D", help="delay cloud datagrams")
     faults.add_argument("--wind-mps", metavar="N,E,D", help="steady wind, m/s (NED)")
     faults.add_argument("--gusts", action="store_true", help="turbulence on")
+
+
+def _cmd_keygen(args: argparse.Namespace) -> int:
+    from flight.keys import KeyFileError, describe, new_key, write_key_file
+
+    try:
+        key = new_key()
+        path = write_key_file(args.path, key)
+    except FileExistsError:
+        print(f"dualtrack keygen: error: {args.path} exists; a key is never overwritten", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except (OSError, KeyFileError) as exc:
+        print(f"dualtrack keygen: error: cannot write {args.path}: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(f"dualtrack keygen: wrote a new key to {path} (mode 600), {describe(key)}")
+    return EXIT_OK
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -121,6 +143,13 @@ def build_parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check", help="validate mission files and print a summary of each")
     check.add_argument("missions", nargs="+", help="mission files (YAML)")
     check.set_defaults(func=_cmd_check)
+    keygen = sub.add_parser(
+        "keygen",
+        help="write a new 32-byte key (the MAVLink signing key or the cloud stream's) to a new file only its owner "
+        "can read; copy it to both ends of the link (docs/companion.md, Security)",
+    )
+    keygen.add_argument("path", help="the key file to create (never overwritten)")
+    keygen.set_defaults(func=_cmd_keygen)
     sitl = sub.add_parser("sitl", help="the simulated PX4 vehicle, in real time, over MAVLink (until stopped)")
     sitl.add_argument("mission", help="mission file (YAML): the world, the start and the sensor")
     sitl.add_argument("--mavlink", default="udpout://127.0.0.1:14540", help="MAVLink address (default %(default)s)")
@@ -129,6 +158,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--fdm", choices=("jsbsim", "simple"), default="jsbsim", help="vehicle model (default %(default)s)"
     )
     sitl.add_argument("--log", metavar="DIR", help="write the ground truth (state, clearance, events) to DIR")
+    sitl.add_argument(
+        "--mavlink-key-file",
+        metavar="PATH",
+        help="MAVLink 2 signing key (64 hex characters, a file only its owner can read): sign every message, "
+        "accept only validly signed ones",
+    )
+    sitl.add_argument(
+        "--cloud-key-file",
+        metavar="PATH",
+        help="the cloud stream's MAC key (64 hex characters, a file only its owner can read): sign every cloud "
+        "datagram (default: unsigned, read only by a flight process run with --insecure-cloud)",
+    )
     _add_sitl_faults(sitl)
     sitl.set_defaults(func=_cmd_sitl)
 
@@ -207,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args))
     except MissionError as exc:
-        print(f"error: invalid mission\n{exc}", file=sys.stderr)
+        print(f"error: invalid mission: {exc}", file=sys.stderr)  # one line (flight.mission)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         return 130

@@ -7,10 +7,13 @@ processes, over real MAVLink and the real cloud stream on loopback, then the met
    already). Any of them wrong: a clear message and exit status 2, and no process was started.
 2. Two free UDP ports P1 (MAVLink) and P2 (cloud). The SITL starts first:
    `dualtrack sitl MISSION --fdm F --mavlink udpout://127.0.0.1:P1 --cloud udpout://127.0.0.1:P2
-   --log DIR/sitl --seed N [faults]`, and once it runs, the flight process:
-   `python flight/main.py --mission MISSION --mavlink udpin://0.0.0.0:P1 --cloud udpin://0.0.0.0:P2
-   --log DIR [--models M]`. Each child runs in a session of its own (a Ctrl-C at the terminal reaches
-   this process only, which then ends them in order) and gets SIGTERM should this process die.
+   --log DIR/sitl --mavlink-key-file K1 --cloud-key-file K2 --seed N [faults]`, and once it runs, the
+   flight process: `python flight/main.py --mission MISSION --mavlink udpin://127.0.0.1:P1
+   --cloud udpin://127.0.0.1:P2 --log DIR --mavlink-key-file K1 --cloud-key-file K2 [--models M]`. K1 and
+   K2 are a new MAVLink signing key and cloud key for this flight (flight/keys.py), in a temporary folder
+   only this user can read, removed when the flight ends. Each child runs in a session of its own (a
+   Ctrl-C at the terminal reaches this process only, which then ends them in order) and gets SIGTERM
+   should this process die.
 3. The flight process is waited for, within a wall-clock limit from the mission (start-up, the climb,
    the mission's timeout, the landing); past it, it is interrupted (SIGINT: hold and land). When the
    SITL's ground truth reports a crash, the flight is ended at once (a wreck does not land). Then the SITL
@@ -33,10 +36,12 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -44,6 +49,8 @@ from datetime import datetime
 from pathlib import Path
 
 import numpy as np
+
+from flight.keys import new_key, write_key_file
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 REPO = Path(__file__).resolve().parents[1]
@@ -74,12 +81,12 @@ class BadInput(ValueError):
 
 
 def _free_udp_ports(n: int) -> list[int]:
-    """n distinct UDP ports free on every interface now (held together while picked)."""
+    """n distinct UDP ports free on loopback now (held together while picked)."""
     socks = []
     try:
         for _ in range(n):
             s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            s.bind(("0.0.0.0", 0))
+            s.bind(("127.0.0.1", 0))
             socks.append(s)
         return [s.getsockname()[1] for s in socks]
     finally:
@@ -276,6 +283,12 @@ class FlightRun:
         flight could not be flown at all; KeyboardInterrupt and _Stop pass through (after the cleanup)."""
         mavlink_port, cloud_port = _free_udp_ports(2)
         mission = str(self.mission_path.resolve())
+        # A fresh pair of keys for this flight only, in a folder only this user can enter, removed after it:
+        # the MAVLink link is signed both ways, the cloud stream authenticated (docs/companion.md, Security).
+        keys = Path(tempfile.mkdtemp(prefix="dualtrack-keys-"))
+        mavlink_key = str(write_key_file(keys / "mavlink.key", new_key()))
+        cloud_key = str(write_key_file(keys / "cloud.key", new_key()))
+        key_args = ["--mavlink-key-file", mavlink_key, "--cloud-key-file", cloud_key]
         sitl_cmd = [
             *_dualtrack_command(),
             "sitl",
@@ -288,6 +301,7 @@ class FlightRun:
             f"udpout://127.0.0.1:{cloud_port}",
             "--log",
             str((self.out / "sitl").resolve()),
+            *key_args,
             *self.sitl_args,
         ]
         flight_cmd = [
@@ -296,11 +310,12 @@ class FlightRun:
             "--mission",
             mission,
             "--mavlink",
-            f"udpin://0.0.0.0:{mavlink_port}",
+            f"udpin://127.0.0.1:{mavlink_port}",
             "--cloud",
-            f"udpin://0.0.0.0:{cloud_port}",
+            f"udpin://127.0.0.1:{cloud_port}",
             "--log",
             str(self.out.resolve()),
+            *key_args,
         ]
         if self.models:
             flight_cmd += ["--models", str(Path(self.models).resolve())]
@@ -334,6 +349,7 @@ class FlightRun:
             sitl.end()
         finally:
             self._end_children()
+            shutil.rmtree(keys, ignore_errors=True)
 
 
 def _crashed(truth_dir: Path) -> bool:

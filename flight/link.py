@@ -51,6 +51,9 @@ from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from mavsdk.plugins.offboard import OffboardError, PositionNedYaw, VelocityNedYaw
 from mavsdk.plugins.telemetry import FlightMode, LandedState
 
+from flight.mavlink_gate import GateError, MavlinkGate
+from flight.udp_url import UrlError, parse_udp_url
+
 ACTION_TIMEOUT_S = 5.0  # an action (arm, land, ...) that has not been acknowledged by then has failed
 
 
@@ -164,8 +167,21 @@ class Link:
     MAVSDK's own warnings, a cut stream); it may be called from any thread.
     """
 
-    def __init__(self, log_event: Callable[..., None]):
+    def __init__(
+        self,
+        log_event: Callable[..., None],
+        *,
+        system_id: int = 1,
+        component_id: int = 1,
+        signing_key: bytes | None = None,
+        autopilot_endpoint: tuple[str, int] | None = None,
+    ):
         self._log = log_event
+        self.autopilot_endpoint = autopilot_endpoint
+        self.system_id = system_id
+        self.component_id = component_id
+        self._signing_key = signing_key
+        self.gate: MavlinkGate | None = None
         self.telemetry = Telemetry()
         self.clock = VehicleClock()
         self._mavsdk: Mavsdk | None = None
@@ -187,20 +203,58 @@ class Link:
         Raises LinkError when the address cannot be opened or no autopilot is heard."""
         _route_mavsdk_log(self._log)
         self.url = url
+        mavsdk_url = url
+        if url.startswith(("udpin://", "udpout://")):  # through the gate (flight/mavlink_gate.py)
+            try:
+                self.gate = MavlinkGate(
+                    parse_udp_url(url),
+                    self.system_id,
+                    self.component_id,
+                    self._signing_key,
+                    self._log,
+                    autopilot_endpoint=self.autopilot_endpoint,
+                )
+                self.gate.open()
+            except (UrlError, GateError) as exc:
+                raise LinkAddressError(str(exc)) from exc
+            self.gate.start()
+            mavsdk_url = self.gate.mavsdk_url
+        elif self._signing_key is not None:
+            raise LinkAddressError(f"{url}: MAVLink signing is done by the gate, which speaks UDP only")
         self._mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER))
         try:
-            await self._mavsdk.add_any_connection(url)
+            await self._mavsdk.add_any_connection(mavsdk_url)
         except MavsdkConnectionError as exc:
             raise LinkAddressError(f"cannot open MAVLink address {url}: {exc}") from exc
-        system = await self._mavsdk.first_autopilot(timeout_s=timeout_s)
+        system = await self._first_autopilot(timeout_s)
         if system is None:
-            raise LinkError(f"no autopilot heard on {url} within {timeout_s:g} s")
+            raise LinkError(
+                f"no autopilot (system {self.system_id}, component {self.component_id}) heard on {url} "
+                f"within {timeout_s:g} s{self._gate_note()}"
+            )
         self._system = system
         self._action = ActionAsync(system)
         self._offboard = OffboardAsync(system)
         self.telemetry.connected = True
         self.telemetry.received_at_s = time.monotonic()
         self._start_telemetry(system)
+
+    async def _first_autopilot(self, timeout_s: float):
+        """MAVSDK's first autopilot: through the gate, the only system MAVSDK can hear is the pinned one."""
+        return await self._mavsdk.first_autopilot(timeout_s=timeout_s)
+
+    def _gate_note(self) -> str:
+        if self.gate is None:
+            return ""
+        s = self.gate.stats
+        parts = []
+        if s.foreign_datagrams:
+            parts.append(f"{s.foreign_datagrams} datagrams from {len(s.foreign_endpoints)} other endpoints ignored")
+        if s.wrong_system:
+            parts.append(f"{s.wrong_system} frames of other systems ignored")
+        if s.unsigned or s.bad_signature:
+            parts.append(f"{s.unsigned} unsigned and {s.bad_signature} badly signed frames refused")
+        return f" ({'; '.join(parts)})" if parts else ""
 
     def _start_telemetry(self, system) -> None:
         tel = TelemetryAsync(system)
@@ -407,6 +461,8 @@ class Link:
         if self._mavsdk is not None:
             self._mavsdk.destroy()
             self._mavsdk = None
+        if self.gate is not None:
+            self.gate.close()
 
 
 _log_sink: list[Callable[..., None]] = []

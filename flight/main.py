@@ -60,22 +60,29 @@ import dataclasses  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
 import signal  # noqa: E402
+import socket  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from datetime import datetime  # noqa: E402
 from typing import Annotated, Any  # noqa: E402
 
 import numpy as np  # noqa: E402
-import yaml  # noqa: E402
 from pydantic import BaseModel, ConfigDict, Field, ValidationError  # noqa: E402
 
+from flight import safe_yaml  # noqa: E402
 from flight.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK  # noqa: E402
 from flight.cloud_wire import VERSION as CLOUD_STREAM_VERSION  # noqa: E402
+from flight.keys import KeyFileError  # noqa: E402
 from flight.loop import LoopLimits  # noqa: E402
 from flight.udp_url import UrlError, parse_udp_url  # noqa: E402
 
-DEFAULT_MAVLINK = "udpin://0.0.0.0:14540"
-DEFAULT_CLOUD = "udpin://0.0.0.0:15000"
+# Loopback unless configured otherwise: on a companion computer PX4 arrives over a UART (serial://) or from
+# a local router; listening on every interface is a choice the config file makes (docs/companion.md).
+DEFAULT_MAVLINK = "udpin://127.0.0.1:14540"
+DEFAULT_CLOUD = "udpin://127.0.0.1:15000"
 POLL_S = 0.02
+# A scan stamped more than this ahead of the vehicle's clock is refused (docs/cloud-stream.md): clock
+# estimation and a bridge's stamping err by milliseconds, a forged or broken stamp by more.
+CLOUD_FUTURE_TOLERANCE_S = 0.1
 
 
 class ConfigError(ValueError):
@@ -106,6 +113,13 @@ class _ConfigFile(BaseModel):
     cloud_timeout_s: PositiveReal = 10.0
     land_timeout_s: PositiveReal = 60.0
     max_start_distance_m: PositiveReal = 5.0
+    mavlink_key: str | None = None  # 64 hex characters: MAVLink 2 signing (flight/mavlink_gate.py)
+    mavlink_key_file: str | None = None  # or the key in a file of its own (mode 600)
+    cloud_key: str | None = None  # 64 hex characters: the cloud stream's MAC key (docs/cloud-stream.md)
+    cloud_key_file: str | None = None
+    autopilot_system_id: Annotated[int, Field(ge=1, le=255)] = 1
+    autopilot_component_id: Annotated[int, Field(ge=1, le=255)] = 1
+    autopilot_endpoint: str | None = None  # udpin: "HOST:PORT", the only endpoint the gate believes
     limits: _LimitsFile = Field(default_factory=_LimitsFile)
 
 
@@ -125,6 +139,12 @@ class FlightSettings:
     limits: LoopLimits
     debug_stall_at_s: float | None = None
     max_start_distance_m: float = 5.0
+    mavlink_key: bytes | None = dataclasses.field(default=None, repr=False)  # a secret: never logged
+    cloud_key: bytes | None = dataclasses.field(default=None, repr=False)  # a secret: never logged
+    insecure_cloud: bool = False  # --insecure-cloud: the cloud stream read unauthenticated (warned, logged)
+    autopilot_system_id: int = 1
+    autopilot_component_id: int = 1
+    autopilot_endpoint: tuple[str, int] | None = None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -134,6 +154,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mission", metavar="M", help="mission file (YAML)")
     p.add_argument("--mavlink", metavar="URL", help=f"MAVLink address (default {DEFAULT_MAVLINK})")
     p.add_argument("--cloud", metavar="URL", help=f"LiDAR cloud stream address (default {DEFAULT_CLOUD})")
+    p.add_argument(
+        "--mavlink-key-file",
+        metavar="FILE",
+        help="MAVLink 2 signing key (64 hex characters, a file only its owner can read): every message to the "
+        "autopilot is signed and only validly signed ones from it are believed (default: `mavlink_key` of "
+        "--config, else unsigned)",
+    )
+    p.add_argument(
+        "--cloud-key-file",
+        metavar="FILE",
+        help="the cloud stream's MAC key (64 hex characters, a file only its owner can read): only scans signed "
+        "with it are believed (default: `cloud_key` of --config; one of them, or --insecure-cloud, is required)",
+    )
+    p.add_argument(
+        "--insecure-cloud",
+        action="store_true",
+        help="read the cloud stream without authentication: anyone who can reach its port can feed the vehicle "
+        "obstacles, or none (a warning at start and in the log)",
+    )
     p.add_argument("--log", metavar="DIR", help="log folder (default runs/flights/<timestamp>)")
     p.add_argument("--config", metavar="FILE", help="YAML settings (see the module docstring)")
     p.add_argument("--models", metavar="DIR", help="folder of trt.onnx and cva.onnx (default the shipped ones)")
@@ -160,9 +199,10 @@ def resolve_settings(args: argparse.Namespace) -> FlightSettings:
     if args.config:
         path = Path(args.config)
         try:
-            data = yaml.safe_load(path.read_text(encoding="utf-8"))
-        except (OSError, yaml.YAMLError) as exc:
-            raise ConfigError(f"{path}: cannot read the config file: {exc}") from exc
+            data = safe_yaml.load_file(path, what="config file")  # bounded, like a mission file
+        except safe_yaml.SafeYamlError as exc:
+            where = safe_yaml.bounded_path(path) + ("" if exc.line is None else f":{exc.line}")
+            raise ConfigError(f"{where}: cannot read the config file: {exc.message}") from None
         if data is None:
             data = {}
         if not isinstance(data, dict):
@@ -170,8 +210,10 @@ def resolve_settings(args: argparse.Namespace) -> FlightSettings:
         try:
             cfg = _ConfigFile.model_validate(data)
         except ValidationError as exc:
-            problems = "; ".join(f"{'.'.join(str(x) for x in e['loc'])}: {e['msg']}" for e in exc.errors())
-            raise ConfigError(f"{path}: {problems}") from exc
+            problems = "; ".join(
+                f"{'.'.join(safe_yaml.one_line(str(x), 60) for x in e['loc'])}: {e['msg']}" for e in exc.errors()
+            )
+            raise ConfigError(safe_yaml.one_line(f"{safe_yaml.bounded_path(path)}: {problems}", 500)) from exc
         base = path.resolve().parent
 
     def from_file(value: str | None) -> Path | None:
@@ -208,7 +250,71 @@ def resolve_settings(args: argparse.Namespace) -> FlightSettings:
         max_start_distance_m=args.max_start_distance
         if args.max_start_distance is not None
         else cfg.max_start_distance_m,
+        mavlink_key=_mavlink_key(args, cfg, mavlink, from_file),
+        cloud_key=_cloud_key(args, cfg, from_file),
+        insecure_cloud=bool(args.insecure_cloud),
+        autopilot_system_id=cfg.autopilot_system_id,
+        autopilot_component_id=cfg.autopilot_component_id,
+        autopilot_endpoint=_endpoint(cfg.autopilot_endpoint, mavlink),
     )
+
+
+def _endpoint(text: str | None, mavlink: str) -> tuple[str, int] | None:
+    """`autopilot_endpoint: HOST:PORT` (an IPv4 address and a port), for a udpin MAVLink address only."""
+    if text is None:
+        return None
+    host, colon, port = text.rpartition(":")
+    try:
+        socket.inet_aton(host)
+        if not colon or not port.isdigit() or not 0 < int(port) < 65536:
+            raise ValueError
+    except (OSError, ValueError):
+        raise ConfigError(f"autopilot_endpoint: expected IPV4:PORT, e.g. 10.41.10.1:14580, got {text[:60]!r}") from None
+    if not mavlink.startswith("udpin://"):
+        raise ConfigError("autopilot_endpoint: only for a udpin:// MAVLink address (udpout names its autopilot)")
+    return host, int(port)
+
+
+def _key(option_file: str | None, inline: str | None, config_file: Path | None, name: str, config) -> bytes | None:
+    """A key from, in this order: the command line's key file, the config's `NAME_file` (a path relative to
+    the config), the config's inline `NAME` (the config file must then be readable by its owner only).
+    None when none is given. Raises KeyFileError or ConfigError."""
+    from flight.keys import check_private, load_key_file, parse_key
+
+    if option_file:
+        return load_key_file(option_file)
+    if inline is not None and config_file is not None:
+        raise ConfigError(f"{config}: `{name}` and `{name}_file`: give one or the other")
+    if config_file is not None:
+        return load_key_file(config_file)
+    if inline is not None:
+        check_private(Path(config), "config file")
+        return parse_key(inline, f"{config}: {name}")
+    return None
+
+
+def _mavlink_key(args: argparse.Namespace, cfg: _ConfigFile, mavlink: str, from_file) -> bytes | None:
+    """The MAVLink signing key (--mavlink-key-file, `mavlink_key_file:` or `mavlink_key:`); None: unsigned."""
+    key = _key(args.mavlink_key_file, cfg.mavlink_key, from_file(cfg.mavlink_key_file), "mavlink_key", args.config)
+    if key is None:
+        return None
+    if not mavlink.startswith(("udpin://", "udpout://")):
+        raise ConfigError(f"{mavlink}: MAVLink signing is done by the flight process's gate, which speaks UDP only")
+    return key
+
+
+def _cloud_key(args: argparse.Namespace, cfg: _ConfigFile, from_file) -> bytes | None:
+    """The cloud stream's key (--cloud-key-file, `cloud_key_file:` or `cloud_key:`); None only with
+    --insecure-cloud. Raises KeyFileError or ConfigError."""
+    key = _key(args.cloud_key_file, cfg.cloud_key, from_file(cfg.cloud_key_file), "cloud_key", args.config)
+    if key is not None and args.insecure_cloud:
+        raise ConfigError("--insecure-cloud and a cloud key: give one or the other")
+    if key is None and not args.insecure_cloud:
+        raise ConfigError(
+            "no cloud key: give --cloud-key-file FILE (or `cloud_key_file:` in --config), the key the LiDAR bridge "
+            "signs the cloud stream with; or --insecure-cloud to read it unauthenticated (docs/cloud-stream.md)"
+        )
+    return key
 
 
 SERIAL_SCHEMES = ("serial", "serial_flowcontrol")
@@ -276,7 +382,13 @@ class Flight:
         self.brain = brain
         self.log = log
         self.meta = meta
-        self.link = Link(log.log_event)
+        self.link = Link(
+            log.log_event,
+            system_id=settings.autopilot_system_id,
+            component_id=settings.autopilot_component_id,
+            signing_key=settings.mavlink_key,
+            autopilot_endpoint=settings.autopilot_endpoint,
+        )
         self.clouds = None
         self.signals: list[str] = []
         self._signal_event: asyncio.Event | None = None
@@ -364,9 +476,12 @@ class Flight:
                 cloud_stats=dataclasses.asdict(stats) if stats is not None else None,
                 cloud_scans=self.clouds.scans if self.clouds is not None else 0,
                 setpoints_sent=self.link.setpoints_sent,
+                mavlink_gate=self.link.gate.stats.as_dict() if self.link.gate is not None else None,
             )
             if stats is not None:
                 print(f"flight: {cloud_stream_summary(stats)}", flush=True)
+            if self.link.gate is not None:
+                print(f"flight: {mavlink_gate_summary(self.link.gate.stats)}", flush=True)
             await self.link.close()
             if self.clouds is not None:
                 self.clouds.close()
@@ -379,11 +494,32 @@ class Flight:
 
         s, tel = self.settings, self.link.telemetry
         try:
-            self.clouds = await CloudReceiver.open(s.cloud)
+            self.clouds = await CloudReceiver.open(
+                s.cloud,
+                key=s.cloud_key,
+                insecure=s.insecure_cloud,
+                vehicle_clock=self.link.clock.now,
+                max_age_s=self.brain.config.stale_cloud_s,
+                future_tolerance_s=CLOUD_FUTURE_TOLERANCE_S,
+                on_event=self._cloud_event,
+            )
         except OSError as exc:
             self.warn(f"error: cannot listen for the cloud on {s.cloud}: {exc}")
             return EXIT_BAD_INPUT
-        self.log.log_event("cloud_listening", url=s.cloud, receive_buffer_bytes=self.clouds.receive_buffer_bytes)
+        from flight.keys import describe
+
+        self.log.log_event(
+            "cloud_listening",
+            url=s.cloud,
+            receive_buffer_bytes=self.clouds.receive_buffer_bytes,
+            key=describe(s.cloud_key),
+            insecure=s.insecure_cloud,
+        )
+        if s.insecure_cloud:
+            self.warn(
+                f"WARNING: --insecure-cloud: the cloud stream on {s.cloud} is read without authentication; anyone "
+                "who can reach that port can feed the vehicle obstacles, or none"
+            )
 
         self.say(f"connecting to the vehicle on {s.mavlink}")
         await self.interruptible(self.link.connect(s.mavlink, s.connect_timeout_s), "connecting")
@@ -431,16 +567,24 @@ class Flight:
                 f"a first LiDAR cloud on {s.cloud} (no cloud: not arming)",
             )
         except FlightFailure as exc:
-            if self.clouds.stats.wrong_version:
+            cs = self.clouds.stats
+            if cs.wrong_version:
                 raise FlightFailure(
-                    f"{exc}: {self.clouds.stats.wrong_version} datagrams of another version of the cloud stream "
+                    f"{exc}: {cs.wrong_version} datagrams of another version of the cloud stream "
                     f"came (an old sender?); this flight process reads version {CLOUD_STREAM_VERSION} only "
                     "(docs/cloud-stream.md): update the LiDAR bridge"
+                ) from None
+            if cs.unauthenticated or cs.wrong_sender or cs.from_future or cs.too_old:
+                raise FlightFailure(
+                    f"{exc}: {cs.unauthenticated} datagrams failed authentication ({cs.wrong_key} of them signed "
+                    f"with another key than {describe(s.cloud_key)}), {cs.wrong_sender} came from another sender "
+                    f"than {self.clouds.reassembler.pinned_sender}, {cs.from_future} scans were stamped in the "
+                    f"future and {cs.too_old} too old on the vehicle's clock (docs/cloud-stream.md)"
                 ) from None
             raise
         stale_s = self.brain.config.stale_cloud_s
         await self.until(
-            lambda: self._cloud_age_s() <= stale_s,
+            lambda: -CLOUD_FUTURE_TOLERANCE_S <= self._cloud_age_s() <= stale_s,  # a cloud from the future is not fresh
             max(2.0, 3 * stale_s),
             f"a fresh LiDAR cloud (the last one is {self._cloud_age_s():.2f} s old; not arming)",
         )
@@ -491,6 +635,12 @@ class Flight:
                 since_process_start_s=round(flight_loop.first_track_setpoint_s - PROCESS_START_S, 3),
             )
         return await self._finish(outcome)
+
+    def _cloud_event(self, kind: str, **fields: Any) -> None:
+        """The cloud receiver pinned a sender (a re-pin: the one before was silent): say it and log it."""
+        self.log.log_event(kind, **fields)
+        again = f", in place of {fields['previous']} (silent)" if fields.get("repin") else ""
+        print(f"flight: cloud sender pinned: {fields.get('sender')}{again}", flush=True)
 
     def _cloud_age_s(self) -> float:
         latest = self.clouds.latest
@@ -601,7 +751,7 @@ def prepare(args: argparse.Namespace):
         "mission": mission.name,
         "mission_file": str(Path(settings.mission).resolve()),
         "models": {"trt": str(brain.trt.path), "cva": str(brain.cva.path)},
-        "settings": dataclasses.asdict(settings),
+        "settings": loggable_settings(settings),
         "brain_config": dataclasses.asdict(config),
         "python": platform.python_version(),
         "versions": _versions(),
@@ -609,6 +759,20 @@ def prepare(args: argparse.Namespace):
         "warm_up": warm,
     }
     return settings, mission, brain, meta
+
+
+def loggable_settings(settings: FlightSettings) -> dict:
+    """The settings for the log: every key (a field named *_key) replaced by its fingerprint, never itself."""
+    from flight.keys import describe
+
+    out = {}
+    for f in dataclasses.fields(settings):
+        value = getattr(settings, f.name)
+        if f.name.endswith("_key"):
+            out[f.name] = describe(value)
+        else:
+            out[f.name] = dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value
+    return out
 
 
 def warmed_agent(reference, models_dir, config=None):
@@ -651,6 +815,23 @@ def warm_up_only(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def mavlink_gate_summary(stats) -> str:
+    """One line for the pilot: what the MAVLink gate passed and refused (flight.mavlink_gate.GateStats)."""
+    line = f"MAVLink gate: autopilot at {stats.pinned or 'never heard'}; {stats.to_mavsdk} frames in, "
+    line += f"{stats.to_autopilot} out"
+    refused = [
+        (stats.foreign_datagrams, f"datagrams from {len(stats.foreign_endpoints)} other endpoints"),
+        (stats.wrong_system, "frames of other systems"),
+        (stats.unsigned, "unsigned frames"),
+        (stats.bad_signature, "badly signed frames"),
+        (stats.replayed, "replayed frames"),
+        (stats.unsignable, "frames MAVSDK sent that could not be signed"),
+        (stats.garbage, "datagrams with garbage"),
+    ]
+    parts = [f"{n} {what}" for n, what in refused if n]
+    return line + ("; refused " + ", ".join(parts) if parts else "; nothing refused")
+
+
 def cloud_stream_summary(stats) -> str:
     """One line for the pilot: what the cloud stream delivered and lost (flight.cloud_wire counters)."""
     line = (
@@ -664,10 +845,23 @@ def cloud_stream_summary(stats) -> str:
             (stats.wrong_version, "of another stream version"),
             (stats.duplicates, "duplicate"),
             (stats.late, "late"),
+            (stats.unauthenticated, "unauthenticated"),
+            (stats.wrong_sender, "from another sender"),
         )
         if n
     ]
-    return line + (f"; {', '.join(dropped)} datagrams dropped" if dropped else "")
+    line += f"; {', '.join(dropped)} datagrams dropped" if dropped else ""
+    refused = [
+        f"{n} {what}"
+        for n, what in (
+            (stats.from_future, "from the future"),
+            (stats.too_old, "too old"),
+            (stats.unsynced, "before the vehicle's clock was known"),
+        )
+        if n
+    ]
+    line += f"; scans refused: {', '.join(refused)}" if refused else ""
+    return line + (f"; sender re-pinned {stats.repins} times" if stats.repins else "")
 
 
 def _versions() -> dict:
@@ -696,12 +890,12 @@ def main(argv: list[str] | None = None) -> int:
         print("flight: interrupted before anything started", file=sys.stderr)
         return EXIT_FAILED
     except MissionError as exc:
-        print(f"flight: error: invalid mission\n{exc}", file=sys.stderr)
+        print(f"flight: error: invalid mission: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except PolicyLoadError as exc:
         print(f"flight: error: invalid policy: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except (ConfigError, UrlError) as exc:
+    except (ConfigError, UrlError, KeyFileError) as exc:
         print(f"flight: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:

@@ -5,12 +5,19 @@ all in PX4 local NED (z down: 2 m altitude is z = -2.0). `load_mission` is the o
 dualtrack: the SITL vehicle, the bench, the flight process and the plots all call it, so a file that
 loads here flies everywhere, and a file that does not gets one `MissionError` that names the file, the
 field, the line and what was expected. Commands exit with status 2 on it.
+
+Hostile files are refused cheaply, before anything expensive (docs/missions.md, "Limits"): the bounded
+reading and YAML caps of flight/safe_yaml.py, then bounds on every number, list and string of the
+schema, on the reference's length, and on the world's size (obstacles, triangles, mesh files). A
+MissionError's message is one line of at most MAX_MESSAGE_CHARS characters.
 """
 
 from __future__ import annotations
 
 import difflib
 import math
+import os
+import stat
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +26,38 @@ from typing import Annotated, Any, Literal, Union
 import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from flight import safe_yaml
+from flight.safe_yaml import SafeYamlError, bounded_path, one_line, short_repr
+
+# ---------------------------------------------------------------------------------------------------
+# Limits (docs/missions.md, "Limits"). The YAML caps (file size, nodes, aliases, depth) are safe_yaml's.
+
+MAX_FILE_BYTES = safe_yaml.MAX_FILE_BYTES  # 1 MiB
+MAX_COORDINATE_M = 10_000.0  # |x|, |y|, |z| of every position: start, reference points, obstacle centres
+MAX_SIZE_M = 10_000.0  # every length: sizes, radii, heights, goal_radius_m
+MAX_SPEED_MPS = 100.0  # vehicle.max_speed_mps, and every component of an obstacle's velocity
+MAX_ACCEL_MPS2 = 100.0
+MAX_TIMEOUT_S = 86_400.0  # one day
+MAX_YAW_RAD = 100.0  # about 16 turns; more is a typo
+MAX_MESH_SCALE = 1_000.0
+MAX_RATE_HZ = 100.0
+MAX_RANGE_NOISE_M = 10.0
+MAX_REFERENCE_POINTS = 10_000
+MAX_REFERENCE_LENGTH_M = 2_000.0  # the sum of the chords: a polyline's length, a lower bound of a spline's
+MAX_OBSTACLES = 1_000
+MAX_WORLD_TRIANGLES = 2_000_000  # the world's meshes, as sitl/world.py tessellates them (about 150 MB)
+MAX_MESH_FILE_BYTES = 64 << 20  # each mesh file
+MAX_MESH_FILES_BYTES = 256 << 20  # all of a mission's mesh files together
+MAX_NAME_CHARS = 128
+MAX_DESCRIPTION_CHARS = 1_000
+MAX_PATH_CHARS = 1_024  # a mesh file's name
+MAX_MESSAGE_CHARS = 500  # a MissionError's message: one line
+MAX_PROBLEM_CHARS = 300  # one problem in it
+MAX_PROBLEMS_SHOWN = 3  # then "and K more problems"
+
+# Triangles of each kind of obstacle in sitl/world.py (round ones at its fixed resolution).
+_TRIANGLES = {"box": 12, "cylinder": 4 * 96, "sphere": 9_024, "hoop": 2 * 96 * 24}
 
 # ---------------------------------------------------------------------------------------------------
 # Errors
@@ -43,26 +82,52 @@ class MissionError(ValueError):
         super().__init__(self._format())
 
     def _format(self) -> str:
-        lines = []
-        for p in self.problems:
-            where = self.source
+        """One line of at most MAX_MESSAGE_CHARS: the first problems, each "FILE:LINE:COL: FIELD: MESSAGE"
+        (at most MAX_PROBLEM_CHARS), joined by " | ", then "| and K more problems"."""
+        source = bounded_path(self.source)
+        parts: list[str] = []
+        used = 0
+        for p in self.problems[:MAX_PROBLEMS_SHOWN]:
+            where = source
             if p.line is not None:
                 where += f":{p.line}"
                 if p.column is not None:
                     where += f":{p.column}"
-            field = f" {p.field}:" if p.field else ""
-            lines.append(f"{where}:{field} {p.message}")
-        return "\n".join(lines)
+            field = f" {one_line(p.field, 80)}:" if p.field else ""
+            part = one_line(f"{where}:{field} {one_line(p.message)}", MAX_PROBLEM_CHARS)
+            if parts and used + 3 + len(part) > MAX_MESSAGE_CHARS - 30:
+                break
+            parts.append(part)
+            used += len(part) + (3 if len(parts) > 1 else 0)
+        more = len(self.problems) - len(parts)
+        if more:
+            parts.append(f"and {more} more problem{'s' if more > 1 else ''}")
+        return one_line(" | ".join(parts), MAX_MESSAGE_CHARS)
 
 
 # ---------------------------------------------------------------------------------------------------
 # Schema. Numbers are strict (no "1.5" strings, no booleans) and finite; unknown keys are refused.
 
-Real = Annotated[float, Field(strict=True, allow_inf_nan=False)]
-PositiveReal = Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0.0)]
-NonNegativeReal = Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0.0)]
-Vec3 = Annotated[list[Real], Field(min_length=3, max_length=3)]
-Size3 = Annotated[list[PositiveReal], Field(min_length=3, max_length=3)]
+# Every number is also bounded (the Limits above), so that no file can make anything downstream huge.
+
+
+def _real(**bounds) -> Any:
+    return Annotated[float, Field(strict=True, allow_inf_nan=False, **bounds)]
+
+
+Coordinate = _real(ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M)
+Length = _real(gt=0.0, le=MAX_SIZE_M)
+Yaw = _real(ge=-MAX_YAW_RAD, le=MAX_YAW_RAD)
+SpeedComponent = _real(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)
+Speed = _real(gt=0.0, le=MAX_SPEED_MPS)
+Accel = _real(gt=0.0, le=MAX_ACCEL_MPS2)
+Timeout = _real(gt=0.0, le=MAX_TIMEOUT_S)
+MeshScale = _real(gt=0.0, le=MAX_MESH_SCALE)
+RateHz = _real(gt=0.0, le=MAX_RATE_HZ)
+RangeNoise = _real(ge=0.0, le=MAX_RANGE_NOISE_M)
+Vec3 = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
+Velocity3 = Annotated[list[SpeedComponent], Field(min_length=3, max_length=3)]
+Size3 = Annotated[list[Length], Field(min_length=3, max_length=3)]
 
 COLLISION_CLEARANCE_M = 0.25  # DESIGN.md: the vehicle centre within 0.25 m of an obstacle surface
 
@@ -73,7 +138,7 @@ class _Strict(BaseModel):
 
 class _ObstacleBase(_Strict):
     center: Vec3
-    velocity_mps: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])  # constant; zero = static
+    velocity_mps: Velocity3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])  # constant; zero = static
 
     @property
     def center_ned(self) -> np.ndarray:
@@ -91,18 +156,18 @@ class _ObstacleBase(_Strict):
 class Box(_ObstacleBase):
     kind: Literal["box"]
     size: Size3  # along the box's own x, y, z axes, metres
-    yaw_rad: Real = 0.0
+    yaw_rad: Yaw = 0.0
 
 
 class Cylinder(_ObstacleBase):
     kind: Literal["cylinder"]  # upright: its axis is NED z
-    radius_m: PositiveReal
-    height_m: PositiveReal
+    radius_m: Length
+    height_m: Length
 
 
 class Sphere(_ObstacleBase):
     kind: Literal["sphere"]
-    radius_m: PositiveReal
+    radius_m: Length
 
 
 class Hoop(_ObstacleBase):
@@ -110,9 +175,9 @@ class Hoop(_ObstacleBase):
     (yaw 0: the axis points north, so the vehicle passes it flying north or south)."""
 
     kind: Literal["hoop"]
-    radius_m: PositiveReal  # from the axis to the centre of the tube
-    tube_m: PositiveReal  # radius of the tube
-    yaw_rad: Real = 0.0
+    radius_m: Length  # from the axis to the centre of the tube
+    tube_m: Length  # radius of the tube
+    yaw_rad: Yaw = 0.0
 
     @model_validator(mode="after")
     def _tube_inside_ring(self) -> Hoop:
@@ -128,16 +193,16 @@ class Mesh(_ObstacleBase):
     The file's coordinates are NED unless `file_frame: ENU` says they are ENU (Gazebo, most CAD)."""
 
     kind: Literal["mesh"]
-    file: Annotated[str, Field(strict=True, min_length=1)]  # relative to the mission file
-    yaw_rad: Real = 0.0
-    scale: PositiveReal = 1.0
+    file: Annotated[str, Field(strict=True, min_length=1, max_length=MAX_PATH_CHARS)]  # relative to the mission file
+    yaw_rad: Yaw = 0.0
+    scale: MeshScale = 1.0
     file_frame: Literal["NED", "ENU"] = "NED"
 
     @field_validator("file")
     @classmethod
     def _mesh_suffix(cls, value: str) -> str:
         if Path(value).suffix.lower() not in MESH_SUFFIXES:
-            raise ValueError(f"a mesh file must be one of {', '.join(MESH_SUFFIXES)}, got {value!r}")
+            raise ValueError(f"a mesh file must be one of {', '.join(MESH_SUFFIXES)}, got {short_repr(value)}")
         return value
 
 
@@ -148,8 +213,8 @@ Obstacle = Annotated[Union[Box, Cylinder, Sphere, Hoop, Mesh], Field(discriminat
 
 class ReferenceSpec(_Strict):
     kind: Literal["polyline", "spline"]
-    points: Annotated[list[Vec3], Field(min_length=2)]
-    speed_mps: PositiveReal
+    points: Annotated[list[Vec3], Field(min_length=2, max_length=MAX_REFERENCE_POINTS)]
+    speed_mps: Speed
 
     @field_validator("points")
     @classmethod
@@ -163,27 +228,27 @@ class ReferenceSpec(_Strict):
 
 
 class VehicleSpec(_Strict):
-    max_speed_mps: PositiveReal = 1.5  # the paper's limits
-    max_accel_mps2: PositiveReal = 2.0
+    max_speed_mps: Speed = 1.5  # the paper's limits
+    max_accel_mps2: Accel = 2.0
 
 
 class SensorSpec(_Strict):
-    rate_hz: PositiveReal = 10.0
-    range_noise_m: NonNegativeReal = 0.0  # standard deviation of the range noise
+    rate_hz: RateHz = 10.0
+    range_noise_m: RangeNoise = 0.0  # standard deviation of the range noise
     dropout: Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0.0, lt=1.0)] = 0.0
 
 
 class Mission(_Strict):
     """A validated mission. Positions are NED metres; build numpy arrays with the `*_ned` properties."""
 
-    name: Annotated[str, Field(strict=True, pattern=r"^[A-Za-z0-9_-]+$")]
-    description: Annotated[str, Field(strict=True)] = ""
+    name: Annotated[str, Field(strict=True, max_length=MAX_NAME_CHARS, pattern=r"^[A-Za-z0-9_-]+$")]
+    description: Annotated[str, Field(strict=True, max_length=MAX_DESCRIPTION_CHARS)] = ""
     frame: Literal["NED"]
     start: Vec3
     reference: ReferenceSpec
-    goal_radius_m: PositiveReal
-    timeout_s: PositiveReal
-    obstacles: list[Obstacle] = Field(default_factory=list)
+    goal_radius_m: Length
+    timeout_s: Timeout
+    obstacles: Annotated[list[Obstacle], Field(max_length=MAX_OBSTACLES)] = Field(default_factory=list)
     vehicle: VehicleSpec = Field(default_factory=VehicleSpec)
     sensor: SensorSpec = Field(default_factory=SensorSpec)
     # Where the file was read from: mesh paths are relative to it. Not part of the file format.
@@ -209,6 +274,22 @@ class Mission(_Strict):
                 ("reference", "speed_mps"),
                 f"{self.reference.speed_mps} m/s is faster than vehicle.max_speed_mps "
                 f"({self.vehicle.max_speed_mps} m/s); the vehicle could not keep up",
+            )
+        chords = math.fsum(
+            math.dist(a, b) for a, b in zip(self.reference.points, self.reference.points[1:], strict=False)
+        )
+        if chords > MAX_REFERENCE_LENGTH_M:  # before anything samples it: a spline is tabulated every 2 cm
+            raise _FieldError(
+                ("reference", "points"),
+                f"the reference is {chords:.0f} m long (the sum of the distances between its points); "
+                f"at most {MAX_REFERENCE_LENGTH_M:g} m",
+            )
+        triangles = sum(_TRIANGLES.get(o.kind, 0) for o in self.obstacles)
+        if triangles > MAX_WORLD_TRIANGLES:
+            raise _FieldError(
+                ("obstacles",),
+                f"the obstacles make a world of {triangles:,} triangles (a sphere is {_TRIANGLES['sphere']:,}, "
+                f"a hoop {_TRIANGLES['hoop']:,}); at most {MAX_WORLD_TRIANGLES:,}",
             )
         if math.dist(self.start, self.reference.points[-1]) <= self.goal_radius_m:
             raise _FieldError(
@@ -251,42 +332,58 @@ class _FieldError(ValueError):
 
 
 def load_mission(path: str | Path) -> Mission:
-    """Read and validate a mission file. Raises `MissionError` naming the file, field and line."""
-    path = Path(path)
+    """Read and validate a mission file. Raises `MissionError` naming the file, field and line.
+
+    The file must be a regular file of at most MAX_FILE_BYTES of UTF-8 text; no more than that is ever
+    read (a FIFO or /dev/zero is refused, not read)."""
     source = str(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise MissionError(source, [Problem("", "no such mission file")]) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MissionError(source, [Problem("", f"cannot read the mission file: {exc}")]) from None
-    return parse_mission(text, source=source, base_dir=path.parent)
+        text = safe_yaml.read_text(path, MAX_FILE_BYTES, what="mission file")
+    except SafeYamlError as exc:
+        raise MissionError(source, [Problem("", exc.message, exc.line, exc.column)]) from None
+    return parse_mission(text, source=source, base_dir=Path(path).parent)
 
 
 def parse_mission(text: str, source: str = "<mission>", base_dir: str | Path | None = None) -> Mission:
-    """Validate mission YAML text. `base_dir` resolves relative mesh paths (default: the current folder)."""
+    """Validate mission YAML text. `base_dir` resolves relative mesh paths (default: the current folder).
+    Raises MissionError, and nothing else, for any text (the Limits of docs/missions.md)."""
     data, lines = _parse_yaml(text, source)
     if not isinstance(data, dict):
         raise MissionError(
             source, [Problem("", f"a mission file must be a YAML mapping of keys, got {_kind(data)}", 1)]
         )
     try:
-        mission = Mission.model_validate({**data, "base_dir": Path(base_dir) if base_dir is not None else Path(".")})
-    except ValidationError as exc:
-        raise MissionError(source, _problems_from_validation(exc, data, lines)) from None
-    _check_mesh_files(mission, source, lines)
+        try:
+            mission = Mission.model_validate(
+                {**data, "base_dir": Path(base_dir) if base_dir is not None else Path(".")}
+            )
+        except ValidationError as exc:
+            raise MissionError(source, _problems_from_validation(exc, data, lines)) from None
+        _check_mesh_files(mission, source, lines)
+    except (MemoryError, RecursionError, OverflowError) as exc:  # the caps should make these impossible
+        raise MissionError(source, [Problem("", f"the mission is too large to check ({type(exc).__name__})")]) from None
     return mission
 
 
-def check_mesh_file(path: Path) -> tuple[int, int]:
-    """Read a mesh with Open3D; return (vertices, triangles). Raises ValueError if it is not a usable mesh."""
-    if not path.is_file():
-        raise ValueError(f"mesh file {str(path)!r} does not exist")
+def check_mesh_file(path: Path, max_bytes: int = MAX_MESH_FILE_BYTES) -> tuple[int, int]:
+    """Read a mesh with Open3D; return (vertices, triangles). Raises ValueError if it is not a usable mesh:
+    not a regular file, larger than max_bytes, more than MAX_WORLD_TRIANGLES triangles, or not finite."""
+    name = short_repr(str(path), 160)
     try:
-        with path.open("rb"):
+        info = os.stat(path)
+    except FileNotFoundError:
+        raise ValueError(f"mesh file {name} does not exist") from None
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"mesh file {name} cannot be read: {getattr(exc, 'strerror', None) or exc}") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise ValueError(f"mesh file {name} does not exist (as a regular file)")
+    if info.st_size > max_bytes:
+        raise ValueError(f"mesh file {name} is {info.st_size:,} bytes; at most {max_bytes:,}")
+    try:
+        with open(path, "rb"):
             pass
     except OSError as exc:
-        raise ValueError(f"mesh file {str(path)!r} cannot be read: {exc}") from None
+        raise ValueError(f"mesh file {name} cannot be read: {exc.strerror or exc}") from None
     import open3d as o3d  # heavy: only when a mission has a mesh
 
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
@@ -294,62 +391,65 @@ def check_mesh_file(path: Path) -> tuple[int, int]:
     vertices = np.asarray(mesh.vertices)
     triangles = np.asarray(mesh.triangles)
     if len(triangles) == 0 or len(vertices) == 0:
-        raise ValueError(f"mesh file {str(path)!r} is not a readable .obj/.stl/.ply triangle mesh (no triangles in it)")
+        raise ValueError(f"mesh file {name} is not a readable .obj/.stl/.ply triangle mesh (no triangles in it)")
+    if len(triangles) > MAX_WORLD_TRIANGLES:
+        raise ValueError(f"mesh file {name} has {len(triangles):,} triangles; at most {MAX_WORLD_TRIANGLES:,}")
     if not np.all(np.isfinite(vertices)):
-        raise ValueError(f"mesh file {str(path)!r} has NaN or infinite vertex coordinates")
+        raise ValueError(f"mesh file {name} has NaN or infinite vertex coordinates")
+    if np.max(np.abs(vertices)) > MAX_COORDINATE_M:
+        raise ValueError(f"mesh file {name} has vertex coordinates beyond {MAX_COORDINATE_M:g} m")
     return len(vertices), len(triangles)
 
 
 def _check_mesh_files(mission: Mission, source: str, lines: dict[tuple, int]) -> None:
     problems = []
+    total_bytes = 0
+    triangles = sum(_TRIANGLES.get(o.kind, 0) for o in mission.obstacles)
     for i, obstacle in enumerate(mission.obstacles):
         if isinstance(obstacle, Mesh):
+            loc = ("obstacles", i, "file")
+            path = mission.mesh_path(obstacle)
             try:
-                check_mesh_file(mission.mesh_path(obstacle))
+                total_bytes += os.stat(path).st_size
+            except (OSError, ValueError):
+                pass  # check_mesh_file says why
+            if total_bytes > MAX_MESH_FILES_BYTES:
+                problems.append(
+                    Problem(
+                        _dotted(loc),
+                        f"the mesh files are more than {MAX_MESH_FILES_BYTES:,} bytes together",
+                        lines.get(loc),
+                    )
+                )
+                break
+            try:
+                triangles += check_mesh_file(path)[1]
             except ValueError as exc:
-                loc = ("obstacles", i, "file")
                 problems.append(Problem(_dotted(loc), str(exc), lines.get(loc)))
+                continue
+            if triangles > MAX_WORLD_TRIANGLES:
+                problems.append(
+                    Problem(
+                        _dotted(loc),
+                        f"with this mesh the world has {triangles:,} triangles; at most {MAX_WORLD_TRIANGLES:,}",
+                        lines.get(loc),
+                    )
+                )
+                break
     if problems:
         raise MissionError(source, problems)
 
 
-class _LineLoader(yaml.SafeLoader):
-    """A safe loader that refuses duplicate keys (PyYAML silently keeps the last one)."""
-
-
-def _construct_mapping(loader: _LineLoader, node: yaml.MappingNode, deep: bool = False) -> dict:
-    seen: dict[Any, int] = {}
-    for key_node, _ in node.value:
-        key = loader.construct_object(key_node, deep=True)
-        if key in seen:
-            raise yaml.constructor.ConstructorError(
-                None, None, f"duplicate key {key!r} (first at line {seen[key]})", key_node.start_mark
-            )
-        seen[key] = key_node.start_mark.line + 1
-    return loader.construct_mapping(node, deep=deep)
-
-
-_LineLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
-
-
 def _parse_yaml(text: str, source: str) -> tuple[Any, dict[tuple, int]]:
-    """Parse YAML; return the data and the 1-based line of every key and list item, by path."""
-    loader = _LineLoader(text)
+    """Parse YAML under flight/safe_yaml.py's caps; return the data and the 1-based line of every key and
+    list item, by path. The caps are counted while the node tree is composed, before any data is built."""
     try:
-        node = loader.get_single_node()
+        node = safe_yaml.compose(text)
         if node is None:
             raise MissionError(source, [Problem("", "the mission file is empty")])
-        data = loader.construct_document(node)
-    except yaml.MarkedYAMLError as exc:
-        mark = exc.problem_mark or exc.context_mark
-        what = exc.problem or exc.context or "invalid YAML"
-        line, col = (mark.line + 1, mark.column + 1) if mark else (None, None)
-        what = what if what.startswith("duplicate key") else f"YAML syntax error: {what}"
-        raise MissionError(source, [Problem("", what, line, col)]) from None
-    except yaml.YAMLError as exc:
-        raise MissionError(source, [Problem("", f"YAML syntax error: {exc}")]) from None
-    finally:
-        loader.dispose()
+        data = safe_yaml.construct(node)
+    except SafeYamlError as exc:
+        raise MissionError(source, [Problem("", exc.message, exc.line, exc.column)]) from None
     lines: dict[tuple, int] = {}
     _record_lines(node, (), lines)
     return data, lines
@@ -417,19 +517,20 @@ def _describe(err: dict, loc: tuple, data: dict) -> str:
     got = err.get("input")
     if kind == "extra_forbidden":
         allowed = _allowed_keys(loc[:-1], data)
-        close = difflib.get_close_matches(str(loc[-1]), allowed, n=1)
+        close = difflib.get_close_matches(str(loc[-1])[:100], allowed, n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
-        return f"unknown key {loc[-1]!r}{hint}" + (f"; expected one of: {', '.join(allowed)}" if allowed else "")
+        expected = f"; expected one of: {', '.join(allowed)}" if allowed else ""
+        return f"unknown key {short_repr(loc[-1])}{hint}{expected}"
     if kind == "missing":
         return "required but missing"
     if kind == "finite_number":
-        return f"expected a finite number, got {got!r}"
+        return f"expected a finite number, got {short_repr(got)}"
     if kind in ("float_type", "float_parsing"):
-        return f"expected a number, got {_kind(got)} {got!r}"
+        return f"expected a number, got {_kind(got)} {short_repr(got)}"
     if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):
         bound = {"greater_than": "> ", "greater_than_equal": ">= ", "less_than": "< ", "less_than_equal": "<= "}[kind]
         limit = next(iter(err["ctx"].values()))
-        return f"expected a number {bound}{limit:g}, got {got!r}"
+        return f"expected a number {bound}{limit:g}, got {short_repr(got)}"
     if kind in ("too_short", "too_long"):
         ctx = err["ctx"]
         if loc and loc[-1] == "points" and kind == "too_short":
@@ -437,20 +538,22 @@ def _describe(err: dict, loc: tuple, data: dict) -> str:
         if ctx.get("min_length") == 3 or ctx.get("max_length") == 3:
             return f"expected 3 numbers [x, y, z], got {ctx['actual_length']}"
         return err["msg"]
+    if kind == "string_too_long":
+        return f"expected at most {err['ctx']['max_length']:,} characters, got {len(got):,}"
     if kind == "literal_error":
-        return f"expected {err['ctx']['expected']}, got {got!r}"
+        return f"expected {err['ctx']['expected']}, got {short_repr(got)}"
     if kind == "union_tag_invalid":
-        return f"unknown obstacle kind {err['ctx']['tag']!r}; expected one of: {', '.join(_OBSTACLE_MODELS)}"
+        return f"unknown obstacle kind {short_repr(err['ctx']['tag'])}; expected one of: {', '.join(_OBSTACLE_MODELS)}"
     if kind == "union_tag_not_found":
         return f"an obstacle needs a 'kind': one of {', '.join(_OBSTACLE_MODELS)}"
     if kind == "string_pattern_mismatch":
-        return f"expected letters, digits, '_' and '-' only, got {got!r}"
+        return f"expected letters, digits, '_' and '-' only, got {short_repr(got)}"
     if kind in ("list_type", "dict_type", "model_type", "model_attributes_type", "string_type"):
         want = {"list_type": "a list", "string_type": "a string"}.get(kind, "a mapping of keys")
-        return f"expected {want}, got {_kind(got)} {got!r}"
+        return f"expected {want}, got {_kind(got)} {short_repr(got)}"
     if kind == "value_error":
         return str(err["ctx"]["error"])
-    return f"{err['msg']} (got {got!r})"
+    return f"{err['msg']} (got {short_repr(got)})"
 
 
 def _allowed_keys(parent: tuple, data: dict) -> list[str]:

@@ -10,12 +10,21 @@ process did (`reset_before`: the start of tracking, and after a hold the stale-t
 imposed). Each replayed decision is compared with the logged one: the velocity setpoint and the yaw
 within the tolerance (default 1e-6: m/s and rad), the acting policy exactly.
 
-Exit status: 0 every step agrees; 1 a step diverged (the first divergence is printed: step, tick, times,
-logged against replayed, and a count of the steps that differ); 2 a log that cannot be replayed (not
-MCAP, not a dualtrack flight log, no Brain steps, a mission or policy that cannot be loaded).
+Every input is checked before it is used (docs/companion.md, "Log integrity"): the file by
+flight.flightlog.read_log (a regular file, CRCs, lengths, caps, the summary against the data), the
+"dualtrack" metadata record (bounded JSON of the right shapes), the mission's text by
+flight.mission.parse_mission, the policies as `--models` are (PolicyModel.load) after their bytes were
+checked against the SHA-256 the log recorded (a named file must be a regular file of bounded size).
 
-A log cut short (a process killed mid-flight: no footer) is replayed up to its last complete chunk, and
-replay says so.
+Exit status: 0 every step agrees; 1 a step diverged (the first divergence is printed: step, tick, times,
+logged against replayed, and a count of the steps that differ), or the log is corrupted or crafted (a
+CRC, length, count or cap that does not hold, bad metadata, a policy that is not the one the log
+recorded), or truncated; 2 a log that cannot be replayed (not a regular file, not MCAP, not a dualtrack
+flight log, no Brain steps, a mission or policy that cannot be loaded: a hostile embedded mission is
+refused by the mission loader, status 2). Errors are one line on stderr, at most 300 characters.
+
+A log cut short (a process killed mid-flight: no footer) is replayed up to its last whole record, and
+replay says so, and exits 1 even where every step read agrees: a truncated log never passes.
 """
 
 from __future__ import annotations
@@ -24,6 +33,7 @@ import argparse
 import dataclasses
 import hashlib
 import math
+import re
 import sys
 import tempfile
 from dataclasses import dataclass
@@ -32,13 +42,18 @@ from pathlib import Path
 import numpy as np
 
 from flight.flightlog import (
+    LOG_FORMAT,
+    MAX_MISSION_TEXT_BYTES,
+    MAX_MODEL_BYTES,
     T_DECISION,
     T_INPUT,
     LoggedStep,
+    LogIntegrityError,
     LogReadError,
     McapLog,
     _clean,
     read_log,
+    read_regular_file,
     steps_from_log,
 )
 
@@ -46,8 +61,53 @@ EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 DEFAULT_TOLERANCE = 1e-6
 
 
+MAX_ERROR_CHARS = 300  # an error is one line of at most this many characters on stderr
+
+
 class ReplayError(ValueError):
     """The log cannot be replayed (exit status 2)."""
+
+    status = EXIT_BAD_INPUT
+
+
+class CorruptLogError(ReplayError):
+    """The log is corrupted or crafted (exit status 1)."""
+
+    status = EXIT_FAILED
+
+
+def one_line(text: str, limit: int = MAX_ERROR_CHARS) -> str:
+    """text as one printable line of at most `limit` characters (what a log says may be anything)."""
+    text = re.sub(r"\s+", " ", "".join(c if c.isprintable() or c.isspace() else "?" for c in str(text))).strip()
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def check_record(log: McapLog) -> dict[str, str]:
+    """The log's "dualtrack" metadata record, checked: every value a bounded string, `format` this code's,
+    the mission's text and file name bounded, meta_json and models_json bounded JSON objects of the shapes
+    replay reads. Raises ReplayError (not a dualtrack log) or CorruptLogError."""
+    record = log.dualtrack
+    if not record:
+        raise ReplayError(f"{log.path}: no 'dualtrack' metadata record: not a dualtrack flight log")
+    if record.get("format") != LOG_FORMAT:
+        raise ReplayError(f"{log.path}: log format {str(record.get('format'))[:40]!r}, this code reads {LOG_FORMAT}")
+    text, mission_file = record.get("mission_yaml", ""), record.get("mission_file", "")
+    if len(text.encode("utf-8", "replace")) > MAX_MISSION_TEXT_BYTES:
+        raise CorruptLogError(f"{log.path}: the logged mission text is over the cap of {MAX_MISSION_TEXT_BYTES} bytes")
+    if len(mission_file) > 4096 or "\0" in mission_file:
+        raise CorruptLogError(f"{log.path}: the logged mission file name is not a usable path")
+    try:
+        meta, models = log.meta, log.models
+    except LogIntegrityError as exc:
+        raise CorruptLogError(f"{log.path}: {exc}") from None
+    if not isinstance(meta.get("brain_config", {}), (dict, type(None))):
+        raise CorruptLogError(f"{log.path}: the logged brain_config is not an object")
+    for kind, entry in models.items():
+        if not isinstance(entry, dict) or not all(
+            isinstance(entry.get(k), (str, type(None))) for k in ("file", "sha256", "attachment", "error")
+        ):
+            raise CorruptLogError(f"{log.path}: the logged models_json entry {str(kind)[:20]!r} is malformed")
+    return record
 
 
 @dataclass(frozen=True)
@@ -96,9 +156,7 @@ def brain_from_log(log: McapLog, models_dir: str | Path | None = None):
     from policies.brain import BrainConfig, load_agent
     from policies.runtime import PolicyLoadError
 
-    record = log.dualtrack
-    if not record:
-        raise ReplayError(f"{log.path}: no 'dualtrack' metadata record: not a dualtrack flight log")
+    record = check_record(log)
     text = record.get("mission_yaml", "")
     if not text:
         raise ReplayError(f"{log.path}: the log holds no mission file text")
@@ -111,10 +169,7 @@ def brain_from_log(log: McapLog, models_dir: str | Path | None = None):
     config = dataclasses.replace(BrainConfig(), max_speed_mps=mission.vehicle.max_speed_mps)
     logged_config = log.meta.get("brain_config")
     if logged_config is not None and _clean(dataclasses.asdict(config)) != logged_config:
-        print(
-            "replay: warning: the code's BrainConfig differs from the one logged; replaying with the code's",
-            file=sys.stderr,
-        )
+        print("replay: warning: the code's BrainConfig differs from the one logged; replaying with the code's")
     reference = Reference.from_mission(mission)
     try:
         if models_dir is not None:
@@ -127,22 +182,33 @@ def brain_from_log(log: McapLog, models_dir: str | Path | None = None):
 
 
 def _logged_models(log: McapLog, folder: Path) -> None:
-    """Write the log's trt.onnx and cva.onnx to folder: its attachments, else the files it names, either
-    checked against the logged SHA-256."""
+    """Write the log's trt.onnx and cva.onnx to folder: its attachments, else the files it names (regular
+    files of at most MAX_MODEL_BYTES: never a FIFO or a device), either checked against the SHA-256 the
+    log recorded (a log that records none is refused). Then PolicyModel.load checks them as `--models`."""
     models = log.models
     for kind in ("trt", "cva"):
         entry = models.get(kind) or {}
+        sha = entry.get("sha256")
+        if not (isinstance(sha, str) and re.fullmatch(r"[0-9a-f]{64}", sha)):
+            raise CorruptLogError(f"{log.path}: the log records no SHA-256 of its {kind} policy; give --models DIR")
         data = log.attachments.get(entry.get("attachment") or f"models/{kind}.onnx")
         if data is None and entry.get("file"):
             try:
-                data = Path(entry["file"]).read_bytes()
-            except OSError as exc:
-                raise ReplayError(f"the log has no {kind} policy attached, and {entry['file']}: {exc}") from exc
+                data = read_regular_file(entry["file"], MAX_MODEL_BYTES, f"{kind} policy the log names")
+            except LogIntegrityError as exc:
+                raise CorruptLogError(str(exc)) from None
+            except LogReadError as exc:
+                cls = ReplayError if "cannot open" in str(exc) else CorruptLogError  # missing: not crafted
+                raise cls(f"the log has no {kind} policy attached, and {exc}") from None
         if data is None:
             raise ReplayError(f"the log has no {kind} policy (neither attached nor named); give --models DIR")
+        if len(data) > MAX_MODEL_BYTES:
+            raise CorruptLogError(
+                f"{log.path}: the {kind} policy is {len(data)} bytes, over the cap of {MAX_MODEL_BYTES}"
+            )
         digest = hashlib.sha256(data).hexdigest()
-        if entry.get("sha256") and digest != entry["sha256"]:
-            raise ReplayError(f"the {kind} policy's SHA-256 {digest} is not the logged {entry['sha256']}")
+        if digest != sha:
+            raise CorruptLogError(f"{log.path}: the {kind} policy's SHA-256 {digest} is not the logged {sha}")
         (folder / f"{kind}.onnx").write_bytes(data)
 
 
@@ -184,14 +250,15 @@ def replay(log_path: str | Path, models_dir: str | Path | None = None, tolerance
     replayed."""
     try:
         log = read_log(log_path, [T_INPUT, T_DECISION])
+    except LogIntegrityError as exc:
+        raise CorruptLogError(str(exc)) from None
     except LogReadError as exc:
-        raise ReplayError(str(exc)) from exc
-    if not log.dualtrack:
-        raise ReplayError(f"{log.path}: no 'dualtrack' metadata record: not a dualtrack flight log")
+        raise ReplayError(str(exc)) from None
+    check_record(log)
     try:
         steps = steps_from_log(log)
-    except (LogReadError, KeyError, TypeError, ValueError) as exc:
-        raise ReplayError(f"{log.path}: a malformed /brain/input or /brain/decision message: {exc!r}") from exc
+    except LogReadError as exc:
+        raise CorruptLogError(str(exc)) from None
     if not steps:
         raise ReplayError(f"{log.path}: no Brain steps logged (the flight never tracked): nothing to replay")
     brain, _mission, source = brain_from_log(log, models_dir)
@@ -206,14 +273,33 @@ def replay_command(args: argparse.Namespace) -> int:
     try:
         result, log, source = replay(args.log, args.models, tolerance)
     except ReplayError as exc:
-        print(f"dualtrack replay: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    if not log.complete:
+        print(one_line(f"dualtrack replay: error: {exc}"), file=sys.stderr)
+        return exc.status
+    except Exception as exc:  # noqa: BLE001 - whatever a crafted log provokes: one line, never a traceback
         print(
-            f"replay: note: {log.path} was cut short ({log.problem}; the process was killed?): replaying the "
-            f"{result.steps} Brain steps up to its last complete chunk"
+            one_line(f"dualtrack replay: error: {args.log}: cannot be replayed ({type(exc).__name__}: {exc})"),
+            file=sys.stderr,
         )
+        return EXIT_FAILED
     head = f"replay: {log.path}: {result.steps} Brain steps, models {source}, tolerance {tolerance:g}"
+    if not log.complete:  # truncated: replayed as far as it goes, reported, and never a pass
+        print(
+            f"replay: note: {log.path} was cut short ({log.problem}): replaying the {result.steps} Brain steps "
+            "up to its last whole record"
+        )
+        if result.agrees:
+            print(f"{head}: the {result.steps} steps read agree, but the log is truncated: not a pass")
+        else:
+            print(f"{head}: DIVERGED")
+            print(result.first.describe())
+        print(
+            one_line(
+                f"dualtrack replay: error: {log.path}: truncated, and a truncated log never passes: {result.steps} "
+                f"steps replayed ({result.differing} differ); {(log.problem or '').removeprefix('truncated: ')}"
+            ),
+            file=sys.stderr,
+        )
+        return EXIT_FAILED
     if result.agrees:
         print(
             f"{head}: every step agrees (acting policy identical, largest setpoint difference "

@@ -8,6 +8,9 @@ capture times, so the two streams agree.
 
 from __future__ import annotations
 
+import collections
+import hashlib
+import hmac
 import math
 import select
 import signal
@@ -21,6 +24,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from flight.cloud_wire import encode_scan
+from flight.keys import KEY_BYTES, describe, load_key_file
 from flight.mission import Mission
 from flight.udp_url import parse_udp_url
 from sitl.link import LinkFaults, UdpEndpoint
@@ -30,6 +34,70 @@ from sitl.vehicle import VehicleModel
 from sitl.world import World
 
 FDMS = ("jsbsim", "simple")
+
+# What the loop reads of MAVLink per physics tick (docs/sitl.md, "Floods"): at most this many datagrams,
+# this many bytes, and this much time reading and handling them; the rest waits in the kernel's receive
+# buffer, which drops what overflows it. The flight process sends 50-100 messages a second, under one a
+# tick (100 Hz simple, 250 Hz JSBSim): the budget is 100 times that, yet a flood can take at most 1 ms of
+# each tick (10 % of the loop on simple, 25 % on JSBSim), and physics and telemetry keep real time.
+RX_DATAGRAMS_PER_TICK = 128
+RX_BYTES_PER_TICK = 64 * 1024
+RX_SECONDS_PER_TICK = 0.001
+RX_BATCH = 16  # datagrams read from the socket at a time, between looks at the clock
+# The MAVLink socket's receive buffer: room for thousands of legitimate messages, yet small enough that a
+# flood's backlog drains in well under a second once it stops (4 MiB took seconds).
+MAVLINK_RECEIVE_BUFFER_BYTES = 256 * 1024
+# udpin: at most this many peers (who get telemetry); a full list takes a newcomer only in place of a peer
+# silent for PEER_SILENCE_S; a peer is admitted only by a valid (with a key: validly signed) message.
+MAX_PEERS = 8
+PEER_SILENCE_S = 5.0
+MAVLINK_MAGIC = (0xFD, 0xFE)  # MAVLink 2, MAVLink 1: a datagram that starts otherwise is garbage
+SIGNING_EPOCH_UNIX_S = 1_420_070_400  # 2015-01-01 00:00 UTC: MAVLink 2 signing timestamps count from it
+MAX_SIGNED_STREAMS = 64  # (link id, system, component) streams whose timestamps are kept
+
+
+def signing_timestamp_now() -> int:
+    """Now as a MAVLink 2 signing timestamp: units of 10 us since 2015-01-01 00:00 UTC."""
+    return int((time.time() - SIGNING_EPOCH_UNIX_S) * 100_000)
+
+
+class _SigningState(mavlink.MAVLinkSigning):
+    """pymavlink's signing state, one for the whole link (the streams' last timestamps outlive a datagram's
+    parser), with a count of replays."""
+
+    def __init__(self, key: bytes):
+        super().__init__()
+        self.secret_key = key
+        self.sign_outgoing = True
+        self.link_id = 0
+        self.timestamp = signing_timestamp_now()
+        self.replayed = 0
+
+
+class _Parser(mavlink.MAVLink):
+    """pymavlink's parser, whose signature check is made safe: pymavlink records a stream's timestamp before
+    it compares the signature, so one forged message with a far-future timestamp would make every later
+    genuine one a 'replay'. Here the signature is checked first (in constant time), then the timestamp (it
+    must grow on a known stream, and be at most a minute old on a new one, as the spec says)."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        signing = self.signing
+        digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+            return False
+        timestamp = int.from_bytes(msgbuf[-12:-6], "little")
+        stream = (msgbuf[-13], srcSystem, srcComponent)
+        last = signing.stream_timestamps.get(stream)
+        if last is not None:
+            if timestamp <= last:
+                signing.replayed += 1
+                return False
+        elif timestamp + 6_000_000 < signing.timestamp or len(signing.stream_timestamps) >= MAX_SIGNED_STREAMS:
+            signing.replayed += 1
+            return False
+        signing.stream_timestamps[stream] = timestamp
+        signing.timestamp = max(signing.timestamp, timestamp)
+        return True
 
 
 @dataclass(frozen=True)
@@ -44,6 +112,12 @@ class SitlConfig:
     gusts: bool = False
     seed: int = 0
     physics_hz: float | None = None  # default: 250 Hz for jsbsim, 100 Hz for simple
+    # MAVLink 2 signing (32 bytes): every message sent is signed, and only validly signed ones are accepted.
+    # None: no signing. Never logged (the truth log has its fingerprint) nor printed.
+    mavlink_key: bytes | None = field(default=None, repr=False)
+    # The cloud stream's MAC key (32 bytes): every cloud datagram is signed with it (docs/cloud-stream.md).
+    # None: sent unsigned, which only a flight process run with --insecure-cloud reads. Never logged.
+    cloud_key: bytes | None = field(default=None, repr=False)
 
 
 def make_model(fdm: str) -> VehicleModel:
@@ -66,6 +140,12 @@ class Simulator:
     def __init__(self, mission: Mission, config: SitlConfig):
         from sitl.lidar import LidarConfig, LidarSimulator
 
+        if config.mavlink_key is not None and (
+            not isinstance(config.mavlink_key, bytes)
+            or len(config.mavlink_key) != KEY_BYTES
+            or config.mavlink_key == bytes(KEY_BYTES)
+        ):
+            raise ValueError(f"the MAVLink key must be {KEY_BYTES} bytes, not all zero")
         self.mission = mission
         self.config = config
         self.world = World.from_mission(mission)
@@ -77,10 +157,29 @@ class Simulator:
         self.lidar = LidarSimulator(self.world, LidarConfig.from_mission(mission), seed=config.seed)
         self.scan_period_s = 1.0 / mission.sensor.rate_hz
         self.dt_s = 1.0 / (config.physics_hz or (250.0 if config.fdm == "jsbsim" else 100.0))
-        self.mav_link = UdpEndpoint(parse_udp_url(config.mavlink_url), config.mavlink_faults, seed=config.seed)
+        self.mav_link = UdpEndpoint(
+            parse_udp_url(config.mavlink_url),
+            config.mavlink_faults,
+            seed=config.seed,
+            receive_buffer_bytes=MAVLINK_RECEIVE_BUFFER_BYTES,
+            max_peers=MAX_PEERS,
+            peer_silence_s=PEER_SILENCE_S,
+            auto_peers=False,  # admitted by _datagram, on a valid (signed) message
+        )
         self.cloud_link = UdpEndpoint(parse_udp_url(config.cloud_url), config.cloud_faults, seed=config.seed + 1)
-        self.garbage_datagrams = 0
+        self.garbage_datagrams = 0  # not MAVLink: wrong first byte, or nothing pymavlink could parse
         self.rejected_messages = 0
+        self.unsigned_messages = 0  # with a key: messages without a signature, dropped
+        self.bad_signatures = 0  # with a key: signature wrong, or a replay (replayed_messages), dropped
+        self.saturated_ticks = 0  # ticks whose receive budget ran out with datagrams still waiting
+        self._signing = _SigningState(config.mavlink_key) if config.mavlink_key is not None else None
+        if self._signing is not None:
+            self.px4.mav.signing = self._signing  # _transmit packs with it: every message is signed
+        self._pending: collections.deque[tuple[bytes, tuple[str, int]]] = collections.deque()
+        self._rx_datagrams_left = RX_DATAGRAMS_PER_TICK
+        self._rx_bytes_left = RX_BYTES_PER_TICK
+        self._rx_seconds_left = RX_SECONDS_PER_TICK
+        self._rx_open = True  # the budget is not spent: the loop may wake for the socket
         self._stop = threading.Event()
         self.t_s = 0.0
         self._scan_id = 0
@@ -90,7 +189,7 @@ class Simulator:
             meta = {
                 "mission": mission.name,
                 "mission_file": str(mission.base_dir),
-                "config": asdict(config),
+                "config": _loggable(config),
                 "home": {
                     "lat_deg": self.px4.home.lat_deg,
                     "lon_deg": self.px4.home.lon_deg,
@@ -114,46 +213,108 @@ class Simulator:
         second. Returns the seconds it took."""
         begin = time.monotonic()
         s = self.px4.state
-        encode_scan(self.lidar.scan(s.position_ned, s.quaternion_wxyz, 0.0, 0))
+        encode_scan(self.lidar.scan(s.position_ned, s.quaternion_wxyz, 0.0, 0), key=self.config.cloud_key)
         self.world.clearance(s.position_ned, 0.0)
         return time.monotonic() - begin
 
     def stop(self) -> None:
         self._stop.set()
 
-    @staticmethod
-    def _parse(data: bytes) -> list:
+    @property
+    def replayed_messages(self) -> int:
+        """With a key: signed messages dropped for an old timestamp (a replay), counted in bad_signatures."""
+        return 0 if self._signing is None else self._signing.replayed
+
+    def _parse(self, data: bytes) -> list:
         """The messages of one datagram. A UDP datagram holds whole messages, so each gets a fresh parser:
-        garbage in one datagram can never swallow the next one's message."""
-        parser = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        garbage in one datagram can never swallow the next one's message. The signing state is the link's
+        (one for all datagrams): with a key, pymavlink verifies every message and a stream's timestamps
+        must grow from one datagram to the next."""
+        parser = _Parser(None, srcSystem=1, srcComponent=1)
         parser.robust_parsing = True
+        if self._signing is not None:
+            parser.signing = self._signing
         return parser.parse_buffer(data) or []
 
+    def _new_tick(self) -> None:
+        """A physics tick is due: a new receive budget."""
+        if not self._rx_open:
+            self.saturated_ticks += 1
+        self._rx_datagrams_left = RX_DATAGRAMS_PER_TICK
+        self._rx_bytes_left = RX_BYTES_PER_TICK
+        self._rx_seconds_left = RX_SECONDS_PER_TICK
+        self._rx_open = True
+
     def _receive(self) -> None:
-        for data, addr in self.mav_link.poll():
-            try:
-                messages = self._parse(data)
-            except Exception:  # pymavlink raises on some garbage even when robust: drop it, count it
-                self.garbage_datagrams += 1
-                continue
-            for msg in messages:
-                if msg.get_type() == "BAD_DATA":
+        """Read and handle MAVLink with what is left of this tick's budget (RX_*_PER_TICK); what is left
+        unread waits in the kernel for the next tick."""
+        begin = time.monotonic()
+        deadline = begin + self._rx_seconds_left
+        link = self.mav_link
+        while time.monotonic() < deadline:
+            if not self._pending:
+                budget_left = self._rx_datagrams_left > 0 and self._rx_bytes_left > 0
+                read, read_bytes = link.read, link.read_bytes
+                arrived = link.poll(max(0, min(RX_BATCH, self._rx_datagrams_left)), max(0, self._rx_bytes_left))
+                self._rx_datagrams_left -= link.read - read
+                self._rx_bytes_left -= link.read_bytes - read_bytes
+                if not arrived:
+                    if budget_left and link.exhausted:
+                        continue  # it read some, all lost to faults or delayed: read on
+                    break
+                self._pending.extend(arrived)
+            self._datagram(*self._pending.popleft())
+        self._rx_seconds_left -= time.monotonic() - begin
+        self._rx_open = (
+            self._rx_seconds_left > 0 and self._rx_datagrams_left > 0 and self._rx_bytes_left > 0 and not self._pending
+        )
+
+    def _datagram(self, data: bytes, addr) -> None:
+        if not data or data[0] not in MAVLINK_MAGIC:  # cheap: no parser for what cannot be MAVLink
+            self.garbage_datagrams += 1
+            return
+        try:
+            messages = self._parse(data)
+        except Exception:  # pymavlink raises on some garbage even when robust: drop it, count it
+            self.garbage_datagrams += 1
+            return
+        for msg in messages:
+            kind = msg.get_type()
+            if kind == "BAD_DATA":
+                if self._signing is not None and msg.reason == "Invalid signature":
+                    self._unverified(msg.data)
+                else:
                     self.garbage_datagrams += 1
-                    continue
-                try:
-                    self.px4.handle(msg, addr, self.t_s)
-                except Exception as exc:  # a message we cannot act on never stops the vehicle
-                    self.rejected_messages += 1
-                    self.px4.statustext(mavlink.MAV_SEVERITY_WARNING, f"Ignored {msg.get_type()}: {exc}"[:50])
+                continue
+            if self._signing is not None and not msg.get_signed():
+                self._unverified(msg.get_msgbuf())  # e.g. an id pymavlink does not know, which it never verifies
+                continue
+            if kind.startswith("UNKNOWN_"):
+                continue  # not ours to answer, and no proof it is MAVLink at all (pymavlink checks no CRC)
+            self.mav_link.admit(addr)
+            try:
+                self.px4.handle(msg, addr, self.t_s)
+            except Exception as exc:  # a message we cannot act on never stops the vehicle
+                self.rejected_messages += 1
+                self.px4.statustext(mavlink.MAV_SEVERITY_WARNING, f"Ignored {kind}: {exc}"[:50])
+
+    def _unverified(self, frame) -> None:
+        """Count a message dropped for want of a valid signature (only with a key)."""
+        if len(frame) > 2 and frame[0] == 0xFD and frame[2] & mavlink.MAVLINK_IFLAG_SIGNED:
+            self.bad_signatures += 1
+        else:
+            self.unsigned_messages += 1
 
     def _transmit(self) -> None:
+        if self._signing is not None:  # signing timestamps follow the wall clock (never back)
+            self._signing.timestamp = max(self._signing.timestamp, signing_timestamp_now())
         for msg, to in self.px4.drain():
             self.mav_link.send(msg.pack(self.px4.mav), to)
 
     def _scan(self) -> None:
         s = self.px4.state
         cloud = self.lidar.scan(s.position_ned, s.quaternion_wxyz, self.t_s, self._scan_id)
-        for datagram in encode_scan(cloud):
+        for datagram in encode_scan(cloud, key=self.config.cloud_key):
             self.cloud_link.send(datagram)
         self._scan_id += 1
 
@@ -182,9 +343,11 @@ class Simulator:
                 if wall - last_wall > self.longest_pause_s:
                     self.longest_pause_s, self.longest_pause_at_s = wall - last_wall, self.t_s
                 last_wall = wall
+                if self.t_s + self.dt_s <= wall:
+                    self._new_tick()
+                self._receive()  # once a pass, within the tick's budget: a flood cannot stall the steps
                 steps = 0
                 while self.t_s + self.dt_s <= wall and steps < 50:  # catch up, but never spiral
-                    self._receive()
                     self.t_s += self.dt_s
                     self.px4.step(self.t_s, self.dt_s)
                     self.px4.telemetry(self.t_s)
@@ -196,11 +359,11 @@ class Simulator:
                     steps += 1
                 if steps == 50:  # more than 50 steps behind: drop the backlog rather than run ever later
                     start = time.monotonic() - self.t_s
-                self._receive()
                 self._transmit()
                 self.cloud_link.poll()  # flushes delayed cloud datagrams
                 wait = max(0.0, self.t_s + self.dt_s - (time.monotonic() - start))
-                select.select([self.mav_link], [], [], min(wait, 0.01))
+                # Wake for a datagram only while the tick's budget lasts; once spent, sleep to the next tick.
+                select.select([self.mav_link] if self._rx_open else [], [], [], min(wait, 0.01))
         finally:
             self.close()
 
@@ -211,6 +374,16 @@ class Simulator:
             self.truth = None
         self.mav_link.close()
         self.cloud_link.close()
+
+
+def _loggable(config: SitlConfig) -> dict:
+    """The configuration as the truth log records it: every key (a field named *_key) replaced by its
+    fingerprint (flight.keys.describe), never the key."""
+    out = asdict(config)
+    for name in out:
+        if name.endswith("_key"):
+            out[name] = describe(out[name])
+    return out
 
 
 def run_sitl(mission: Mission, config: SitlConfig) -> int:
@@ -245,6 +418,8 @@ def config_from_args(args) -> SitlConfig:
         raise ValueError(f"--wind-mps: expected N,E,D in m/s, got {args.wind_mps!r}")
     parse_udp_url(args.mavlink)
     parse_udp_url(args.cloud)
+    key_file = getattr(args, "mavlink_key_file", None)
+    mavlink_key = load_key_file(key_file) if key_file else None  # KeyFileError is a ValueError: exit 2
     return SitlConfig(
         mavlink_url=args.mavlink,
         cloud_url=args.cloud,
@@ -255,4 +430,5 @@ def config_from_args(args) -> SitlConfig:
         wind_ned_mps=wind,
         gusts=args.gusts,
         seed=args.seed,
+        mavlink_key=mavlink_key,
     )

@@ -46,7 +46,7 @@ from policies.observations import ObservationConfig
 from sitl.truth_log import read_truth
 from tests.conftest import BROKEN_DIR, DUALTRACK, MISSIONS_DIR, REPO
 from tests.policy_standins import standin_policies
-from tests.sitl_support.harness import MavClient, free_udp_port, start_sitl
+from tests.sitl_support.harness import CLOUD_KEY, MavClient, free_udp_port, start_sitl, write_cloud_key
 
 MISSION = "curriculum_trt_lines"
 MISSION_FILE = MISSIONS_DIR / f"{MISSION}.yaml"
@@ -84,6 +84,7 @@ class FlightProcess:
             str(self.log_dir),
             "--models",
             str(models),
+            *(() if "--insecure-cloud" in extra else ("--cloud-key-file", write_cloud_key(tmp_path))),
             *extra,
         ]
         self.started = time.monotonic()
@@ -193,13 +194,15 @@ class CloudRelay:
 
 
 def garbage_datagrams(rng: np.random.Generator) -> list[bytes]:
-    """Datagrams the reassembler must refuse as malformed (docs/cloud-stream.md): random bytes, a truncated
-    header, a sector with a point flipped (bad CRC), garbage behind this version's magic and version byte."""
-    sectors = encode_scan(Cloud(rng.normal(size=(50, 3)).astype(np.float32), 1.0, scan_id=7))
+    """Datagrams the reassembler must refuse as unauthenticated (docs/cloud-stream.md): random bytes, a
+    truncated header, a sector with a point flipped (bad MAC), garbage behind this version's magic and version
+    byte, and a well-formed scan signed with another key."""
+    sectors = encode_scan(Cloud(rng.normal(size=(50, 3)).astype(np.float32), 1.0, scan_id=7), key=CLOUD_KEY)
+    forged = encode_scan(Cloud(rng.normal(size=(50, 3)).astype(np.float32), 1e6, scan_id=9), key=bytes(range(1, 33)))
     real = max(sectors, key=len)  # a sector with points (most of the 72 are empty)
     flipped = bytearray(real)
     flipped[80] ^= 0xFF  # in its first point
-    return [rng.bytes(int(rng.integers(1, 1400))), real[:40], bytes(flipped), b"DTLC\x02" + rng.bytes(200)]
+    return [rng.bytes(int(rng.integers(1, 1400))), real[:40], bytes(flipped), b"DTLC\x03" + rng.bytes(200), forged[0]]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -342,12 +345,12 @@ def test_flies_to_the_goal_lands_and_ignores_garbage_on_the_cloud_port(tmp_path,
     assert "failsafe" not in kinds and kinds[-1] == "disarmed" and "landed" in kinds
     assert [e.text for e in px4.events if e.kind == "mode"] == ["OFFBOARD", "AUTO.LAND"]
 
-    # Every garbage datagram was counted as malformed, and nothing else was.
+    # Every garbage datagram was counted as unauthenticated, and nothing else was.
     events = read_events(flight.log_dir)
     final = next(e for e in events if e["event"] == "exit")
     assert final["code"] == 0
     stats = final["cloud_stats"]
-    assert sent > 500 and stats["malformed"] == sent
+    assert sent > 500 and stats["unauthenticated"] == sent and stats["malformed"] == stats["wrong_sender"] == 0
     assert stats["scans_completed"] > 100 and stats["duplicates"] == stats["late"] == 0
 
     # The loop kept its 25 Hz schedule: deadlines t0 + k x 40 ms, period p50 40 ms.
@@ -450,6 +453,8 @@ def test_link_loss_ends_the_flight_within_seconds(tmp_path, models, cleanup):
             f"udpout://127.0.0.1:{mavlink_port}",
             "--cloud",
             f"udpout://127.0.0.1:{cloud_port}",
+            "--cloud-key-file",
+            write_cloud_key(tmp_path),
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,

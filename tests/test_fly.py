@@ -125,8 +125,8 @@ def test_a_log_cut_short_replays_up_to_its_last_chunk(flown, tmp_path):
     cut = tmp_path / "flight.mcap"
     cut.write_bytes(data[: int(len(data) * 0.6)])
     result = dualtrack("replay", str(cut))
-    assert result.returncode == 0, result.stdout + result.stderr
-    assert "cut short" in result.stdout and "every step agrees" in result.stdout
+    assert result.returncode == 1, result.stdout + result.stderr  # a log cut short never passes
+    assert "cut short" in result.stdout and "truncated" in result.stderr and "every step agrees" not in result.stdout
 
 
 def test_a_perturbed_model_diverges(flown, perturbed):
@@ -194,10 +194,18 @@ def test_replay_refuses_an_mcap_that_is_not_a_flight_log(tmp_path):
     assert result.returncode == 2 and "not a dualtrack flight log" in result.stderr
 
 
-def test_the_example_companion_config_is_accepted_by_the_flight_process():
+def test_the_example_companion_config_is_accepted_by_the_flight_process(tmp_path):
+    from flight.keys import KeyFileError, load_key_file, new_key, write_key_file
     from flight.main import build_parser, resolve_settings
 
-    settings = resolve_settings(build_parser().parse_args(["--config", str(REPO / "deploy" / "companion.yaml")]))
+    config = str(REPO / "deploy" / "companion.yaml")
+    if not Path("/etc/dualtrack/cloud.key").exists():  # the config names the cloud key's file on the companion
+        with pytest.raises(KeyFileError, match="/etc/dualtrack/cloud.key"):
+            resolve_settings(build_parser().parse_args(["--config", config]))
+    key_file = write_key_file(tmp_path / "cloud.key", new_key())
+    settings = resolve_settings(build_parser().parse_args(["--config", config, "--cloud-key-file", str(key_file)]))
+    assert settings.cloud_key == load_key_file(key_file) and settings.mavlink_key is None
+    assert (settings.autopilot_system_id, settings.autopilot_component_id) == (1, 1)
     assert settings.mavlink == "serial:///dev/ttyAMA0:921600" and settings.cloud == "udpin://127.0.0.1:15000"
     assert settings.mission.resolve() == (MISSIONS_DIR / "five_obstacles.yaml").resolve()
     assert settings.log_dir.parent == Path("/var/lib/dualtrack/flights") and "{" not in settings.log_dir.name
@@ -208,6 +216,7 @@ def test_the_example_companion_config_is_accepted_by_the_flight_process():
 def test_the_example_cloud_sender_speaks_the_cloud_stream(tmp_path, sectors):
     from flight.cloud_wire import DEFAULT_SECTORS, VERSION, Reassembler, decode_datagram
     from perception.cloud import Coverage
+    from tests.sitl_support.harness import CLOUD_KEY, write_cloud_key
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 * 1024 * 1024)
@@ -216,10 +225,11 @@ def test_the_example_cloud_sender_speaks_the_cloud_stream(tmp_path, sectors):
         port = sock.getsockname()[1]
         cmd = [sys.executable, str(REPO / "deploy" / "cloud_sender_example.py"), "--source", "stub", "--count", "3"]
         cmd += ["--rate", "20", "--boot-offset-s", "0", "--mount-translation", "0.1,0,-0.05"]
+        cmd += ["--key-file", write_cloud_key(tmp_path)]
         cmd += [] if sectors is None else ["--sectors", str(sectors)]
         proc = subprocess.Popen([*cmd, "--to", f"udpout://127.0.0.1:{port}"], stdout=subprocess.DEVNULL)
         try:
-            reassembler, clouds, first = Reassembler(), [], None
+            reassembler, clouds, first = Reassembler(CLOUD_KEY), [], None
             while len(clouds) < 3:  # no clock: each scan is delivered whole, or by the next one
                 data = sock.recv(65535)
                 first = first or data
@@ -227,7 +237,7 @@ def test_the_example_cloud_sender_speaks_the_cloud_stream(tmp_path, sectors):
         finally:
             assert proc.wait(20) == 0
     n = DEFAULT_SECTORS if sectors is None else sectors
-    assert first[4] == VERSION == 2 and decode_datagram(first).sector_count == n  # version 2, the sectors asked
+    assert first[4] == VERSION == 3 and decode_datagram(first, CLOUD_KEY).sector_count == n  # signed, the sectors
     assert [c.scan_id for c in clouds] == [0, 1, 2] and all(len(c.points_sensor) > 1000 for c in clouds)
     assert all(c.coverage == Coverage(n, ()) for c in clouds)  # loopback loses nothing: every sector whole
     assert clouds[0].mount.translation_m == pytest.approx((0.1, 0.0, -0.05))

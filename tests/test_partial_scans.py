@@ -24,6 +24,7 @@ from perception.level import LevelCloud, sensor_to_level_transform
 from perception.sectors import SectorConfig, SectorMemory
 from policies.brain import Observation, load_agent
 from tests.conftest import DUALTRACK, MISSIONS_DIR, REPO
+from tests.sitl_support.harness import CLOUD_KEY as KEY
 
 LEVEL = np.array([1.0, 0.0, 0.0, 0.0])  # body = NED, sensor = body
 
@@ -91,12 +92,12 @@ def test_the_stream_and_the_memory_agree_on_sectors():
     with the wall's datagrams removed."""
     points = wall(2.0)
     n = 72
-    datagrams = encode_scan(Cloud(points, 1.0, 5), sectors=n)
+    datagrams = encode_scan(Cloud(points, 1.0, 5), sectors=n, key=KEY)
     lost = set(sectors_of_wall(n, points))
     from flight.cloud_wire import decode_datagram
 
-    kept = [d for d in datagrams if decode_datagram(d).sector_index not in lost]
-    reassembler = Reassembler()
+    kept = [d for d in datagrams if decode_datagram(d, KEY).sector_index not in lost]
+    reassembler = Reassembler(KEY)
     clouds = [c for d in kept for c in reassembler.feed(d, 0.0)] + reassembler.expire(1.0)
     assert len(clouds) == 1 and set(clouds[0].coverage.missing) == lost and len(clouds[0].points_sensor) == 0
 

@@ -12,7 +12,7 @@ import numpy as np
 from flight.cloud_wire import DEFAULT_SECTORS, Reassembler
 from perception.cloud import Coverage
 from sitl.link import LinkFaults
-from tests.sitl_support.harness import MavClient, start_sitl
+from tests.sitl_support.harness import CLOUD_KEY, MavClient, start_sitl
 
 
 def receive_scans(port: int, seconds: float, reassembler: Reassembler, clock: bool = False) -> list:
@@ -42,7 +42,7 @@ def test_scans_arrive_at_the_sensor_rate_on_the_mavlink_clock():
     running = start_sitl("curriculum_cva_cuboids", fdm="simple")
     client = MavClient(running.mavlink_port)
     try:
-        reassembler = Reassembler()
+        reassembler = Reassembler(CLOUD_KEY)
         scans = receive_scans(running.cloud_port, 2.0, reassembler)
         client.pump(0.3)
         # 10 Hz for 2 s (the receiver starts a moment after the simulator)
@@ -69,7 +69,7 @@ def test_scans_arrive_at_the_sensor_rate_on_the_mavlink_clock():
 def test_cloud_stream_survives_twenty_percent_loss():
     running = start_sitl("curriculum_cva_cuboids", fdm="simple", cloud_faults=LinkFaults(loss=0.2))
     try:
-        reassembler = Reassembler()
+        reassembler = Reassembler(CLOUD_KEY)
         scans = receive_scans(running.cloud_port, 3.0, reassembler, clock=True)
     finally:
         running.stop()

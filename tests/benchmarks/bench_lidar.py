@@ -6,7 +6,7 @@ Measures, on this machine:
 - scans per second of `LidarSimulator.scan` in the mission's world, the vehicle level at the mission's start
   and facing along its reference; beside it the same rays through `World.cast_rays` alone, and through one
   bare Open3D RaycastingScene of the same meshes (the floor: what Open3D itself costs);
-- the cloud stream, version 2 (docs/cloud-stream.md: one datagram or a few per azimuth sector, 72 sectors):
+- the cloud stream, version 3, signed (docs/cloud-stream.md: one datagram or a few per azimuth sector, 72 sectors):
   `encode_scan` and `Reassembler.feed` of a full 21,600-point scan of random points (221 datagrams),
   whole, and with 10 % of its datagrams lost (delivered with the sectors that arrived when the next scan's
   first datagram comes, as the flight process gets it on a lossy link); encode and reassemble together, of
@@ -39,6 +39,8 @@ from flight.mission import load_mission  # noqa: E402
 from perception.cloud import Cloud  # noqa: E402
 from sitl.lidar import LidarConfig, LidarSimulator  # noqa: E402
 from sitl.world import World  # noqa: E402
+
+KEY = bytes(range(1, 33))  # the stream's MAC key (any 32 bytes)
 
 
 def measure(fn: Callable[[int], object], seconds: float, warmup: int = 20) -> dict[str, float]:
@@ -102,17 +104,17 @@ def main(argv: list[str] | None = None) -> int:
 
     def round_trip(c: Cloud) -> Callable[[int], object]:
         def run(i: int) -> object:
-            r = Reassembler()
-            for d in encode_scan(Cloud(c.points_sensor, c.capture_time_s, i + 1, c.mount)):
+            r = Reassembler(KEY)
+            for d in encode_scan(Cloud(c.points_sensor, c.capture_time_s, i + 1, c.mount), key=KEY):
                 out = r.feed(d)
             return out
 
         return run
 
-    full_datagrams = encode_scan(full)
+    full_datagrams = encode_scan(full, key=KEY)
 
     def reassemble_only(i: int) -> object:
-        r = Reassembler()
+        r = Reassembler(KEY)
         for d in full_datagrams:
             out = r.feed(d)
         return out
@@ -120,10 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     # 10 % of the datagrams lost (the same ones every call), then the next scan's first datagram settles it.
     keep = np.random.default_rng(2).random(len(full_datagrams)) >= 0.1
     lossy = [d for d, k in zip(full_datagrams, keep, strict=True) if k]
-    next_first = encode_scan(Cloud(full.points_sensor[:0], 1.1, 2))[0]
+    next_first = encode_scan(Cloud(full.points_sensor[:0], 1.1, 2), key=KEY)[0]
 
     def reassemble_lossy(i: int) -> object:
-        r = Reassembler()
+        r = Reassembler(KEY)
         for d in lossy:
             r.feed(d)
         [out] = r.feed(next_first)
@@ -148,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             measure(lambda i: world.cast_rays(origin, directions_ned, 0), sec),
         ),
         ("bare Open3D `RaycastingScene.cast_rays`", f"{n_rays} rays", measure(lambda i: scene.cast_rays(rays), sec)),
-        ("`encode_scan`", f"{n_rays} points, {n_full} datagrams", measure(lambda i: encode_scan(full), sec)),
+        ("`encode_scan`", f"{n_rays} points, {n_full} datagrams", measure(lambda i: encode_scan(full, key=KEY), sec)),
         ("`Reassembler.feed` x datagrams", f"{n_rays} points, {n_full} datagrams", measure(reassemble_only, sec)),
         (
             "`Reassembler.feed`, 10 % lost",
@@ -158,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
         ("encode + reassemble", f"{n_rays} points", measure(round_trip(full), sec)),
         (
             "encode + reassemble (the simulated scan)",
-            f"{n_sim} points, {len(encode_scan(cloud))} datagrams",
+            f"{n_sim} points, {len(encode_scan(cloud, key=KEY))} datagrams",
             measure(round_trip(cloud), sec),
         ),
     ]

@@ -33,8 +33,27 @@ class RunningSitl:
         self.thread.join(10)
 
 
+# The cloud stream's key of the tests' simulators (docs/cloud-stream.md: every datagram is signed); a flight
+# process under test is given it in a key file (`write_cloud_key`).
+CLOUD_KEY = bytes.fromhex("5d1c0a7e9b3f4c2d8e6a1b0f7c3d9e2a4b6c8d0e1f2a3b4c5d6e7f8091a2b3c4")
+
+
+def write_cloud_key(folder) -> str:
+    """The tests' cloud key in a key file (mode 600) in `folder` (made once; the path as a string)."""
+    from pathlib import Path
+
+    from flight.keys import write_key_file
+
+    path = Path(folder) / "cloud.key"
+    if not path.exists():
+        write_key_file(path, CLOUD_KEY)
+    return str(path)
+
+
 def start_sitl(mission: str = "curriculum_trt_lines", fdm: str = "simple", **config) -> RunningSitl:
-    """A simulator in a thread, sending MAVLink to 127.0.0.1:<free port> and the cloud to another."""
+    """A simulator in a thread, sending MAVLink to 127.0.0.1:<free port> and the cloud to another, signed
+    with CLOUD_KEY unless `cloud_key` says otherwise."""
+    config.setdefault("cloud_key", CLOUD_KEY)
     mavlink_port, cloud_port = free_udp_port(), free_udp_port()
     sim = Simulator(
         load_mission(MISSIONS_DIR / f"{mission}.yaml"),

@@ -1,0 +1,95 @@
+"""The red team's attack during a real flight (issue: only the real autopilot and the real sensor are
+believed): another local process sends forged clouds (a wall, then empty clouds, random scan ids,
+capture times far in the future, under a wrong key and as the old unauthenticated version) and forged
+HEARTBEATs (system 1 in POSCTL from another port, unsigned and wrongly signed; system 42) to the flight
+process's ports for the whole flight. The flight must not change: the mission is flown to its goal with
+no collision and no failsafe, and every forgery is counted as refused.
+
+Real SITL (a thread of this process), the real flight process (flight/main.py, a subprocess, the shipped
+policies), the forger a third process; signed MAVLink and an authenticated cloud stream, as `dualtrack
+fly` flies them.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+from flight.keys import new_key, write_key_file
+from flight.mission import load_mission
+from tests.conftest import MISSIONS_DIR, REPO
+from tests.sitl_support.harness import start_sitl
+from tests.test_flight import FlightProcess, cleanup, read_events  # noqa: F401  (cleanup: a fixture)
+
+MISSION = "five_obstacles"
+
+
+def test_forged_clouds_and_heartbeats_leave_the_flight_unchanged(tmp_path, cleanup):  # noqa: F811
+    # A signing key for MAVLink; the cloud stream is signed with the harness's key (CLOUD_KEY), which
+    # FlightProcess hands to the flight process.
+    mavlink_key = new_key()
+    mavlink_key_file = write_key_file(tmp_path / "mavlink.key", mavlink_key)
+    sitl = start_sitl(MISSION, "simple", mavlink_key=mavlink_key)
+    cleanup.append(sitl)
+    mission_file = MISSIONS_DIR / f"{MISSION}.yaml"
+    flight = FlightProcess(
+        tmp_path,
+        sitl.mavlink_port,
+        sitl.cloud_port,
+        REPO / "policies" / "models",  # the shipped policies
+        "--mavlink-key-file",
+        str(mavlink_key_file),
+        mission=mission_file,
+    )
+    cleanup.append(flight)
+    flight.wait_event(lambda e: e["event"] == "cloud_listening", 30.0)
+    forger = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tests.sitl_support.forger",
+            "--mavlink-port",
+            str(sitl.mavlink_port),
+            "--cloud-port",
+            str(sitl.cloud_port),
+            "--seconds",
+            "25",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=90,
+        check=True,
+    )
+    sent = json.loads(forger.stdout.strip().splitlines()[-1])
+    rc = flight.wait(90.0)
+    assert rc == 0, flight.output
+
+    # The goal reached (the hold there; the landing may then move beside what stands under the goal), landed,
+    # no collision, no failsafe; PX4 saw OFFBOARD then LAND only.
+    mission = load_mission(mission_file)
+    events = read_events(flight.log_dir)
+    hold = next(e for e in events if e["event"] == "phase" and e["phase"] == "hold_goal")
+    assert hold is not None
+    px4 = sitl.sim.px4
+    assert np.linalg.norm(px4.state.position_ned[:2] - mission.goal_ned[:2]) < 2.5  # the landing spot's reach
+    assert not px4.crashed and px4.landed == px4.landed.ON_GROUND and not px4.armed
+    kinds = [e.kind for e in px4.events]
+    assert "failsafe" not in kinds and "crash" not in kinds
+    assert [e.text for e in px4.events if e.kind == "mode"] == ["OFFBOARD", "AUTO.LAND"]
+
+    # Every forgery was refused and counted; the real streams went through.
+    final = next(e for e in events if e["event"] == "exit")
+    gate, clouds = final["mavlink_gate"], final["cloud_stats"]
+    assert sent["heartbeats"] > 500 and sent["cloud_datagrams"] > 1000
+    assert gate["foreign_heartbeats"] == gate["foreign_datagrams"] >= sent["heartbeats"] * 0.9  # all after the pin
+    assert gate["pinned"] == "{}:{}".format(*sitl.sim.mav_link.local_address)
+    assert gate["to_mavsdk"] > 1000 and gate["unsigned"] == gate["bad_signature"] == 0
+    refused = clouds["unauthenticated"] + clouds["wrong_version"]
+    assert refused >= sent["cloud_datagrams"] * 0.9, clouds
+    assert clouds["scans_completed"] > 100
+    modes = [e for e in events if e["event"] == "flight_mode"]
+    assert "POSCTL" not in {e["mode"] for e in modes}
