@@ -284,6 +284,13 @@ class Mission(_Strict):
                 f"the reference is {chords:.0f} m long (the sum of the distances between its points); "
                 f"at most {MAX_REFERENCE_LENGTH_M:g} m",
             )
+        if chords > self.vehicle.max_speed_mps * self.timeout_s:
+            raise _FieldError(
+                ("reference", "points"),
+                f"the reference is {chords:.1f} m long, more than the vehicle can fly in timeout_s "
+                f"({self.timeout_s:g} s) at vehicle.max_speed_mps ({self.vehicle.max_speed_mps:g} m/s): "
+                f"{self.vehicle.max_speed_mps * self.timeout_s:.1f} m",
+            )
         triangles = sum(_TRIANGLES.get(o.kind, 0) for o in self.obstacles)
         if triangles > MAX_WORLD_TRIANGLES:
             raise _FieldError(

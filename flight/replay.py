@@ -165,7 +165,7 @@ def brain_from_log(log: McapLog, models_dir: str | Path | None = None):
     try:
         mission = parse_mission(text, source=f"{log.path} (mission {mission_file or '?'})", base_dir=base_dir)
     except MissionError as exc:
-        raise ReplayError(f"the logged mission cannot be loaded:\n{exc}") from exc
+        raise ReplayError(f"the logged mission cannot be loaded: {exc}") from exc
     config = dataclasses.replace(BrainConfig(), max_speed_mps=mission.vehicle.max_speed_mps)
     logged_config = log.meta.get("brain_config")
     if logged_config is not None and _clean(dataclasses.asdict(config)) != logged_config:

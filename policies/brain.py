@@ -199,6 +199,9 @@ class BrainConfig:
     With the bare 0.25 m cone the horizon mattered far more (65 % naive, 92 % at w = 25, 60 worlds).
     naive_switch: switch on the current state only (the ablation baseline).
     stale_cloud_s: a cloud older than this makes the vehicle brake to a hover (DESIGN.md: 0.3 s).
+    future_cloud_s: a cloud stamped more than this after the observation's time is refused as well (the
+    clocks disagree, or the stamp is forged: a cloud from the future is never fresh), and so is a cloud
+    whose age is not a number.
     max_speed_mps: the mission's vehicle limit; every command is clamped to it.
     yaw_rad: the heading held throughout (the LiDAR sees all around; turning would only smear it).
     guard: the brake guard applied to every policy command (policies.guard), or None to fly the
@@ -221,6 +224,7 @@ class BrainConfig:
     lookahead_w: int = 15
     naive_switch: bool = False
     stale_cloud_s: float = 0.3
+    future_cloud_s: float = 0.1
     max_speed_mps: float = 1.5
     yaw_rad: float = 0.0
     guard: GuardConfig | None = field(default_factory=GuardConfig)
@@ -251,7 +255,8 @@ def refuse_or_perceive(
 ) -> tuple[str, float, LevelCloud | None]:
     """The refusals and the perception every agent shares (DESIGN.md's safety behaviour):
     (reason, cloud age s, level cloud). A non-empty reason means hold, and then the level cloud is None:
-    a non-finite state, no cloud yet, a cloud older than `config.stale_cloud_s`, or a cloud that
+    a non-finite state, no cloud yet, a cloud older than `config.stale_cloud_s` or stamped more than
+    `config.future_cloud_s` in the future, or a cloud that
     `preprocess` refuses. Otherwise the reason is "" and the level cloud is the scan in the level frame,
     motion compensated, cropped and voxel filtered (its non-finite points dropped and counted).
     needs_reference_time=False: the reference clock may be NaN (the way to the start, before it runs)."""
@@ -265,6 +270,8 @@ def refuse_or_perceive(
     age_s = obs.t_s - obs.cloud.capture_time_s
     if age_s > config.stale_cloud_s:
         return f"stale cloud ({age_s:.2f} s old)", age_s, None
+    if not age_s >= -config.future_cloud_s:  # NaN included
+        return f"cloud from the future ({-age_s:.2f} s ahead)", age_s, None
     try:
         level = preprocess(obs.cloud, obs.quaternion_wxyz, obs.velocity_ned, obs.t_s, config.level)
     except ValueError as exc:  # a malformed cloud: nothing to decide on

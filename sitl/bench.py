@@ -211,8 +211,10 @@ def generated_missions(spec: str) -> list[BenchMission]:
         for i in range(count):
             world_params = {**params, "seed": int(params["seed"]) + i}
             worlds.append(BenchMission(generate(kind, world_params), format_spec(kind, world_params), True))
-    except ValueError as exc:
-        raise BenchInputError(f"--generate {spec!r}: {exc}") from None
+    except ValueError as exc:  # pydantic's ValidationError among them: one bounded line
+        from flight.safe_yaml import one_line
+
+        raise BenchInputError(one_line(f"--generate {spec!r}: {exc}", 500)) from None
     return worlds
 
 
@@ -244,7 +246,7 @@ def collect_missions(paths: Sequence[str], specs: Sequence[str]) -> list[BenchMi
         try:
             files += mission_files(raw)
         except MissionError as exc:
-            problems.append(f"invalid mission\n{exc}")
+            problems.append(f"invalid mission: {exc}")
     loaded: list[BenchMission] = []
     done_files: set[Path] = set()
     for file in files:
@@ -255,7 +257,7 @@ def collect_missions(paths: Sequence[str], specs: Sequence[str]) -> list[BenchMi
         try:
             loaded.append(BenchMission(load_mission(file), str(file), False))
         except MissionError as exc:
-            problems.append(f"invalid mission\n{exc}")
+            problems.append(f"invalid mission: {exc}")
     for spec in specs:
         try:
             loaded += generated_missions(spec)

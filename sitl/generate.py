@@ -61,32 +61,34 @@ DECIMALS = 4  # generated numbers are rounded to 0.1 mm, so that the YAML text i
 
 @dataclass(frozen=True)
 class Param:
-    """One key of a spec: its type (float or int), default, and the open/closed lower bound."""
+    """One key of a spec: its type (float or int), default, the open/closed lower bound and the upper bound
+    (a spec on a command line is input like any other: no value makes the generator run without bound)."""
 
     kind: type
     default: float | int
     minimum: float
     strict: bool  # True: value > minimum; False: value >= minimum
     doc: str
+    maximum: float = math.inf
 
 
 KINDS: dict[str, dict[str, Param]] = {
     "forest": {
-        "density": Param(float, 4.0, 0.0, False, "cylinders per 100 m^2 of the band"),
-        "length": Param(float, 20.0, 2.0 * KEEPOUT_M + 1.0, False, "reference length, m"),
-        "radius": Param(float, 0.3, 0.0, True, "cylinder radius, m"),
-        "width": Param(float, 8.0, GAP_M + 1.0, False, "band width across the reference, m"),
-        "seed": Param(int, 0, 0, False, "seed of the generator"),
+        "density": Param(float, 4.0, 0.0, False, "cylinders per 100 m^2 of the band", 50.0),
+        "length": Param(float, 20.0, 2.0 * KEEPOUT_M + 1.0, False, "reference length, m", 500.0),
+        "radius": Param(float, 0.3, 0.0, True, "cylinder radius, m", 5.0),
+        "width": Param(float, 8.0, GAP_M + 1.0, False, "band width across the reference, m", 100.0),
+        "seed": Param(int, 0, 0, False, "seed of the generator", 2**32 - 1),
     },
     "mixed": {
-        "density": Param(float, 3.0, 0.0, False, "obstacles per 100 m^2 of the corridor"),
-        "length": Param(float, 20.0, 2.0 * KEEPOUT_M + 1.0, False, "start-to-goal distance northwards, m"),
-        "waypoints": Param(int, 3, 0, False, "random interior waypoints of the spline"),
-        "lateral": Param(float, 3.0, 0.0, False, "largest east offset of a waypoint, m"),
-        "width": Param(float, 8.0, GAP_M + 1.0, False, "corridor width around the path, m"),
-        "size_min": Param(float, 0.3, 0.0, True, "smallest box side / cylinder diameter, m"),
-        "size_max": Param(float, 1.5, 0.0, True, "largest box side / cylinder diameter, m"),
-        "seed": Param(int, 0, 0, False, "seed of the generator"),
+        "density": Param(float, 3.0, 0.0, False, "obstacles per 100 m^2 of the corridor", 50.0),
+        "length": Param(float, 20.0, 2.0 * KEEPOUT_M + 1.0, False, "start-to-goal distance northwards, m", 500.0),
+        "waypoints": Param(int, 3, 0, False, "random interior waypoints of the spline", 50),
+        "lateral": Param(float, 3.0, 0.0, False, "largest east offset of a waypoint, m", 100.0),
+        "width": Param(float, 8.0, GAP_M + 1.0, False, "corridor width around the path, m", 100.0),
+        "size_min": Param(float, 0.3, 0.0, True, "smallest box side / cylinder diameter, m", 10.0),
+        "size_max": Param(float, 1.5, 0.0, True, "largest box side / cylinder diameter, m", 10.0),
+        "seed": Param(int, 0, 0, False, "seed of the generator", 2**32 - 1),
     },
 }
 
@@ -141,7 +143,7 @@ def validate_params(kind: str, params: Mapping[str, Any]) -> dict[str, float | i
 
 def _convert(kind: str, key: str, value: Any, p: Param) -> float | int:
     want = "an integer" if p.kind is int else "a number"
-    bound = f"{'>' if p.strict else '>='} {p.minimum:g}"
+    bound = f"{'>' if p.strict else '>='} {p.minimum:g}" + (f" and <= {p.maximum:g}" if p.maximum < math.inf else "")
     bad = ValueError(f"{kind}: {key}={value!r} is not {want}; expected {want} {bound} ({p.doc})")
     if isinstance(value, bool):
         raise bad
@@ -159,9 +161,16 @@ def _convert(kind: str, key: str, value: Any, p: Param) -> float | int:
             number = float(value)
         except (TypeError, ValueError):
             raise bad from None
-    if not math.isfinite(number) or (number <= p.minimum if p.strict else number < p.minimum):
+    if not math.isfinite(number) or (number <= p.minimum if p.strict else number < p.minimum) or number > p.maximum:
         raise ValueError(f"{kind}: {key}={value!r} is out of range; expected {want} {bound} ({p.doc})")
     return number
+
+
+def _check_count(count: int) -> None:
+    from flight.mission import MAX_OBSTACLES
+
+    if count > MAX_OBSTACLES:
+        raise ValueError(f"the spec asks for {count:,} obstacles; a mission holds at most {MAX_OBSTACLES:,}")
 
 
 def format_spec(kind: str, params: Mapping[str, Any]) -> str:
@@ -200,6 +209,7 @@ def _forest(rng: np.random.Generator, p: Mapping[str, Any]) -> tuple | None:
     points = np.array([[0.0, 0.0, ALTITUDE_Z_M], [length, 0.0, ALTITUDE_Z_M]])
     ends = points[[0, -1], :2]
     count = round(float(p["density"]) * length * width / 100.0)
+    _check_count(count)
     obstacles = []
     for _ in range(count):
         for _attempt in range(1000):
@@ -225,6 +235,7 @@ def _mixed(rng: np.random.Generator, p: Mapping[str, Any]) -> tuple | None:
     ends = points[[0, -1], :2]
     band = _Band(path, width)
     count = round(float(p["density"]) * reference.length_m * width / 100.0)
+    _check_count(count)
     lo, hi = float(p["size_min"]), float(p["size_max"])
     obstacles = []
     for _ in range(count):

@@ -52,6 +52,21 @@ def test_no_cloud_stale_cloud_and_bad_state_hold(policies):
     assert d.acting == "trt"
 
 
+
+def test_a_cloud_from_the_future_is_never_fresh(policies):
+    """A capture time ahead of the observation's clock (a forged stamp, clocks that disagree) is refused
+    like a stale one; within the tolerance (0.1 s) it is taken."""
+    brain = make_brain(policies)
+    d = brain.step(obs(t=1.0, points=wall(3.0), captured=1e6))
+    assert d.acting == "hold" and "future" in d.reason and not d.velocity_ned.any()
+    d = brain.step(obs(t=1.0, points=wall(3.0), captured=1.2))
+    assert d.acting == "hold" and "future" in d.reason
+    d = brain.step(obs(t=1.0, points=wall(3.0), captured=float("nan")))
+    assert d.acting == "hold"
+    d = brain.step(obs(t=1.0, points=wall(3.0), captured=1.05))
+    assert d.acting == "trt"
+
+
 def test_nan_points_are_dropped_and_counted(policies):
     brain = make_brain(policies)
     points = wall(3.0)

@@ -159,7 +159,7 @@ def test_brain_hands_over_to_cva_in_front_of_an_obstacle(policies):
 
 
 def test_timeout_ends_the_flight_after_the_missions_timeout():
-    mission = line_mission(20.0, timeout_s=3)
+    mission = line_mission(4.0, timeout_s=3)  # the reference takes 4 s at 1 m/s; the vehicle could fly 4.5 m
     result = fly(mission, oracle_for(mission))
     assert result.end_reason == "timeout" and not result.metrics.success and not result.metrics.collided
     assert result.end_time_s - result.start_time_s == pytest.approx(3.0, abs=0.05)

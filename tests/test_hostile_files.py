@@ -80,6 +80,10 @@ HOSTILE: dict[str, tuple[bytes, str]] = {
         mission_text(points="[[0, 0, -2], [9000, 0, -2], [-9000, 0, -2], [9000, 0, -2]]", kind="spline").encode(),
         "at most 2000 m",
     ),
+    "reference_longer_than_its_timeout": (
+        mission_text(points="[[0, 0, -2], [500, 0, -2]]").encode(),  # 120 s at 1.5 m/s is 180 m
+        "more than the vehicle can fly in timeout_s (120 s)",
+    ),
     "reference_too_many_points": (
         mission_text(points="[" + ", ".join(f"[{i * 0.01:.2f}, 0, -2]" for i in range(10_001)) + "]").encode(),
         "at most 10000 items",
@@ -546,3 +550,21 @@ def test_every_shipped_mission_still_loads_and_flies_the_same_limits():
         mission = load_mission(path)
         assert mission.name == path.stem
         check_loader_property(path.read_text(encoding="utf-8"))
+
+
+@pytest.mark.parametrize(
+    "spec, message",
+    [
+        ("forest:length=1e6", "<= 500"),
+        ("forest:length=500,density=50,width=100", "at most 1,000"),
+        ("mixed:waypoints=100000", "<= 50"),
+        ("forest:seed=99999999999999", "<= 4.29497e+09"),
+    ],
+)
+def test_generator_specs_are_bounded_and_refused_in_one_line(spec, message):
+    """A `--generate` spec is input like a file: no value makes the generator run or allocate without bound."""
+    from sitl.bench import BenchInputError, generated_missions
+
+    with pytest.raises(BenchInputError, match=re.escape(message)) as info:
+        generated_missions(spec)
+    assert "\n" not in str(info.value) and len(str(info.value)) <= 500

@@ -90,7 +90,10 @@ def test_a_client_with_the_key_is_answered_and_everything_it_hears_is_signed(sig
                 ack = m
         assert ack is not None and ack.result == M.MAV_RESULT_ACCEPTED and ack.get_signed()
         assert running.sim.px4.armed
-        # Over a few seconds of streams, every frame was signed and verified (pymavlink counts them).
+        # Over two seconds of streams, every frame was signed and verified (pymavlink counts them).
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            conn.recv_match(blocking=True, timeout=0.2)
         received = conn.mav.signing.goodsig_count
         assert received > 50 and conn.mav.signing.badsig_count == 0 and conn.mav.signing.reject_count == 0
         assert running.sim.unsigned_messages == running.sim.bad_signatures == 0
