@@ -52,7 +52,6 @@ def test_no_cloud_stale_cloud_and_bad_state_hold(policies):
     assert d.acting == "trt"
 
 
-
 def test_a_cloud_from_the_future_is_never_fresh(policies):
     """A capture time ahead of the observation's clock (a forged stamp, clocks that disagree) is refused
     like a stale one; within the tolerance (0.1 s) it is taken."""
