@@ -110,7 +110,7 @@ class CloudReceiver:
         parsed = parse_udp_url(url)
         if not parsed.listens:
             raise UrlError(
-                f"{url!r}: the cloud receiver listens; expected udpin://HOST:PORT, e.g. udpin://0.0.0.0:15000"
+                f"{url!r}: the cloud receiver listens; expected udpin://HOST:PORT, e.g. udpin://127.0.0.1:15000"
             )
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:

@@ -3,7 +3,7 @@ azimuth sector authenticated by a MAC, and their reassembly into the decision's 
 
 Pure: no sockets, no clock of its own (the receiver passes its time in). The SITL's cloud publisher (or
 a driver bridge on the companion computer) calls `encode_scan` and sends each datagram to
-`udpout://127.0.0.1:15000`; the flight process's cloud receiver listens on `udpin://0.0.0.0:15000` and
+`udpout://127.0.0.1:15000`; the flight process's cloud receiver listens on `udpin://127.0.0.1:15000` and
 feeds every datagram it reads to a `Reassembler`, which hands back each scan once it is whole, or once
 it is clear that the rest of it is not coming (a newer scan began, or `settle_s` passed). The byte
 layout, the reassembly rules and the counters are documented in docs/cloud-stream.md; the constants

@@ -3,7 +3,7 @@ API), listens for the LiDAR cloud stream, and flies the mission's reference with
 offboard velocity mode at 25 Hz.
 
     python flight/main.py --mission missions/five_obstacles.yaml
-        [--mavlink udpin://0.0.0.0:14540] [--cloud udpin://0.0.0.0:15000]
+        [--mavlink udpin://127.0.0.1:14540] [--cloud udpin://127.0.0.1:15000]
         [--log runs/flights/<timestamp>] [--config FILE] [--models DIR]
 
 The sequence:
@@ -33,8 +33,13 @@ The log (flight/flightlog.py) goes to --log DIR/flight.mcap (default runs/flight
 serial:///dev/ttyAMA0:921600), cloud, log (`{timestamp}` in it is replaced by the start time), models (paths
 relative to the file's folder), connect_timeout_s, ready_timeout_s, cloud_timeout_s, land_timeout_s,
 max_start_distance_m (the farthest the mission's start may be from the vehicle when it arms: 5 m by default),
-and `limits` (flight.loop.LoopLimits' fields: stall_s, telemetry_stale_s, link_lost_s, offboard_loss_wait_s,
-goal_hold_s). Options on the command line win over the file. deploy/companion.yaml is an example.
+`limits` (flight.loop.LoopLimits' fields: stall_s, telemetry_stale_s, link_lost_s, offboard_loss_wait_s,
+goal_hold_s), and who is believed (docs/companion.md, "Security"): autopilot_system_id and
+autopilot_component_id (1, 1), autopilot_endpoint (IPV4:PORT, for udpin: the only endpoint the MAVLink gate
+believes), mavlink_key_file or mavlink_key (MAVLink 2 signing; UDP only), cloud_key_file or cloud_key (the
+cloud stream's MAC key: one is required unless --insecure-cloud). A config file that holds a key inline must
+be readable by its owner only, as must a key file. Options on the command line win over the file.
+deploy/companion.yaml is an example.
 
 The process ends with os._exit once its log is closed and MAVSDK released, so that a MAVSDK call still
 blocked in a worker thread on a dead link can never keep it alive.
