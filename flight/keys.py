@@ -58,14 +58,28 @@ def check_private(path: Path, what: str) -> None:
 
 
 def load_key_file(path: str | Path) -> bytes:
-    """The key in a key file (64 hex characters); refuses a file the group or others can read."""
+    """The key in a key file (64 hex characters); refuses a file the group or others can read, and anything
+    that is not a regular file (opened without blocking, checked on the open file: no FIFO waits, no
+    device is read, and nothing can be swapped in between the check and the read)."""
     path = Path(path)
-    check_private(path, "key file")
     try:
-        with open(path, "rb") as f:
-            raw = f.read(MAX_KEY_FILE_BYTES + 1)
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except OSError as exc:
         raise KeyFileError(f"{path}: cannot read the key file: {exc.strerror}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise KeyFileError(f"{path}: the key file is not a regular file")
+        if st.st_mode & 0o077:
+            raise KeyFileError(
+                f"{path}: the key file holds a key and is readable by others (mode {stat.S_IMODE(st.st_mode):03o}); "
+                f"chmod 600 {path}"
+            )
+        raw = os.read(fd, MAX_KEY_FILE_BYTES + 1)
+    except OSError as exc:
+        raise KeyFileError(f"{path}: cannot read the key file: {exc.strerror}") from None
+    finally:
+        os.close(fd)
     if len(raw) > MAX_KEY_FILE_BYTES:
         raise KeyFileError(f"{path}: not a key file (more than {MAX_KEY_FILE_BYTES} bytes)")
     try:

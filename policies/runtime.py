@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -70,14 +72,13 @@ class PolicyModel:
         path = Path(path)
         if kind not in KINDS:
             raise PolicyLoadError(path, "kind", f"unknown kind {kind!r}; expected one of {', '.join(KINDS)}")
-        if not path.is_file():
-            raise PolicyLoadError(path, "file", "no such policy file")
+        model_bytes = _read_model_file(path)
         options = ort.SessionOptions()
         options.intra_op_num_threads = 1
         options.inter_op_num_threads = 1
         options.log_severity_level = 3
         try:
-            session = ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
+            session = ort.InferenceSession(model_bytes, sess_options=options, providers=["CPUExecutionProvider"])
         except Exception as exc:  # onnxruntime raises its own types for a corrupt model
             raise PolicyLoadError(path, "file", f"not a valid ONNX model ({type(exc).__name__}: {exc})") from exc
         info = _read_info(path, session.get_modelmeta().custom_metadata_map)
@@ -121,6 +122,41 @@ class PolicyModel:
         # In place: the switch's look-ahead calls this w times per step. NaN stays NaN (apply_action refuses it).
         np.maximum(action, -1.0, out=action)
         return np.minimum(action, 1.0, out=action)
+
+
+MAX_MODEL_BYTES = 256 * 1024 * 1024  # a policy is a few hundred kB; nothing near this is one
+
+
+def _read_model_file(path: Path) -> bytes:
+    """The bytes of a policy file: a regular file of at most MAX_MODEL_BYTES, opened without blocking and
+    checked on the open descriptor (a FIFO or a device is refused at once, never waited on or read)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise PolicyLoadError(path, "file", "no such policy file") from None
+    except OSError as exc:
+        raise PolicyLoadError(path, "file", f"cannot read it: {exc.strerror}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise PolicyLoadError(path, "file", "not a regular file")
+        if st.st_size > MAX_MODEL_BYTES:
+            raise PolicyLoadError(path, "file", f"{st.st_size:,} bytes; a policy file is at most {MAX_MODEL_BYTES:,}")
+        chunks, left = [], st.st_size + 1
+        while left > 0:
+            chunk = os.read(fd, min(left, 1 << 20))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            left -= len(chunk)
+    except OSError as exc:
+        raise PolicyLoadError(path, "file", f"cannot read it: {exc.strerror}") from None
+    finally:
+        os.close(fd)
+    data = b"".join(chunks)
+    if len(data) != st.st_size:
+        raise PolicyLoadError(path, "file", "it changed size while it was read")
+    return data
 
 
 def _read_info(path: Path, meta: dict[str, str]) -> PolicyInfo:

@@ -376,3 +376,28 @@ def test_demonstrations_fill_the_buffer_with_the_experts_actions(tmp_path):
     experts = [PotentialFieldAgent(env.episode_reference(i)) for i in range(2)]
     actions = env.expert_actions(experts)
     assert actions.shape == (2, 3) and np.all(np.abs(actions) <= 1.0)
+
+
+def test_a_policy_path_that_is_not_a_regular_file_is_refused_at_once(tmp_path):
+    """A FIFO, a device or a folder where a policy file should be is refused without waiting or reading."""
+    import os
+    import threading
+
+    fifo = tmp_path / "fifo.onnx"
+    os.mkfifo(fifo)
+    zero = tmp_path / "zero.onnx"
+    zero.symlink_to("/dev/zero")
+    results = []
+
+    def attempt():
+        for path in (fifo, zero, tmp_path, tmp_path / "missing.onnx"):
+            with pytest.raises(PolicyLoadError) as err:
+                PolicyModel.load(path, "trt", ObservationConfig())
+            results.append(str(err.value))
+
+    thread = threading.Thread(target=attempt, daemon=True)
+    thread.start()
+    thread.join(20.0)
+    assert len(results) == 4, "a policy load blocked"
+    assert "not a regular file" in results[0] and "not a regular file" in results[1]
+    assert "no such policy file" in results[3]

@@ -1,0 +1,158 @@
+"""The flight process under a flood (security issue, part 4: "the flight process's receive paths likewise"
+have a budget): while it tracks, another local process sends, as fast as one process can for FLOOD_S,
+junk and well-formed forged MAVLink HEARTBEATs to its MAVLink port, and junk, forged, old-version and
+authentic-but-replayed cloud datagrams to its cloud port (tests/sitl_support/flooder.py). The flight
+must not notice: the mission is flown to its goal and landed, no failsafe, no stall cut, the control
+loop keeps its 25 Hz schedule, and the exit event counts the flood where the gate and the cloud
+receiver refused it.
+
+Real SITL (a thread of this process, signed MAVLink, the authenticated cloud stream), the real flight
+process (flight/main.py, a subprocess, the shipped policies), the flooder a third process. The bounds on
+the loop's timing are behaviour bounds with wide margins for a slow, shared two-core machine (where the
+flooder itself takes a whole core), not benchmarks: tests/benchmarks/floods.py measures.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from flight.flightlog import read_ticks
+from flight.keys import new_key, write_key_file
+from flight.mission import load_mission
+from tests.conftest import MISSIONS_DIR, REPO
+from tests.sitl_support.harness import CLOUD_KEY, start_sitl
+from tests.test_flight import FlightProcess, cleanup, read_events  # noqa: F401  (cleanup: a fixture)
+
+MISSION = "five_obstacles"
+FLOOD_S = 4.0
+PERIOD_MS = 40.0
+
+
+class Stopper:
+    """A subprocess for the cleanup fixture: killed if it still runs."""
+
+    def __init__(self, proc: subprocess.Popen):
+        self.proc = proc
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(5)
+
+
+def cpu_seconds(pid: int) -> float:
+    """utime + stime of a process, from /proc (s)."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path, cleanup):  # noqa: F811
+    mavlink_key = new_key()
+    mavlink_key_file = write_key_file(tmp_path / "mavlink.key", mavlink_key)
+    sitl = start_sitl(MISSION, "simple", mavlink_key=mavlink_key)
+    cleanup.append(sitl)
+    mission_file = MISSIONS_DIR / f"{MISSION}.yaml"
+    flight = FlightProcess(
+        tmp_path,
+        sitl.mavlink_port,
+        sitl.cloud_port,
+        REPO / "policies" / "models",  # the shipped policies
+        "--mavlink-key-file",
+        str(mavlink_key_file),
+        mission=mission_file,
+    )
+    cleanup.append(flight)
+    flight.wait_phase("track", 60.0)
+
+    flooder = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tests.sitl_support.flooder",
+            "--mavlink-port",
+            str(sitl.mavlink_port),
+            "--cloud-port",
+            str(sitl.cloud_port),
+            "--seconds",
+            str(FLOOD_S),
+            "--cloud-key-hex",
+            CLOUD_KEY.hex(),
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    cleanup.append(Stopper(flooder))
+    assert flooder.stdout.readline().strip() == "ready"
+    cpu0, flood_start = cpu_seconds(flight.proc.pid), time.monotonic()
+    out, _ = flooder.communicate(timeout=FLOOD_S + 30)
+    flood_end = time.monotonic()
+    flood_cpu = (cpu_seconds(flight.proc.pid) - cpu0) / (flood_end - flood_start)
+    assert flooder.returncode == 0
+    sent = json.loads(out.strip().splitlines()[-1])
+    rc = flight.wait(120.0)
+    assert rc == 0, flight.output
+
+    # The goal reached, landed, no collision, no failsafe: PX4 saw OFFBOARD then LAND only.
+    mission = load_mission(mission_file)
+    events = read_events(flight.log_dir)
+    assert any(e["event"] == "phase" and e["phase"] == "hold_goal" for e in events)
+    px4 = sitl.sim.px4
+    assert np.linalg.norm(px4.state.position_ned[:2] - mission.goal_ned[:2]) < 2.5  # the landing spot's reach
+    assert not px4.crashed and px4.landed == px4.landed.ON_GROUND and not px4.armed
+    kinds = [e.kind for e in px4.events]
+    assert "failsafe" not in kinds and "crash" not in kinds
+    assert [e.text for e in px4.events if e.kind == "mode"] == ["OFFBOARD", "AUTO.LAND"]
+    names = {e["event"] for e in events}
+    assert "setpoint_stream_cut" not in names and "mavlink_gate_error" not in names
+    watchdogs = [e.get("check") for e in events if e["event"] == "watchdog"]
+    assert watchdogs == [], watchdogs  # no stall, no stale telemetry, no stale cloud
+
+    # It was a flood: at least 10k datagrams/s from one process, on both ports.
+    ticks = list(read_ticks(flight.log_dir))
+    during = [t for t in ticks if flood_start <= t["timing"]["deadline_s"] <= flood_end]
+    final = next(e for e in events if e["event"] == "exit")
+    gate, clouds = final["mavlink_gate"], final["cloud_stats"]
+    lateness = sorted(t["timing"]["lateness_ms"] for t in during)
+    periods = [t["timing"]["period_ms"] for t in during]
+    print(
+        f"\nflood: {sent['mavlink']} datagrams to the MAVLink port, {sent['cloud']} to the cloud port in "
+        f"{sent['seconds']:.2f} s ({sent['rate']:.0f}/s, {sent['errors']} send errors); the flight process "
+        f"used {flood_cpu:.0%} of a core meanwhile. Gate: {gate['foreign_datagrams']} foreign datagrams read "
+        f"({gate['foreign_heartbeats']} heartbeats), {gate['to_mavsdk']} frames to MAVSDK. Cloud: "
+        f"{clouds['unauthenticated']} unauthenticated, {clouds['wrong_version']} wrong version, "
+        f"{clouds['wrong_sender']} wrong sender, {clouds['scans_completed']} scans completed. Loop during the "
+        f"flood: {len(during)} ticks, {sum(t['timing']['skipped'] for t in during)} skipped, lateness p50 "
+        f"{lateness[len(lateness) // 2]:.1f} ms max {lateness[-1]:.1f} ms, longest period {max(periods):.1f} ms"
+    )
+    assert sent["rate"] > 10_000, "not a flood: the test proves nothing"
+    assert sent["mavlink"] > 10_000 and sent["cloud"] > 10_000
+
+    # Every datagram the gate and the receiver read of it was refused and counted (what they did not read
+    # the kernel dropped: the budgets), and the real streams went through.
+    assert gate["pinned"] == "{}:{}".format(*sitl.sim.mav_link.local_address)
+    assert gate["foreign_datagrams"] > 1_000 and gate["foreign_heartbeats"] > 100
+    assert gate["foreign_datagrams"] <= sent["mavlink"]
+    assert gate["unsigned"] == gate["bad_signature"] == gate["replayed"] == gate["wrong_system"] == 0
+    assert gate["to_mavsdk"] > 1_000
+    assert clouds["unauthenticated"] > 1_000 and clouds["wrong_version"] > 100 and clouds["wrong_sender"] > 100
+    assert clouds["unauthenticated"] + clouds["wrong_version"] + clouds["wrong_sender"] <= sent["cloud"]
+    assert clouds["repins"] == 0 and clouds["scans_completed"] > 100
+    assert "POSCTL" not in {e["mode"] for e in events if e["event"] == "flight_mode"}
+
+    # The loop kept its schedule through the flood: deadlines t0 + k x 40 ms, no stall, few late ticks.
+    t0 = ticks[0]["timing"]["deadline_s"]
+    assert all(abs(t["timing"]["deadline_s"] - t0 - 0.04 * t["timing"]["index"]) < 1e-6 for t in ticks)
+    assert len(during) >= 0.7 * FLOOD_S * 1e3 / PERIOD_MS  # ticks ran (at most 30 % skipped)
+    assert max(periods) < 150.0  # far from the 200 ms stall cut
+    assert lateness[len(lateness) // 2] < 10.0  # the typical tick on time
+    assert sum(1 for x in lateness if x > PERIOD_MS / 2) <= 0.1 * len(during)
+    summary = next(e for e in events if e["event"] == "loop_summary")
+    assert abs(summary["period_ms_p50"] - PERIOD_MS) < 1.0
