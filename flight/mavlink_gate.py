@@ -14,8 +14,10 @@ the gate passes on only what comes from the one autopilot:
   configure one of the two (docs/companion.md, Security). Once pinned, the main socket is `connect()`ed
   to it, so the kernel itself delivers only the autopilot's datagrams there; a second socket on the same
   port (SO_REUSEPORT; only a process of the same user may join the port) takes everything else, and the
-  gate reads it at a bounded rate only to count it: a flood from another port can neither delay the
-  autopilot's datagrams nor take the gate's time beyond that budget.
+  gate reads it at a bounded rate only to count it (at most `FOREIGN_READ_BUDGET` datagrams, then a pause
+  of `FOREIGN_PAUSE_S` before it is read again; beyond that the kernel drops them from its small buffer):
+  a flood from another port can neither delay the autopilot's datagrams nor take the gate's time, and the
+  GIL from the event loop, beyond that budget.
 - **One system.** From the pinned endpoint, only frames whose system and component ids are the
   configured autopilot's go on to MAVSDK; others are dropped and counted by id.
 - **Signing** (with a 32-byte key, flight/keys.py): every frame to the autopilot is signed as MAVLink 2
@@ -59,6 +61,7 @@ SIGNING_EPOCH_S = 1420070400  # 2015-01-01 00:00:00 UTC
 NEW_STREAM_MAX_AGE = 60 * 100_000  # a stream's first signed frame may be at most a minute old (10 us units)
 
 FOREIGN_READ_BUDGET = 64  # datagrams read from the foreign socket per pass (to count them), at most
+FOREIGN_PAUSE_S = 0.01  # after a full pass, the foreign socket is not read for this long: 6,400 datagrams/s
 FOREIGN_RCVBUF = 64 * 1024  # the kernel drops what overflows: a flood costs the gate nothing more
 MAX_COUNTED_KEYS = 64  # distinct endpoints / ids counted one by one; the rest as "other"
 LOGGED_ENDPOINTS = 8  # foreign endpoints logged by name
@@ -371,16 +374,25 @@ class MavlinkGate:
         sel.register(self._main, selectors.EVENT_READ, "main")
         sel.register(self._mavsdk, selectors.EVENT_READ, "mavsdk")
         foreign_registered = False
+        foreign_resume_s = 0.0  # the foreign socket paused until then (monotonic), after a full pass
         try:
             while not self._stop.is_set():
+                timeout = 0.1
                 if self._others is not None and not foreign_registered:
-                    sel.register(self._others, selectors.EVENT_READ, "foreign")
-                    foreign_registered = True
-                for key, _ in sel.select(timeout=0.1):
+                    wait = foreign_resume_s - time.monotonic()
+                    if wait <= 0:
+                        sel.register(self._others, selectors.EVENT_READ, "foreign")
+                        foreign_registered = True
+                    else:
+                        timeout = min(timeout, wait)
+                for key, _ in sel.select(timeout=timeout):
                     if key.data == "main":
                         self._read_udp(self._main, budget=256)
                     elif key.data == "foreign":
-                        self._read_udp(self._others, budget=FOREIGN_READ_BUDGET)
+                        if self._read_udp(self._others, budget=FOREIGN_READ_BUDGET) >= FOREIGN_READ_BUDGET:
+                            sel.unregister(self._others)  # a flood: the rest waits, or the kernel drops it
+                            foreign_registered = False
+                            foreign_resume_s = time.monotonic() + FOREIGN_PAUSE_S
                     else:
                         if not self._read_mavsdk():
                             return
@@ -389,15 +401,17 @@ class MavlinkGate:
         finally:
             sel.close()
 
-    def _read_udp(self, sock: socket.socket, budget: int) -> None:
-        for _ in range(budget):
+    def _read_udp(self, sock: socket.socket, budget: int) -> int:
+        """Read and handle at most `budget` datagrams; the number of reads made (budget: it may not be dry)."""
+        for n in range(budget):
             try:
                 data, addr = sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
-                return
+                return n
             except OSError:  # ECONNREFUSED for an earlier send: the autopilot not listening yet
                 continue
             self._from_network(data, addr)
+        return budget
 
     def _from_network(self, data: bytes, addr: tuple[str, int]) -> None:
         frames, garbage = split_frames(data)

@@ -22,8 +22,10 @@ import time
 
 import numpy as np
 
+from flight.cloud_rx import OTHERS_PAUSE_S, OTHERS_READ_BUDGET
 from flight.flightlog import read_ticks
 from flight.keys import new_key, write_key_file
+from flight.mavlink_gate import FOREIGN_PAUSE_S, FOREIGN_READ_BUDGET
 from flight.mission import load_mission
 from tests.conftest import MISSIONS_DIR, REPO
 from tests.sitl_support.harness import CLOUD_KEY, start_sitl
@@ -31,6 +33,7 @@ from tests.test_flight import FlightProcess, cleanup, read_events  # noqa: F401 
 
 MISSION = "five_obstacles"
 FLOOD_S = 4.0
+QUIET_S = 2.0
 PERIOD_MS = 40.0
 
 
@@ -70,6 +73,9 @@ def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path
     )
     cleanup.append(flight)
     flight.wait_phase("track", 60.0)
+    cpu0, quiet_start = cpu_seconds(flight.proc.pid), time.monotonic()
+    time.sleep(QUIET_S)  # the flight process's own CPU, tracking, before the flood
+    quiet_cpu = (cpu_seconds(flight.proc.pid) - cpu0) / (time.monotonic() - quiet_start)
 
     flooder = subprocess.Popen(
         [
@@ -110,8 +116,9 @@ def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path
     kinds = [e.kind for e in px4.events]
     assert "failsafe" not in kinds and "crash" not in kinds
     assert [e.text for e in px4.events if e.kind == "mode"] == ["OFFBOARD", "AUTO.LAND"]
-    names = {e["event"] for e in events}
-    assert "setpoint_stream_cut" not in names and "mavlink_gate_error" not in names
+    cuts = [e["reason"] for e in events if e["event"] == "setpoint_stream_cut"]
+    assert cuts == ["landing"], cuts  # the landing's own cut only: no stall cut
+    assert not any(e["event"] == "mavlink_gate_error" for e in events)
     watchdogs = [e.get("check") for e in events if e["event"] == "watchdog"]
     assert watchdogs == [], watchdogs  # no stall, no stale telemetry, no stale cloud
 
@@ -125,7 +132,8 @@ def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path
     print(
         f"\nflood: {sent['mavlink']} datagrams to the MAVLink port, {sent['cloud']} to the cloud port in "
         f"{sent['seconds']:.2f} s ({sent['rate']:.0f}/s, {sent['errors']} send errors); the flight process "
-        f"used {flood_cpu:.0%} of a core meanwhile. Gate: {gate['foreign_datagrams']} foreign datagrams read "
+        f"used {flood_cpu:.0%} of a core meanwhile ({quiet_cpu:.0%} before it, tracking). Gate: "
+        f"{gate['foreign_datagrams']} foreign datagrams read "
         f"({gate['foreign_heartbeats']} heartbeats), {gate['to_mavsdk']} frames to MAVSDK. Cloud: "
         f"{clouds['unauthenticated']} unauthenticated, {clouds['wrong_version']} wrong version, "
         f"{clouds['wrong_sender']} wrong sender, {clouds['scans_completed']} scans completed. Loop during the "
@@ -139,11 +147,15 @@ def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path
     # the kernel dropped: the budgets), and the real streams went through.
     assert gate["pinned"] == "{}:{}".format(*sitl.sim.mav_link.local_address)
     assert gate["foreign_datagrams"] > 1_000 and gate["foreign_heartbeats"] > 100
-    assert gate["foreign_datagrams"] <= sent["mavlink"]
+    # The budgets held: what the gate and the receiver read of the flood is bounded by their read rates
+    # (plus what their small kernel buffers held), whatever was offered: the rest cost them nothing.
+    gate_rate = FOREIGN_READ_BUDGET / FOREIGN_PAUSE_S
+    assert gate["foreign_datagrams"] <= min(sent["mavlink"], gate_rate * (sent["seconds"] + 1.0))
     assert gate["unsigned"] == gate["bad_signature"] == gate["replayed"] == gate["wrong_system"] == 0
     assert gate["to_mavsdk"] > 1_000
     assert clouds["unauthenticated"] > 1_000 and clouds["wrong_version"] > 100 and clouds["wrong_sender"] > 100
-    assert clouds["unauthenticated"] + clouds["wrong_version"] + clouds["wrong_sender"] <= sent["cloud"]
+    cloud_refused = clouds["unauthenticated"] + clouds["wrong_version"] + clouds["wrong_sender"]
+    assert cloud_refused <= min(sent["cloud"], OTHERS_READ_BUDGET / OTHERS_PAUSE_S * (sent["seconds"] + 1.0))
     assert clouds["repins"] == 0 and clouds["scans_completed"] > 100
     assert "POSCTL" not in {e["mode"] for e in events if e["event"] == "flight_mode"}
 
