@@ -201,6 +201,8 @@ class Link:
     async def connect(self, url: str, timeout_s: float) -> None:
         """Listen (or connect) on `url` and wait up to timeout_s for an autopilot; then start telemetry.
         Raises LinkError when the address cannot be opened or no autopilot is heard."""
+        global _closing
+        _closing = False
         _route_mavsdk_log(self._log)
         self.url = url
         mavsdk_url = url
@@ -458,6 +460,8 @@ class Link:
         direct, self._direct = self._direct, None
         if direct is not None:
             direct.destroy()
+        global _closing
+        _closing = True
         if self._mavsdk is not None:
             self._mavsdk.destroy()
             self._mavsdk = None
@@ -466,6 +470,7 @@ class Link:
 
 
 _log_sink: list[Callable[..., None]] = []
+_closing = False  # a link is being closed (MAVSDK's channel going away is then expected)
 
 
 def _route_mavsdk_log(log_event: Callable[..., None]) -> None:
@@ -477,8 +482,8 @@ def _route_mavsdk_log(log_event: Callable[..., None]) -> None:
         return
 
     def on_log(level: LogLevel, message: str, file: str | None, line: int) -> bool:
-        if level == LogLevel.DEBUG:
-            return True
+        if level == LogLevel.DEBUG or (_closing and "Read failure" in message):
+            return True  # (MAVSDK's serial reader on the gate's channel as MAVSDK is destroyed: not news)
         for sink in list(_log_sink):
             sink("mavsdk", level=level.name, message=message)
         if level >= LogLevel.WARN:

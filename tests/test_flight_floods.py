@@ -25,7 +25,7 @@ import numpy as np
 from flight.cloud_rx import OTHERS_PAUSE_S, OTHERS_READ_BUDGET
 from flight.flightlog import read_ticks
 from flight.keys import new_key, write_key_file
-from flight.mavlink_gate import FOREIGN_PAUSE_S, FOREIGN_READ_BUDGET
+from flight.mavlink_gate import READ_PAUSE_S, FOREIGN_READ_BUDGET
 from flight.mission import load_mission
 from tests.conftest import MISSIONS_DIR, REPO
 from tests.sitl_support.harness import CLOUD_KEY, start_sitl
@@ -149,7 +149,7 @@ def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path
     assert gate["foreign_datagrams"] > 1_000 and gate["foreign_heartbeats"] > 100
     # The budgets held: what the gate and the receiver read of the flood is bounded by their read rates
     # (plus what their small kernel buffers held), whatever was offered: the rest cost them nothing.
-    gate_rate = FOREIGN_READ_BUDGET / FOREIGN_PAUSE_S
+    gate_rate = FOREIGN_READ_BUDGET / READ_PAUSE_S
     assert gate["foreign_datagrams"] <= min(sent["mavlink"], gate_rate * (sent["seconds"] + 1.0))
     assert gate["unsigned"] == gate["bad_signature"] == gate["replayed"] == gate["wrong_system"] == 0
     assert gate["to_mavsdk"] > 1_000

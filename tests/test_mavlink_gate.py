@@ -5,9 +5,14 @@ specifies (checked against pymavlink's own signing). Real MAVSDK, real SITL, rea
 from __future__ import annotations
 
 import asyncio
+import os
+import select
 import socket
+import subprocess
+import sys
 import threading
 import time
+import tty
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
@@ -182,9 +187,8 @@ async def test_udpout_gate_pins_its_target_and_drops_other_systems_from_it(clean
     gate.start()
     cleanup.append(gate)
     received = bytearray()
-    mavsdk_side = socket.create_connection(("127.0.0.1", int(gate.mavsdk_url.rsplit(":", 1)[1])))
+    mavsdk_side = FakeMavsdk(gate)
     cleanup.append(mavsdk_side)
-    mavsdk_side.settimeout(0.2)
     mavsdk_side.sendall(_heartbeat(245, 190))  # from "MAVSDK": goes to the vehicle
     vehicle.settimeout(2)
     data, gate_addr = vehicle.recvfrom(1000)
@@ -193,10 +197,7 @@ async def test_udpout_gate_pins_its_target_and_drops_other_systems_from_it(clean
         vehicle.sendto(_heartbeat(system, 1), gate_addr)
     deadline = time.monotonic() + 2
     while time.monotonic() < deadline and len(received) < len(_heartbeat(1, 1)):
-        try:
-            received += mavsdk_side.recv(1000)
-        except TimeoutError:
-            pass
+        received += mavsdk_side.recv(0.2)
     frames, _ = split_frames(bytes(received))
     assert [f[5] for f in frames] == [1]
     while time.monotonic() < deadline and gate.stats.wrong_system < 2:
@@ -265,12 +266,31 @@ async def test_a_gate_with_the_wrong_key_is_refused_by_the_sitl_and_refuses_it(c
         await link.close()
 
 
-def _gate_with_fake_mavsdk(cleanup, url: str, **kwargs) -> tuple[MavlinkGate, socket.socket]:
+class FakeMavsdk:
+    """What MAVSDK does with the gate's channel, in a few lines: opens its pseudo-terminal as a serial port."""
+
+    def __init__(self, gate: MavlinkGate):
+        name = gate.mavsdk_url.removeprefix("serial://").rsplit(":", 1)[0]
+        self.fd = os.open(name, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        tty.setraw(self.fd)
+
+    def sendall(self, data: bytes) -> None:
+        os.write(self.fd, data)
+
+    def recv(self, timeout_s: float) -> bytes:
+        ready, _, _ = select.select([self.fd], [], [], timeout_s)
+        return os.read(self.fd, 65536) if ready else b""
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+def _gate_with_fake_mavsdk(cleanup, url: str, **kwargs) -> tuple[MavlinkGate, FakeMavsdk]:
     gate = MavlinkGate(parse_udp_url(url), **kwargs)
     gate.open()
     gate.start()
     cleanup.append(gate)
-    client = socket.create_connection(("127.0.0.1", int(gate.mavsdk_url.rsplit(":", 1)[1])))
+    client = FakeMavsdk(gate)
     cleanup.append(client)
     return gate, client
 
@@ -282,24 +302,93 @@ def _sender(cleanup) -> socket.socket:
     return sock
 
 
-@pytest.mark.parametrize("defence", ["none", "signing", "endpoint"])
+@pytest.mark.parametrize("defence", ["none", "endpoint"])
 def test_who_is_pinned_when_a_forger_speaks_first(cleanup, defence):
     """udpin, a forger's fake autopilot HEARTBEAT before the real one's: with neither a key nor a configured
     endpoint the forger is pinned (the documented limit: loopback by default, a firewall, or one of the
-    two defences); with a key, or the autopilot's endpoint configured, the real autopilot is."""
+    defences); with the autopilot's endpoint configured, the real autopilot is (signing: the next test)."""
     port = free_udp_port()
     forger, real = _sender(cleanup), _sender(cleanup)
-    kwargs = {}
-    if defence == "signing":
-        kwargs["key"] = KEY
-    if defence == "endpoint":
-        kwargs["autopilot_endpoint"] = real.getsockname()
+    kwargs = {"autopilot_endpoint": real.getsockname()} if defence == "endpoint" else {}
     gate, _ = _gate_with_fake_mavsdk(cleanup, f"udpin://127.0.0.1:{port}", **kwargs)
-    time.sleep(0.2)  # the gate accepts its MAVSDK connection, then reads the network
     forger.sendto(_heartbeat(1, 1), ("127.0.0.1", port))
     time.sleep(0.2)
-    real.sendto(_heartbeat(1, 1, KEY if defence == "signing" else None), ("127.0.0.1", port))
+    real.sendto(_heartbeat(1, 1), ("127.0.0.1", port))
     assert gate.pinned_event.wait(2.0)
     time.sleep(0.2)
     pinned = "{}:{}".format(*(forger if defence == "none" else real).getsockname())
     assert gate.stats.pinned == pinned
+
+
+async def test_a_replayed_signed_heartbeat_never_wins_the_pin(cleanup):
+    """Signed, udpin, no endpoint configured: a forger replays the autopilot's signed HEARTBEAT (captured
+    seconds before) from its own port, first and then ten times a second. It is challenged and cannot answer;
+    the real autopilot (the SITL, signing with the key) answers its challenge and is pinned, and MAVSDK
+    hears it."""
+    port = free_udp_port()
+    captured = _heartbeat(1, 1, KEY)
+    replayer = Forger(port, [captured], period_s=0.1)
+    cleanup.append(replayer)
+    events = []
+    link = Link(lambda name, **f: events.append((name, f)), signing_key=KEY)
+    connecting = asyncio.ensure_future(link.connect(f"udpin://127.0.0.1:{port}", timeout_s=10.0))
+    await asyncio.sleep(0.5)  # the replayer is heard and challenged first
+    assert link.gate.stats.challenges >= 1 and link.gate.stats.pinned is None
+    sitl = start_sitl(mavlink_port=port, mavlink_key=KEY)
+    cleanup.append(sitl)
+    try:
+        await connecting
+        assert link.gate.stats.pinned == "{}:{}".format(*sitl.sim.mav_link.local_address)
+        assert link.gate.stats.challenges_unanswered >= 1 or link.gate.stats.challenges >= 2
+        await asyncio.sleep(1.0)
+        assert link.telemetry.flight_mode is not None and link.gate.stats.foreign_datagrams >= 5
+    finally:
+        await link.close()
+
+
+def test_a_flood_of_tiny_frames_from_another_process_does_not_delay_the_autopilot(cleanup):
+    """The red team's flood: 64 kB datagrams packed with 8,000 empty MAVLink 1 frames each, as fast as another
+    process can send them, at the pinned gate's port. The autopilot's frames still reach MAVSDK within
+    milliseconds (the others' datagrams are only counted, at a bounded rate)."""
+    vehicle = _sender(cleanup)
+    gate, mavsdk = _gate_with_fake_mavsdk(cleanup, f"udpout://127.0.0.1:{vehicle.getsockname()[1]}")
+    port = gate.local_address[1]
+    flood = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import socket, sys, time\n"
+            "s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+            "d = bytes([0xFE, 0, 0, 1, 1, 0, 0, 0]) * 8000\n"
+            "end = time.monotonic() + 3\n"
+            "n = 0\n"
+            "while time.monotonic() < end:\n"
+            "    try:\n"
+            "        s.sendto(d, ('127.0.0.1', int(sys.argv[1]))); n += 1\n"
+            "    except OSError:\n"
+            "        pass\n"
+            "print(n)\n",
+            str(port),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(0.5)
+    delays = []
+    buffered = bytearray()
+    for _ in range(40):  # 40 heartbeats at 20 Hz during the flood, each timed to MAVSDK's side
+        sent = time.monotonic()
+        vehicle.sendto(_heartbeat(1, 1), ("127.0.0.1", port))
+        while time.monotonic() - sent < 1.0:
+            buffered += mavsdk.recv(0.05)
+            frames, _ = split_frames(bytes(buffered))
+            if frames:
+                delays.append(time.monotonic() - sent)
+                buffered.clear()
+                break
+        time.sleep(0.05)
+    sent_datagrams = int(flood.communicate(timeout=10)[0])
+    assert sent_datagrams > 1000 and gate.stats.foreign_datagrams > 100
+    assert len(delays) == 40, f"{40 - len(delays)} heartbeats never reached MAVSDK"
+    assert sorted(delays)[-2] < 0.1, sorted(delays)  # all but the worst within 100 ms on this slow machine
+    assert gate.stats.foreign_datagrams <= 64 * (3.5 / 0.01) + 64  # the counting budget held

@@ -14,7 +14,7 @@ the child reports: datagrams offered (the flooder's count and rate), read and re
 passed (gate frames to MAVSDK, scans), the process's CPU (process_time over wall clock, 100 % = one core) and
 the gate thread's, the tick's lateness (p50, max), its work time (p50, max: CPU work stretched by the GIL),
 skipped ticks and the oldest position telemetry a tick saw. --gate-pause-s overrides the gate's
-FOREIGN_PAUSE_S (0 reads the flood as fast as it comes, as the gate did before the pause).
+READ_PAUSE_S (0 reads the flood as fast as it comes, as the gate did before the pause).
 
 (b) Signing. `flight.mavlink_gate.Signer.sign` and `.verify` per frame, on MAVLink 2 frames as MAVSDK sends
 them (SET_POSITION_TARGET_LOCAL_NED) and as PX4 sends them (ATTITUDE_QUATERNION), and the SHA-256 and the
@@ -104,7 +104,7 @@ async def victim(args) -> list[dict]:
     if args.gate_pause_s is not None:  # e.g. 0: the gate as it was before its foreign socket was paused
         import flight.mavlink_gate
 
-        flight.mavlink_gate.FOREIGN_PAUSE_S = args.gate_pause_s
+        flight.mavlink_gate.READ_PAUSE_S = args.gate_pause_s
     key = bytes.fromhex(args.mavlink_key_hex)
     link = Link(lambda *a, **k: None, signing_key=key)
     await link.connect(f"udpin://127.0.0.1:{args.mavlink_port}", timeout_s=15.0)
@@ -319,7 +319,7 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=20000)
     p.add_argument("--skip-flood", action="store_true")
     p.add_argument(
-        "--gate-pause-s", type=float, default=None, help="override FOREIGN_PAUSE_S (0: read the flood unpaused)"
+        "--gate-pause-s", type=float, default=None, help="override READ_PAUSE_S (0: read the flood unpaused)"
     )
     p.add_argument("--victim", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--mavlink-port", type=int, help=argparse.SUPPRESS)

@@ -50,11 +50,13 @@ def write_cloud_key(folder) -> str:
     return str(path)
 
 
-def start_sitl(mission: str = "curriculum_trt_lines", fdm: str = "simple", **config) -> RunningSitl:
-    """A simulator in a thread, sending MAVLink to 127.0.0.1:<free port> and the cloud to another, signed
-    with CLOUD_KEY unless `cloud_key` says otherwise."""
+def start_sitl(
+    mission: str = "curriculum_trt_lines", fdm: str = "simple", mavlink_port: int | None = None, **config
+) -> RunningSitl:
+    """A simulator in a thread, sending MAVLink to 127.0.0.1:<free port> (or `mavlink_port`) and the cloud
+    to another, signed with CLOUD_KEY unless `cloud_key` says otherwise."""
     config.setdefault("cloud_key", CLOUD_KEY)
-    mavlink_port, cloud_port = free_udp_port(), free_udp_port()
+    mavlink_port, cloud_port = mavlink_port or free_udp_port(), free_udp_port()
     sim = Simulator(
         load_mission(MISSIONS_DIR / f"{mission}.yaml"),
         SitlConfig(
