@@ -25,7 +25,7 @@ import numpy as np
 from flight.cloud_rx import OTHERS_PAUSE_S, OTHERS_READ_BUDGET
 from flight.flightlog import read_ticks
 from flight.keys import new_key, write_key_file
-from flight.mavlink_gate import READ_PAUSE_S, FOREIGN_READ_BUDGET
+from flight.mavlink_gate import FOREIGN_READ_BUDGET, READ_PAUSE_S
 from flight.mission import load_mission
 from tests.conftest import MISSIONS_DIR, REPO
 from tests.sitl_support.harness import CLOUD_KEY, start_sitl
