@@ -17,6 +17,8 @@ mavlink: serial:///dev/ttyAMA0:921600
 # (docs/companion.md, Security). Over UDP the flight process's gate believes only the autopilot below, from
 # the endpoint it first heard it on; with a key, only validly signed MAVLink 2.
 # mavlink: udpin://10.41.10.2:14540
+# ... and name the flight controller's own address and port: the gate then believes that endpoint alone.
+# autopilot_endpoint: 10.41.10.1:14580
 # The autopilot the gate believes (PX4: MAV_SYS_ID, and component 1).
 autopilot_system_id: 1
 autopilot_component_id: 1
