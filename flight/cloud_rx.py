@@ -5,8 +5,10 @@ sectors that arrived (its `coverage` names the others).
 The reassembler is pure and does the judging (docs/cloud-stream.md): unauthenticated (not signed with the
 stream's key), garbage, corrupted, duplicated, late and out-of-order datagrams are counted in its `stats`
 and never produce a cloud. This module gives it each datagram's source address, so that the sender is
-pinned (another address is `wrong_sender`; a re-pin only after the pinned sender has been silent for
-`repin_after_s`, logged), and the vehicle's clock, so that a scan stamped in the future or too old is
+pinned (only by a fresh datagram: a replayed old capture is `stale_replays` and pins nothing; another
+address is `wrong_sender`; a re-pin only after the pinned sender has sent nothing fresh for `repin_after_s`,
+logged; `sender_host` / `sender_port`, the flight process's `cloud_sender`, restrict who may be pinned at
+all), and the vehicle's clock, so that a scan stamped in the future or too old is
 refused (`from_future`, `too_old`; before the clock is synced nothing is delivered: `unsynced`). This module adds the
 socket, the receiver's clock (monotonic: a scan with datagrams missing is delivered once no datagram of it
 has come for `settle_s`, by a timer on the event loop, if no newer scan settles it first) and the time
@@ -40,7 +42,8 @@ from perception.cloud import Cloud
 
 RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 MAIN_READ_BUDGET = 512  # datagrams read per readiness of the main socket (a full scan is about 220)
-OTHERS_READ_BUDGET = 64  # datagrams read from the others' socket per OTHERS_PAUSE_S, at most
+OTHERS_READ_BUDGET = 64  # datagrams read from the others' socket in any OTHERS_PAUSE_S, at most
+OTHERS_READ_BYTES = 128 * 1024  # and bytes (each is MAC-checked: big datagrams cost more)
 OTHERS_PAUSE_S = 0.01
 OTHERS_RECEIVE_BUFFER_BYTES = 256 * 1024
 
@@ -76,7 +79,10 @@ class CloudReceiver:
         self._others_timer: asyncio.TimerHandle | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._timer: asyncio.TimerHandle | None = None
-        self.others_read = 0  # datagrams read from the others' socket (all also in the reassembler's stats)
+        self.others_read = 0
+        self._others_window_s = -1e9
+        self._others_used = 0
+        self._others_bytes = 0  # datagrams read from the others' socket (all also in the reassembler's stats)
 
     @classmethod
     async def open(
@@ -135,14 +141,25 @@ class CloudReceiver:
         self._arm_settle_timer()
 
     def _read_others(self) -> None:
-        """At most OTHERS_READ_BUDGET datagrams, then a pause of OTHERS_PAUSE_S before reading on."""
-        for _ in range(OTHERS_READ_BUDGET):
-            if self._others is None or not self._read_one(self._others):
-                return
+        """A token bucket: at most OTHERS_READ_BUDGET datagrams and OTHERS_READ_BYTES bytes in any window of
+        OTHERS_PAUSE_S; once spent, the socket is not watched until the window ends (the kernel keeps or
+        drops the rest). Counted per window, not per readiness: a flood of big datagrams, a few of which fill
+        the buffer at a time, is bounded too."""
+        now = time.monotonic()
+        if now - self._others_window_s >= OTHERS_PAUSE_S:
+            self._others_window_s, self._others_used, self._others_bytes = now, 0, 0
+        while self._others_used < OTHERS_READ_BUDGET and self._others_bytes < OTHERS_READ_BYTES:
+            size = self._read_one(self._others)
+            if not size:
+                break
             self.others_read += 1
-        if self._others is not None and self._loop is not None:
-            self._loop.remove_reader(self._others.fileno())
-            self._others_timer = self._loop.call_later(OTHERS_PAUSE_S, self._resume_others)
+            self._others_used += 1
+            self._others_bytes += size
+        else:
+            if self._others is not None and self._loop is not None:
+                self._loop.remove_reader(self._others.fileno())
+                resume = max(0.0, self._others_window_s + OTHERS_PAUSE_S - time.monotonic())
+                self._others_timer = self._loop.call_later(resume, self._resume_others)
         self._arm_settle_timer()
 
     def _resume_others(self) -> None:
@@ -150,17 +167,18 @@ class CloudReceiver:
         if self._others is not None and self._loop is not None:
             self._loop.add_reader(self._others.fileno(), self._read_others)
 
-    def _read_one(self, sock: socket.socket | None) -> bool:
+    def _read_one(self, sock: socket.socket | None) -> int:
+        """Read and handle one datagram: its size (at least 1 when one was read or an error taken), 0 when dry."""
         if sock is None:
-            return False
+            return 0
         try:
             data, addr = sock.recvfrom(65535)
         except (BlockingIOError, InterruptedError):
-            return False
+            return 0
         except OSError:  # an ICMP error for something sent earlier: UDP carries on
-            return True
+            return 1
         self.datagram_received(data, addr)
-        return True
+        return max(1, len(data))
 
     def datagram_received(self, data: bytes, addr) -> None:
         pins = len(self.reassembler.pin_history)

@@ -26,9 +26,10 @@ flight process (flight/keys.py). Why: a red team sent forged single-datagram sca
 times in the future) to the flight process's cloud port, and the version 2 receiver, whose CRC only
 detects accidents, used them in every decision step and flew the vehicle blind into a box. The receiver
 verifies the MAC (hmac.compare_digest) before it reads anything else of a datagram but its length; a
-datagram that fails is counted (`unauthenticated`) and changes nothing. Then it pins the sender's address,
-checks each scan's capture time against the vehicle's clock in both directions, and keeps a few scans in
-progress by id so that an id jump cannot drop the scan in progress (docs/cloud-stream.md).
+datagram that fails is counted (`unauthenticated`) and changes nothing. Then it pins the sender's address
+(only a fresh datagram pins or keeps a pin: a replayed old capture takes nothing), checks each scan's capture
+time against the vehicle's clock in both directions, and keeps a few scans in progress by id so that an id
+jump cannot drop the scan in progress (docs/cloud-stream.md).
 
 The decoder never raises: anything that is not a well-formed datagram of this version is None, and a
 datagram of another version of this stream (a sender not updated) is counted as such, so that the flight
@@ -361,8 +362,15 @@ class ReassemblerStats:
     (forged, another key, corrupted, garbage, too short to hold a MAC): dropped before anything else of
     them was read. wrong_key: of those, the ones whose key id names another key (a bridge with another key
     file: a diagnosis, not trusted). wrong_version: datagrams of this stream but of another version (an old
-    sender: refused, never decoded). wrong_sender: authentic datagrams from an address other than the
-    pinned sender's. repins: times the pinned sender changed (the pinned one silent for `repin_after_s`).
+    sender: refused, never decoded). wrong_sender: authentic, fresh datagrams from an address other than
+    the pinned sender's (or not allowed by `sender_host` / `sender_port`). stale_replays: authentic
+    datagrams from an address other than the pinned sender's whose capture time is not fresh on the
+    vehicle's clock (outside [now - max_age_s, now + future_tolerance_s]): a replay of an old capture (or a
+    sender stamping with another clock); they never pin and are dropped. unpinned_unsynced: authentic
+    datagrams from an address other than the pinned sender's before the vehicle's clock is known (the sensor
+    talking before the link syncs, at every start): freshness cannot be judged, so they never pin and are
+    dropped. repins: times the pinned sender changed (the pinned one sent nothing fresh for
+    `repin_after_s`).
     malformed: authentic datagrams that did not decode, or that contradict the other datagrams of their
     scan (its sector count, capture time or mount, a sector's part count), or that would take a scan (or
     all held scans) past the points accepted. duplicates: copies of a part already held or of a scan
@@ -381,6 +389,8 @@ class ReassemblerStats:
     wrong_key: int = 0
     wrong_version: int = 0
     wrong_sender: int = 0
+    stale_replays: int = 0
+    unpinned_unsynced: int = 0
     repins: int = 0
     malformed: int = 0
     duplicates: int = 0
@@ -427,10 +437,15 @@ class Reassembler:
     is the only way to read a stream without authentication, and it is meant to be seen.
 
     The sender (`feed(..., sender=(host, port))`, the address the datagram came from) is pinned on the
-    first authentic datagram; an authentic datagram from another address is counted (`wrong_sender`) and
-    dropped, unless the pinned sender has sent nothing authentic for `repin_after_s` (a bridge that
-    restarted, with a new port): then the new address is pinned (`repins`) and its numbering followed
-    from scratch. `sender_host` / `sender_port` restrict which addresses may be pinned at all.
+    first authentic, fresh datagram (with a `vehicle_clock`: the clock known and the capture time within
+    [now - max_age_s, now + future_tolerance_s], the delivery's rule; without one every authentic
+    datagram is fresh). An authentic datagram from another address that is not fresh pins nothing and is
+    dropped (`stale_replays`; `unpinned_unsynced` before the clock is known): a replayed capture of any
+    age cannot take the pin. A fresh one is counted (`wrong_sender`) and dropped, unless the pinned sender
+    has sent nothing fresh for `repin_after_s` (a bridge that restarted, with a new port): then the new
+    address is pinned (`repins`) and its numbering followed from scratch. The pinned sender's stale
+    datagrams are read on (and refused on delivery) but do not count as hearing from it. `sender_host` /
+    `sender_port` restrict which addresses may be pinned at all (the flight process's `cloud_sender`).
 
     With a `vehicle_clock` (a callable giving the vehicle's clock now, seconds, the clock of the capture
     times; NaN before it is known), a scan is checked when it is due for delivery: a capture time more
@@ -540,7 +555,8 @@ class Reassembler:
 
     @property
     def pinned_sender(self) -> Address | None:
-        """The (host, port) whose datagrams are read, or None before the first authentic one with an address."""
+        """The (host, port) whose datagrams are read, or None before the first authentic, fresh one with an
+        address."""
         return self._pinned
 
     def next_deadline_s(self) -> float | None:
@@ -650,8 +666,16 @@ class Reassembler:
             pass
         return False
 
-    def _sender_ok(self, sender: Address, now_s: float | None) -> bool:
-        """Pin the first sender, refuse others; re-pin after the pinned one was silent for repin_after_s."""
+    def _sender_ok(self, sender: Address, now_s: float | None, chunk: Chunk | None) -> bool:
+        """Whether an authentic datagram (`chunk`, None when it did not decode) from `sender` is read on.
+
+        Only a fresh datagram (its capture time passes the vehicle's clock, `_time_refusal`: the rule a
+        scan's delivery uses) may pin a sender, re-pin, or refresh the pinned sender's last-heard time: a
+        replay of an old capture, however authentic, takes nothing. The pinned sender's datagrams are read
+        on whatever their time (its scans are judged on delivery). Another address: not fresh, counted
+        (`stale_replays`, or `unpinned_unsynced` before the vehicle's clock is known) and dropped; fresh,
+        refused (`wrong_sender`) unless nothing is pinned or the pinned one has sent nothing fresh for
+        repin_after_s (then it is pinned: the first fresh datagram wins)."""
         try:
             host, port = sender[0], sender[1]
         except Exception:
@@ -663,10 +687,19 @@ class Reassembler:
             self._counts["wrong_sender"] += 1
             return False
         address = (host, port)
+        refusal = self._time_refusal(chunk) if chunk is not None else ""
         if address == self._pinned:
-            if now_s is not None:
+            if chunk is not None and not refusal and now_s is not None:
                 self._pinned_heard_s = now_s
             return True
+        if chunk is None:  # it cannot be judged fresh, so it pins nothing; with no pin, _take counts it
+            if self._pinned is None:
+                return True
+            self._counts["wrong_sender"] += 1
+            return False
+        if refusal:  # authentic but not fresh: an old capture replayed, or no vehicle clock yet
+            self._counts["unpinned_unsynced" if refusal == "unsynced" else "stale_replays"] += 1
+            return False
         if self._pinned is not None:
             heard = self._pinned_heard_s
             if now_s is None or heard is None or not now_s - heard >= self.repin_after_s:
@@ -686,9 +719,9 @@ class Reassembler:
         self._feeds += 1
         if not self._authentic(data):
             return out
-        if sender is not None and not self._sender_ok(sender, now_s):
+        chunk = _parse(data)  # the sender check needs its capture time
+        if sender is not None and not self._sender_ok(sender, now_s, chunk):
             return out
-        chunk = _parse(data)
         if chunk is None:
             version = stream_version(data)  # signed, but by a sender of another version: say so
             self._counts["wrong_version" if version is not None and version != VERSION else "malformed"] += 1

@@ -8,8 +8,11 @@ reassembler raise, grow without bound, or take long."""
 from __future__ import annotations
 
 import asyncio
+import math
 import random
 import socket
+import subprocess
+import sys
 import time
 import tracemalloc
 
@@ -284,3 +287,300 @@ def test_feed_never_raises_and_stays_bounded_on_random_and_mutated_datagrams(ite
     assert time.perf_counter() - begin < 2.0
     s = r.stats
     assert s.datagrams == len(items)
+
+
+# ---- Replayed captures and the sender pin (docs/cloud-stream.md, rule 2) --------------------------------
+# The red team's finding: the pin was taken, and kept, by any authentic datagram, before its capture time was
+# looked at. Replays of datagrams captured earlier under the real key, sent from another port at 5 a second,
+# took the pin in a 1.1 s pause of the sensor (repins=1, 0 scans delivered in the next 3 s, 2160 of the
+# sensor's datagrams wrong_sender), or at startup when the attacker spoke first (0 scans ever delivered). Now
+# only a fresh datagram pins, re-pins or keeps a pin alive.
+
+SENSOR, ATTACKER = ("127.0.0.1", 40001), ("127.0.0.1", 40002)
+WIRE_SECTORS = 72  # the default: 72 datagrams a scan, as in the red team's runs
+
+
+def sensor_scan(sid: int, t_s: float) -> list[bytes]:
+    rng = np.random.default_rng(1000 + sid)
+    points = rng.uniform(-4, 4, size=(400, 3)).astype(np.float32)
+    return encode_scan(Cloud(points, t_s, sid), sectors=WIRE_SECTORS, key=KEY)
+
+
+def sensor_events(first_sid: int, start_s: float, scans: int) -> list[tuple[float, tuple, bytes]]:
+    """(arrival time, sender, datagram): a scan every 0.1 s, captured at its time, its datagrams arriving over
+    the 15 ms after it."""
+    out = []
+    for k in range(scans):
+        t = start_s + 0.1 * k
+        out += [(t + 0.001 + 0.0002 * j, SENSOR, d) for j, d in enumerate(sensor_scan(first_sid + k, t))]
+    return out
+
+
+def replays(captured: list[bytes], start_s: float, end_s: float, rate_hz: float = 5.0) -> list[tuple]:
+    """The attacker: the captured datagrams again, in order, from another port, `rate_hz` a second."""
+    n = int((end_s - start_s) * rate_hz)
+    return [(start_s + i / rate_hz, ATTACKER, captured[i % len(captured)]) for i in range(n)]
+
+
+def run_timeline(r: Reassembler, clock: list[float], events: list[tuple]) -> list[tuple[float, Cloud]]:
+    """Feed the events in time order, the vehicle's clock and the receiver's running together."""
+    out = []
+    for t, sender, d in sorted(events, key=lambda e: e[0]):
+        clock[0] = t
+        out += [(t, c) for c in r.feed(d, t, sender)]
+    return out
+
+
+def test_stale_replays_in_a_pause_of_the_sensor_do_not_take_the_pin():
+    """The red team's 'gap': the sensor streams for 2 s, pauses 1.1 s, streams 3 s more; from the start of
+    the pause the attacker replays, from another port at 5 a second, datagrams captured in the first second.
+    Before: repins=1, pinned to the attacker, 0 scans in the 3 s after, 2160 sensor datagrams wrong_sender."""
+    clock = [0.0]
+    r = Reassembler(KEY, vehicle_clock=lambda: clock[0], max_age_s=0.3, future_tolerance_s=0.1, repin_after_s=1.0)
+    before = sensor_events(0, 0.0, 20)
+    captured = [d for t, _, d in before if t < 1.0]  # the attacker listened in the first second
+    after = sensor_events(20, 3.1, 30)  # 1.1 s of silence, then 3 s: 30 scans, 2160 datagrams
+    attack = replays(captured, 2.0, 6.1)
+    out = run_timeline(r, clock, before + attack + after)
+    resumed = [c for t, c in out if t >= 3.1]
+    assert [c.scan_id for c in resumed] == list(range(20, 50)) and all(c.coverage.complete for c in resumed)
+    s = r.stats
+    assert r.pinned_sender == SENSOR and r.pin_history == [(None, SENSOR)] and s.repins == 0
+    assert s.wrong_sender == 0 and s.stale_replays == len(attack) == 20
+    assert s.scans_completed == 50 and s.too_old == s.scans_dropped == 0
+
+
+def test_stale_replays_before_the_sensor_speaks_do_not_take_the_pin():
+    """The red team's 'startup': the attacker speaks first, replaying captures of this boot (too old) and of
+    an earlier one (stamped later than the vehicle's clock now: from the future). Before: 0 scans ever."""
+    clock = [0.0]
+    r = Reassembler(KEY, vehicle_clock=lambda: clock[0])
+    this_boot = [d for _, _, d in sensor_events(0, 1.0, 5)]
+    earlier_boot = [d for _, _, d in sensor_events(7000, 400.0, 5)]
+    attack = replays([d for pair in zip(this_boot, earlier_boot, strict=True) for d in pair], 5.0, 9.0)
+    out = run_timeline(r, clock, attack + sensor_events(100, 5.5, 30))
+    assert [c.scan_id for _, c in out] == list(range(100, 130)) and all(c.coverage.complete for _, c in out)
+    s = r.stats
+    assert r.pinned_sender == SENSOR and r.pin_history == [(None, SENSOR)] and s.repins == 0
+    assert s.stale_replays == len(attack) == 20 and s.wrong_sender == 0 and s.scans_completed == 30
+
+
+def test_nothing_pins_before_the_vehicle_clock_is_known():
+    clock = [math.nan]
+    r = Reassembler(KEY, vehicle_clock=lambda: clock[0])
+    assert [c for d in real_scan(1, 5.0) for c in r.feed(d, 5.0, ATTACKER)] == []
+    assert r.pinned_sender is None and r.stats.unpinned_unsynced == SECTORS and r.stats.unsynced == 0
+    clock[0] = 5.1
+    assert [c.scan_id for d in real_scan(2, 5.1) for c in r.feed(d, 5.1, SENSOR)] == [2]
+    assert r.pinned_sender == SENSOR
+
+
+def test_the_pinned_senders_stale_datagrams_do_not_keep_its_pin():
+    """A pinned sender that sends only stale datagrams (or a replayer that took the pin and sends only old
+    captures) is not heard: after repin_after_s a fresh sender takes over. Its fresh datagrams do keep it."""
+    clock = [10.0]
+    r = Reassembler(KEY, vehicle_clock=lambda: clock[0], repin_after_s=1.0)
+    assert [c.scan_id for d in real_scan(1, 10.0) for c in r.feed(d, 10.0, ATTACKER)] == [1]
+    for k in range(12):  # 1.2 s of stale datagrams from the pinned address: read, refused on delivery
+        clock[0] = 10.1 + 0.1 * k
+        r.feed(real_scan(2 + k, 5.0)[0], clock[0], ATTACKER)
+    clock[0] = 11.25
+    assert [c.scan_id for d in real_scan(50, 11.25) for c in r.feed(d, 11.25, SENSOR)] == [50]
+    assert r.pinned_sender == SENSOR and r.stats.repins == 1 and r.stats.stale_replays == 0
+    # A fresh stream keeps its pin however long another fresh sender (a live replayer) tries.
+    for k in range(30):
+        clock[0] = 11.35 + 0.1 * k
+        scan = real_scan(51 + k, clock[0])
+        assert [c.scan_id for d in scan for c in r.feed(d, clock[0], SENSOR)] == [51 + k]
+        assert [c for d in scan for c in r.feed(d, clock[0] + 0.05, ATTACKER)] == []  # exact, fresh copies
+    assert r.pinned_sender == SENSOR and r.stats.repins == 1 and r.stats.wrong_sender == 30 * SECTORS
+
+
+def test_the_first_fresh_datagram_pins_and_a_configured_sender_closes_that_race():
+    """The window left: an attacker that replays a fresh capture (within max_age_s) from another port before
+    the sensor's first datagram reaches the receiver takes the pin, for as long as it keeps replaying fresh
+    datagrams. With the sender configured (`cloud_sender`), it never can."""
+    clock = [10.0]
+    scan = real_scan(1, 10.0)
+    r = Reassembler(KEY, vehicle_clock=lambda: clock[0])
+    assert [c.scan_id for d in scan for c in r.feed(d, 10.02, ATTACKER)] == [1]
+    assert [c for d in scan for c in r.feed(d, 10.03, SENSOR)] == [] and r.pinned_sender == ATTACKER
+    r = Reassembler(KEY, vehicle_clock=lambda: clock[0], sender_host=SENSOR[0], sender_port=SENSOR[1])
+    assert [c for d in scan for c in r.feed(d, 10.02, ATTACKER)] == [] and r.pinned_sender is None
+    assert [c.scan_id for d in scan for c in r.feed(d, 10.03, SENSOR)] == [1] and r.pinned_sender == SENSOR
+    assert r.stats.wrong_sender == SECTORS
+
+
+# ---- cloud_sender in the flight process's config -------------------------------------------------------
+
+
+def flight_config(tmp_path, extra: str) -> list[str]:
+    from flight.keys import write_key_file
+    from tests.conftest import REPO
+
+    write_key_file(tmp_path / "cloud.key", KEY)
+    config = tmp_path / "companion.yaml"
+    config.write_text(f"mission: {REPO / 'missions' / 'five_obstacles.yaml'}\ncloud_key_file: cloud.key\n{extra}")
+    return ["--config", str(config)]
+
+
+@pytest.mark.parametrize(
+    ("value", "expected"),
+    [(None, None), ("10.41.10.2:7502", ("10.41.10.2", 7502)), ("10.41.10.2", ("10.41.10.2", None))],
+)
+def test_cloud_sender_is_read_from_the_config(tmp_path, value, expected):
+    from flight.main import build_parser, resolve_settings
+
+    args = flight_config(tmp_path, "" if value is None else f"cloud_sender: {value!r}\n")
+    assert resolve_settings(build_parser().parse_args(args)).cloud_sender == expected
+
+
+@pytest.mark.parametrize(
+    "value",
+    ["10.41.10.2:0", "10.41.10.2:65536", "10.41.10.2:", "10.41.10.2:x", "10.1:7502", "sensor.local:7502",
+     "::1", "[::1]:7502", "10.41.10.2:7502:1", "", "10.41.10.2: 7502"],
+)  # fmt: skip
+def test_a_bad_cloud_sender_is_a_config_error(tmp_path, value):
+    from flight.main import ConfigError, build_parser, resolve_settings
+
+    with pytest.raises(ConfigError, match="cloud_sender"):
+        resolve_settings(build_parser().parse_args(flight_config(tmp_path, f"cloud_sender: {value!r}\n")))
+
+
+def test_a_bad_cloud_sender_exits_2(tmp_path):
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO
+
+    args = flight_config(tmp_path, "cloud_sender: '10.41.10.2:99999'\n")
+    result = subprocess.run(
+        [sys.executable, str(REPO / "flight" / "main.py"), *args], capture_output=True, text=True, timeout=60
+    )
+    assert result.returncode == 2 and "cloud_sender" in result.stderr and "Traceback" not in result.stderr
+
+
+async def test_the_configured_cloud_sender_is_the_only_one_pinned_on_loopback(tmp_path):
+    """cloud_sender through resolve_settings to the receiver: an attacker that replays the sensor's own fresh
+    datagrams from another port before the sensor (the startup race) is never pinned; the sensor is."""
+    from flight.main import build_parser, resolve_settings
+
+    real = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    real.bind(("127.0.0.1", 0))
+    other.bind(("127.0.0.1", 0))
+    sensor = real.getsockname()
+    settings = resolve_settings(
+        build_parser().parse_args(flight_config(tmp_path, f"cloud_sender: 127.0.0.1:{sensor[1]}\n"))
+    )
+    assert settings.cloud_sender == sensor
+    receiver = await CloudReceiver.open(
+        f"udpin://127.0.0.1:{free_udp_port()}",
+        key=settings.cloud_key,
+        vehicle_clock=lambda m: m,
+        sender_host=settings.cloud_sender[0],
+        sender_port=settings.cloud_sender[1],
+    )
+    to = ("127.0.0.1", receiver.local_port)
+    try:
+        stale = real_scan(1, time.monotonic() - 5.0)
+        fresh = real_scan(2, time.monotonic())
+        for d in stale + fresh:  # old captures and fresh copies, from another port, first
+            other.sendto(d, to)
+        deadline = time.monotonic() + 5.0
+        while receiver.stats.datagrams < 2 * SECTORS and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        assert receiver.reassembler.pinned_sender is None and receiver.scans == 0
+        for d in real_scan(3, time.monotonic()):
+            real.sendto(d, to)
+        await asyncio.wait_for(receiver.first_scan.wait(), 5.0)
+        assert receiver.latest.scan_id == 3 and receiver.reassembler.pinned_sender == sensor
+        assert receiver.stats.wrong_sender == 2 * SECTORS  # the configured host and port only
+    finally:
+        real.close()
+        other.close()
+        receiver.close()
+
+
+async def test_the_receiver_ignores_stale_replays_that_come_first_on_loopback():
+    """The red team's startup, on sockets: stale replays first, from another port, pin nothing; the sensor's
+    fresh scan pins it and is delivered; the attacker's later replays are counted."""
+    receiver = await CloudReceiver.open(f"udpin://127.0.0.1:{free_udp_port()}", key=KEY, vehicle_clock=lambda m: m)
+    real = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    other = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    real.bind(("127.0.0.1", 0))
+    other.bind(("127.0.0.1", 0))
+    to = ("127.0.0.1", receiver.local_port)
+    try:
+        captured = real_scan(1, time.monotonic() - 2.0)
+        for d in captured:
+            other.sendto(d, to)
+        deadline = time.monotonic() + 5.0
+        while receiver.stats.stale_replays < SECTORS and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        assert receiver.reassembler.pinned_sender is None
+        for d in real_scan(2, time.monotonic()):
+            real.sendto(d, to)
+        await asyncio.wait_for(receiver.first_scan.wait(), 5.0)
+        for d in captured:
+            other.sendto(d, to)
+        deadline = time.monotonic() + 5.0
+        while receiver.stats.stale_replays < 2 * SECTORS and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        s = receiver.stats
+        assert receiver.latest.scan_id == 2 and receiver.reassembler.pinned_sender == real.getsockname()
+        assert s.stale_replays == 2 * SECTORS and s.wrong_sender == 0 and s.scans_completed == 1
+    finally:
+        real.close()
+        other.close()
+        receiver.close()
+
+
+async def test_a_flood_of_big_datagrams_from_another_address_is_read_within_the_budget():
+    """Once a sender is pinned, everyone else's datagrams are read at most OTHERS_READ_BUDGET datagrams and
+    OTHERS_READ_BYTES bytes in any OTHERS_PAUSE_S, however big they are (a few 60 kB datagrams fill the
+    others' buffer, so a per-readiness count alone would never pause)."""
+    from flight.cloud_rx import OTHERS_PAUSE_S, OTHERS_READ_BUDGET, OTHERS_READ_BYTES
+
+    receiver = await CloudReceiver.open(f"udpin://127.0.0.1:{free_udp_port()}", key=KEY, vehicle_clock=lambda m: m)
+    real = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    real.bind(("127.0.0.1", 0))
+    to = ("127.0.0.1", receiver.local_port)
+    for d in real_scan(1, time.monotonic()):
+        real.sendto(d, to)
+    await asyncio.wait_for(receiver.first_scan.wait(), 5.0)  # pinned before the flood begins
+    flood = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import socket, sys, time\n"
+            "s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)\n"
+            "d = bytes(60000)\n"
+            "end = time.monotonic() + 2\n"
+            "while time.monotonic() < end:\n"
+            "    try:\n"
+            "        s.sendto(d, ('127.0.0.1', int(sys.argv[1])))\n"
+            "    except OSError:\n"
+            "        pass\n",
+            str(receiver.local_port),
+        ]
+    )
+    try:
+        began = time.monotonic()
+        while flood.poll() is None:  # the event loop reads meanwhile
+            await asyncio.sleep(0.05)
+        elapsed = time.monotonic() - began + OTHERS_PAUSE_S
+        windows = elapsed / OTHERS_PAUSE_S + 1
+        per_window = min(OTHERS_READ_BUDGET, OTHERS_READ_BYTES // 60000 + 1)
+        assert receiver.others_read > 50, "the flood never reached the others' socket"
+        assert receiver.others_read <= per_window * windows, (receiver.others_read, windows)
+        for d in real_scan(2, time.monotonic()):  # the sensor is still heard
+            real.sendto(d, to)
+        deadline = time.monotonic() + 5.0
+        while receiver.scans < 2 and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
+        assert receiver.scans == 2
+    finally:
+        flood.kill()
+        real.close()
+        receiver.close()
