@@ -31,6 +31,9 @@ y north, z up) so that a 3D panel with display frame "enu" shows the world the r
 The metadata record "dualtrack" holds the mission file's text, the model files' SHA-256 hashes, the
 package versions, the git revision and the flight process's settings (`meta_json`); the model files
 themselves are attachments (`models/trt.onnx`, `models/cva.onnx`), so that replay needs nothing but the log.
+Both are what was validated and loaded (Mission.source_text, the text load_mission checked; PolicyModel's
+model_bytes, what onnxruntime was given), never a file read again by its path, which may point elsewhere
+by then. The file is created exclusively, mode 0640 (LOG_FILE_MODE), before anything is written to it.
 
 /brain/input is exact: floats are written with repr (which round-trips every double), non-finite values as
 the strings "NaN", "Infinity" and "-Infinity" (strict JSON has no such numbers), and the cloud's points
@@ -526,14 +529,6 @@ def _scene(mission, ns: int) -> dict:
 # Provenance
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def git_revision() -> str:
     """`git rev-parse HEAD` of the repository this code runs from, or "unknown"."""
     try:
@@ -567,17 +562,31 @@ def package_versions() -> dict[str, str | None]:
 # Writing
 
 
+LOG_FILE_MODE = 0o640  # owner read-write, group read, others nothing (the umask may take more away)
+
+
+def _create_log_file(path: Path):
+    """A new file at path, opened for writing, created with LOG_FILE_MODE before a byte is written:
+    exclusively (FileExistsError if anything is there, a symlink included: it is never followed)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(path, flags, LOG_FILE_MODE)
+    except FileExistsError:
+        raise FileExistsError(f"{path} already exists; give --log a new folder") from None
+    return os.fdopen(fd, "wb")
+
+
 class FlightLog:
     """One flight's log, DIR/flight.mcap. Use `FlightLog.open(folder, meta)`; then `log_tick` once per
     control tick, `log_event` for anything else, and `close()` at the end (which writes the summary
     section; skipping it loses at most FLUSH_INTERVAL_S of ticks)."""
 
-    def __init__(self, path: Path, meta: dict, mission=None):
+    def __init__(self, path: Path, meta: dict, mission=None, models: dict | None = None):
         self.path = path
         self.folder = path.parent
         self._lock = threading.Lock()
         self._t0 = time.monotonic()
-        self._file = open(path, "wb")  # noqa: SIM115
+        self._file = _create_log_file(path)
         # enable_data_crcs: DataEnd's CRC covers the whole data section (the header and the metadata too,
         # which have no CRC of their own); a reader of older logs (CRC 0) skips the check.
         self._writer = Writer(
@@ -595,7 +604,7 @@ class FlightLog:
         self._last_input_cloud: Cloud | None = None  # the last cloud written to /brain/input
         self.ticks = 0
         self.closed = False
-        self._write_provenance(meta, mission)
+        self._write_provenance(meta, mission, models)
         ns = self._now_ns()
         enu_from_ned = {
             "timestamp": _stamp(ns),
@@ -610,18 +619,29 @@ class FlightLog:
         self._flush()
 
     @classmethod
-    def open(cls, folder: str | Path, meta: dict, mission=None) -> FlightLog:
-        """Create the folder (it may exist, but must not already hold a flight log) and the log file.
-        mission: the Mission (for /scene); when not given, the one in meta["mission_file"] is loaded."""
+    def open(cls, folder: str | Path, meta: dict, mission=None, brain=None, models: dict | None = None) -> FlightLog:
+        """Create the folder (it may exist, but must not already hold a flight log) and the log file (mode
+        LOG_FILE_MODE, created exclusively: never an existing file, never through a link).
+
+        mission: the Mission (for /scene, and its `source_text`, the exact text load_mission validated, for
+        the metadata's mission_yaml); when not given, the one in meta["mission_file"] is loaded here, once.
+        brain: the loaded Brain, whose policies (`brain.trt`, `brain.cva`: PolicyModel) are attached as the
+        bytes they were loaded from; or models: {kind: PolicyModel}. No file is read again by its path, so
+        that what the log holds is what was validated and flown, whatever the paths point to by now."""
         path = Path(folder)
-        path.mkdir(parents=True, exist_ok=True)
+        path.mkdir(mode=0o750, parents=True, exist_ok=True)
         if (path / FLIGHT_FILE).exists():
             raise FileExistsError(f"{path / FLIGHT_FILE} already exists; give --log a new folder")
         if mission is None and meta.get("mission_file"):
             from flight.mission import load_mission
 
             mission = load_mission(meta["mission_file"])
-        return cls(path / FLIGHT_FILE, meta, mission)
+        loaded = dict(models or {})
+        for kind in ("trt", "cva", "single"):
+            model = getattr(brain, kind, None)
+            if kind not in loaded and model is not None and hasattr(model, "model_bytes"):
+                loaded[kind] = model
+        return cls(path / FLIGHT_FILE, meta, mission, loaded)
 
     # ---- low level (callers hold the lock, or are the constructor) ----------------------------------
 
@@ -637,24 +657,30 @@ class FlightLog:
         self._writer.flush()
         self._last_flush = time.monotonic()
 
-    def _write_provenance(self, meta: dict, mission) -> None:
+    def _write_provenance(self, meta: dict, mission, loaded: dict | None) -> None:
+        """The "dualtrack" metadata record and the policies' attachments, from what was validated and loaded
+        (Mission.source_text, PolicyModel.model_bytes), never from a file read again by its path: a path
+        swapped since (a symlink to a key) changes nothing here. A policy meta names that was not given
+        loaded is recorded without bytes or hash ("error"); a Mission without its text logs none."""
         models: dict[str, dict] = {}
-        for kind, file in (meta.get("models") or {}).items():
-            p = Path(file)
-            try:
-                data = p.read_bytes()
-            except OSError as exc:
-                models[kind] = {"file": str(p), "sha256": None, "error": str(exc)}
+        loaded = loaded or {}
+        for kind in dict.fromkeys([*(meta.get("models") or {}), *loaded]):
+            model = loaded.get(kind)
+            data = getattr(model, "model_bytes", None)
+            if not isinstance(data, bytes) or not data:
+                file = (meta.get("models") or {}).get(kind, "")
+                error = "the loaded policy was not given to the log"
+                models[kind] = {"file": str(file), "sha256": None, "error": error}
                 continue
             name = f"models/{kind}.onnx"
-            models[kind] = {"file": str(p.resolve()), "sha256": hashlib.sha256(data).hexdigest(), "attachment": name}
+            models[kind] = {
+                "file": os.path.abspath(model.path),
+                "sha256": hashlib.sha256(data).hexdigest(),
+                "attachment": name,
+            }
             self._writer.add_attachment(time.time_ns(), time.time_ns(), name, "application/octet-stream", data)
-        mission_text, mission_file = "", meta.get("mission_file")
-        if mission_file:
-            try:
-                mission_text = Path(mission_file).read_text(encoding="utf-8")
-            except OSError:
-                mission_text = ""
+        mission_file = meta.get("mission_file")
+        mission_text = getattr(mission, "source_text", None) or ""
         record = {
             "format": LOG_FORMAT,
             "mission_name": str(getattr(mission, "name", meta.get("mission", ""))),
@@ -842,10 +868,32 @@ def _decision_dict(d: Decision) -> dict:
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 MAX_LOG_BYTES = 8 << 30  # the file
 MAX_RECORD_BYTES = 512 << 20  # one record outside a chunk (a chunk's compressed bytes, an attachment, ...)
-MAX_CHUNK_BYTES = 512 << 20  # one chunk's uncompressed size, checked before anything is decompressed
+MAX_MESSAGE_BYTES = 128 << 20  # one message record's data, any topic (decoded or not): MAX_SCENE_JSON_BYTES
+# One chunk's uncompressed size, checked before anything is decompressed: the writer closes a chunk once it
+# holds CHUNK_SIZE_BYTES (1 MiB), so a chunk is at most that, its last message and the schemas (20 kB).
+MAX_CHUNK_BYTES = MAX_MESSAGE_BYTES + (32 << 20)
 MAX_UNCOMPRESSED_BYTES = 32 << 30  # all chunks together
-MAX_MESSAGE_BYTES = 128 << 20  # one message
 MAX_SUMMARY_BYTES = 256 << 20  # the summary section
+# JSON a message may decode to. Bytes count little: JSON decodes to up to ~25 times its size in Python
+# objects (`[{},{},...]`: 3 bytes a dict of 64), so the caps count, on the bytes and before json.loads,
+# the containers ('{' and '[') and the values (',' + containers + 1: every value but a container's first
+# follows a comma; a bracket or a comma inside a string counts too, which only overestimates).
+# Measured on a real flight (five_obstacles, --fdm simple, 16.5 s, 18.5k-point scans at 10 Hz): the largest
+# message is a cloud, 222,331 bytes (/brain/input; /lidar/points 222,128), with 11 containers; of the other
+# topics /scene 11,840 bytes and 251 containers (it grows with the mission), /events 723 and 5, /telemetry
+# 618 and 9. The cloud receiver takes scans of up to 2^20 points (flight/cloud_wire.py), 16.8 MB of base64.
+MAX_MESSAGE_JSON_BYTES = 32 << 20  # a decoded message (/scene: MAX_SCENE_JSON_BYTES): 2x the largest scan
+MAX_SCENE_JSON_BYTES = MAX_MESSAGE_BYTES  # /scene: the reference every 0.1 m, the obstacles, mesh triangles
+MAX_JSON_CONTAINERS = 4096  # dicts and lists in a decoded message, or a metadata JSON (real: 11 at most)
+MAX_SCENE_JSON_CONTAINERS = 1 << 21  # in /scene: a point is a dict (a 2000 m reference: 20k; meshes: 3/triangle)
+# The decoded messages of one read_log together, as estimated before each is decoded: its bytes plus
+# DECODED_BYTES_PER_VALUE for each value it may hold (measured: at most 105 bytes a value beyond its text, in
+# CPython 3.11, for the worst shapes: unique keys with floats, nested empty containers, short strings). The
+# real flight above charges 1.3 MB/s for replay's topics (/brain/input, /brain/decision: 21.8 MB estimated,
+# 20.9 MB held) and 2.8 MB/s for all: about 54 and 25 minutes of such a flight fit; a crafted file is
+# refused at 4 GiB (and, far sooner, by the caps on one message), never at MemoryError.
+MAX_DECODED_JSON_BYTES = 4 << 30
+DECODED_BYTES_PER_VALUE = 128
 MAX_RECORDS = 50_000_000  # records in the file, those inside chunks included
 MAX_ATTACHMENTS, MAX_METADATA = 64, 64
 MAX_JSON_DEPTH = 64  # nesting of any JSON the reader decodes
@@ -920,11 +968,33 @@ def _no_constant(name: str):
     raise ValueError(f"the bare constant {name} (the log writes non-finite numbers as strings)")
 
 
-def bounded_json(data: bytes | str, what: str, max_bytes: int, max_depth: int = MAX_JSON_DEPTH) -> Any:
-    """json.loads of at most max_bytes, nested at most max_depth deep, strict JSON (no NaN tokens); anything
-    else raises LogIntegrityError naming `what`."""
+def json_shape(data: bytes | bytearray | str, start: int = 0, end: int | None = None) -> tuple[int, int]:
+    """(containers, values) of the JSON in data[start:end], upper bounds counted on its text without decoding
+    or copying it: every '{' and '[', and every ',' plus the containers plus one."""
+    end = len(data) if end is None else end
+    brace, bracket, comma = ("{", "[", ",") if isinstance(data, str) else (b"{", b"[", b",")
+    containers = data.count(brace, start, end) + data.count(bracket, start, end)
+    return containers, data.count(comma, start, end) + containers + 1
+
+
+def bounded_json(
+    data: bytes | str,
+    what: str,
+    max_bytes: int,
+    max_depth: int = MAX_JSON_DEPTH,
+    max_containers: int | None = MAX_JSON_CONTAINERS,
+) -> Any:
+    """json.loads of at most max_bytes holding at most max_containers dicts and lists (counted on the text,
+    before decoding; None: not counted here, the caller did), nested at most max_depth deep, strict JSON (no
+    NaN tokens); anything else raises LogIntegrityError naming `what`."""
     if len(data) > max_bytes:
         raise LogIntegrityError(f"{what}: {len(data)} bytes of JSON, over the cap of {max_bytes}")
+    if max_containers is not None:
+        containers, _ = json_shape(data)
+        if containers > max_containers:
+            raise LogIntegrityError(
+                f"{what}: JSON of up to {containers} objects and arrays, over the cap of {max_containers}"
+            )
     try:
         value = json.loads(data, parse_constant=_no_constant)
     except RecursionError:
@@ -1072,9 +1142,10 @@ def _parse(opcode: int, body: bytes, where: str):
     return record
 
 
-def _decompress(compression: str, data: bytes, size: int, where: str) -> bytes:
-    """A chunk's records, decompressed in pieces and never beyond `size` (its declared uncompressed size,
-    already checked against the caps): a chunk that expands further is refused, not expanded."""
+def _decompress(compression: str, data: bytes, size: int, where: str) -> bytes | bytearray:
+    """A chunk's records, decompressed in pieces (zstd: into one buffer of `size`) and never beyond `size`
+    (its declared uncompressed size, already checked against the caps): a chunk that expands further is
+    refused, not expanded."""
     if compression == "":
         out = data
     else:
@@ -1083,13 +1154,22 @@ def _decompress(compression: str, data: bytes, size: int, where: str) -> bytes:
             if compression == "zstd":
                 import zstandard
 
+                # Into one buffer of the declared size (no pieces joined: the chunk is held once, not twice),
+                # then one byte more is asked for: a chunk that has it expands past what it declared.
                 reader = zstandard.ZstdDecompressor(max_window_size=_ZSTD_MAX_WINDOW).stream_reader(data)
-                while got <= size:
-                    piece = reader.read(min(_PIECE, size + 1 - got))
-                    if not piece:
+                buffer = bytearray(size)
+                view = memoryview(buffer)
+                while got < size:
+                    n = reader.readinto(view[got : min(size, got + _PIECE)])
+                    if not n:
                         break
-                    parts.append(piece)
-                    got += len(piece)
+                    got += n
+                view.release()
+                if got == size and reader.read(1):
+                    raise LogIntegrityError(f"{where}: a chunk that declares {size} uncompressed bytes but holds more")
+                if got < size:
+                    raise LogIntegrityError(f"{where}: a chunk that declares {size} uncompressed bytes but holds {got}")
+                parts = [buffer]
             elif compression == "lz4":
                 import lz4.frame
 
@@ -1109,7 +1189,7 @@ def _decompress(compression: str, data: bytes, size: int, where: str) -> bytes:
             raise LogIntegrityError(
                 f"{where}: a chunk whose {compression} data is damaged ({type(exc).__name__})"
             ) from None
-        out = b"".join(parts)
+        out = parts[0] if len(parts) == 1 else b"".join(parts)
     if len(out) != size:
         more = "more" if len(out) > size else f"{len(out)}"
         raise LogIntegrityError(f"{where}: a chunk that declares {size} uncompressed bytes but holds {more}")
@@ -1133,6 +1213,7 @@ class _LogReader:
         self.f, self.size, self.path, self.wanted, self.out = f, size, path, wanted, out
         self.records = 0
         self.uncompressed = 0
+        self.decoded = 0  # the estimated memory of the messages decoded so far (MAX_DECODED_JSON_BYTES)
         self.schemas: dict[int, Schema] = {}
         self.channels: dict[int, Channel] = {}
         self.counts: dict[int, int] = {}
@@ -1283,8 +1364,11 @@ class _LogReader:
         else:
             _parse(opcode, body, where)
 
-    def inner(self, opcode: int, record, offset: int, chunk: _ChunkSeen | None, at: int = 0) -> None:
-        """A Schema, Channel or Message record (in a chunk, or not)."""
+    def inner(
+        self, opcode: int, record, offset: int, chunk: _ChunkSeen | None, at: int = 0, admitted: bool = False
+    ) -> None:
+        """A Schema, Channel or Message record (in a chunk, or not; admitted: a message whose JSON the chunk
+        already checked)."""
         if opcode == Opcode.SCHEMA:
             if record.id == 0:
                 raise self.fail(offset, "a Schema record with id 0")
@@ -1296,11 +1380,37 @@ class _LogReader:
             if self.channels.setdefault(record.id, record) != record:
                 raise self.fail(offset, f"two different Channel records with id {record.id}")
         else:
-            self.message(record, offset)
+            self.message(record, offset, admitted)
             if chunk is not None:
                 chunk.messages[at] = (record.channel_id, record.log_time)
 
-    def message(self, record: Message, offset: int) -> None:
+    def decodes(self, channel: Channel | None) -> bool:
+        return channel is not None and (self.wanted is None or channel.topic in self.wanted)
+
+    def admit(self, channel: Channel, data: bytes | bytearray, start: int, end: int, offset: int) -> None:
+        """Refuse, before it is copied or decoded, a message of `channel` (data[start:end]) over the caps on
+        its JSON (MAX_MESSAGE_JSON_BYTES, MAX_JSON_CONTAINERS; /scene's own), or one whose decoding would
+        take the read past MAX_DECODED_JSON_BYTES; count what it will cost."""
+        if channel.message_encoding != "json":
+            raise self.fail(offset, f"channel {channel.topic[:40]!r} is not JSON ({channel.message_encoding[:20]!r})")
+        scene = channel.topic == T_SCENE
+        max_bytes = MAX_SCENE_JSON_BYTES if scene else MAX_MESSAGE_JSON_BYTES
+        max_containers = MAX_SCENE_JSON_CONTAINERS if scene else MAX_JSON_CONTAINERS
+        what = f"a {channel.topic[:40]} message"
+        if end - start > max_bytes:
+            raise self.fail(offset, f"{what} of {end - start} bytes of JSON, over the cap of {max_bytes}")
+        containers, values = json_shape(data, start, end)
+        if containers > max_containers:
+            raise self.fail(
+                offset, f"{what} of up to {containers} objects and arrays, over the cap of {max_containers}"
+            )
+        self.decoded += end - start + DECODED_BYTES_PER_VALUE * values
+        if self.decoded > MAX_DECODED_JSON_BYTES:
+            raise self.fail(
+                offset, f"messages that would decode to more than {MAX_DECODED_JSON_BYTES} bytes together (at {what})"
+            )
+
+    def message(self, record: Message, offset: int, admitted: bool = False) -> None:
         channel = self.channels.get(record.channel_id)
         if channel is None:
             raise self.fail(offset, f"a message on channel {record.channel_id}, which no Channel record defines")
@@ -1308,12 +1418,15 @@ class _LogReader:
         self.counts[record.channel_id] = self.counts.get(record.channel_id, 0) + 1
         t = record.log_time
         self.times = (t, t) if self.times is None else (min(self.times[0], t), max(self.times[1], t))
-        if self.wanted is not None and channel.topic not in self.wanted:
+        if not self.decodes(channel):
             return
-        if channel.message_encoding != "json":
-            raise self.fail(offset, f"channel {channel.topic[:40]!r} is not JSON ({channel.message_encoding[:20]!r})")
+        if not admitted:
+            self.admit(channel, record.data, 0, len(record.data), offset)
         data = bounded_json(
-            record.data, f"{self.path}: corrupt at byte {offset}: a {channel.topic[:40]} message", MAX_MESSAGE_BYTES
+            record.data,
+            f"{self.path}: corrupt at byte {offset}: a {channel.topic[:40]} message",
+            MAX_SCENE_JSON_BYTES,
+            max_containers=None,  # admit counted them
         )
         self.out.messages.setdefault(channel.topic, []).append(LoggedMessage(record.log_time, data))
 
@@ -1345,11 +1458,18 @@ class _LogReader:
                 raise self.fail(offset, f"a {_name(opcode)} record inside a chunk")
             if n > len(data) - at - 9:
                 raise self.fail(offset, f"a {_name(opcode)} record inside the chunk at {at} runs past the chunk")
-            if opcode == Opcode.MESSAGE and n - 22 > MAX_MESSAGE_BYTES:
-                raise self.fail(offset, f"a message of {n - 22} bytes, over the cap of {MAX_MESSAGE_BYTES}")
+            admitted = False
+            if opcode == Opcode.MESSAGE:
+                if n - 22 > MAX_MESSAGE_BYTES:
+                    raise self.fail(offset, f"a message of {n - 22} bytes, over the cap of {MAX_MESSAGE_BYTES}")
+                # Its JSON checked where it lies in the chunk, before the record is copied out, let alone decoded.
+                channel = self.channels.get(struct.unpack_from("<H", data, at + 9)[0]) if n >= 22 else None
+                if self.decodes(channel):
+                    self.admit(channel, data, at + 9 + 22, at + 9 + n, offset)
+                    admitted = True
             self.count(offset)
             record = _parse(opcode, data[at + 9 : at + 9 + n], f"{where}, in the chunk at {at}")
-            self.inner(opcode, record, offset, seen, at)
+            self.inner(opcode, record, offset, seen, at, admitted)
             at += 9 + n
         if seen.messages:
             times = [t for _, t in seen.messages.values()]

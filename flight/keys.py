@@ -3,9 +3,9 @@ cloud stream's MAC key (sensor bridge -> flight process). Both are 32 random byt
 characters: inline in a config file (`mavlink_key:`, `cloud_key:` in deploy/companion.yaml) or alone in a
 key file (`--mavlink-key-file`, `--cloud-key-file`; what `dualtrack fly` writes for each flight).
 
-A key is a secret: a file that holds one must not be readable by the group or by others (as ssh insists of
-a private key), and no key is ever written to a log, a message or an error (`describe` gives a fingerprint
-that identifies a key without revealing it).
+A key is a secret: a file that holds one must not be readable by the group or by others, and must be owned
+by the process's effective user or by root (as ssh insists of a private key), and no key is ever written
+to a log, a message or an error (`describe` gives a fingerprint that identifies a key without revealing it).
 
     python -c "import secrets; print(secrets.token_hex(32))"   # a new key
 """
@@ -43,7 +43,8 @@ def parse_key(text: str, where: str) -> bytes:
 
 
 def check_private(path: Path, what: str) -> None:
-    """Refuse a file that holds a secret and that the group or others can read (or that is not a file)."""
+    """Refuse a file that holds a secret and that the group or others can read, that another user than the
+    effective one (or root) owns, or that is not a file."""
     try:
         st = os.stat(path)
     except OSError as exc:
@@ -55,10 +56,37 @@ def check_private(path: Path, what: str) -> None:
             f"{path}: the {what} holds a key and is readable by others (mode {stat.S_IMODE(st.st_mode):03o}); "
             f"chmod 600 {path}"
         )
+    _check_owner(st, path, what)
+
+
+def _check_owner(st: os.stat_result, path: Path, what: str) -> None:
+    """Refuse a file that holds a secret and belongs to someone other than this process's effective user
+    or root (as ssh does): its owner can change it, or make it readable, at any time."""
+    euid = os.geteuid()
+    if st.st_uid not in (euid, 0):
+        raise KeyFileError(
+            f"{path}: the {what} holds a key and is owned by uid {st.st_uid}, not by this user (uid {euid}) or "
+            f"root; chown it to uid {euid}"
+        )
+
+
+def check_not_writable(path: Path, what: str) -> None:
+    """Refuse a file that the group or others can write (a config file: it names the keys, the endpoints
+    and the mission). A file that cannot be stat'ed is left to its reader to report."""
+    try:
+        st = os.stat(path)
+    except (OSError, ValueError):
+        return
+    if stat.S_ISREG(st.st_mode) and st.st_mode & 0o022:
+        raise KeyFileError(
+            f"{path}: the {what} is writable by the group or others (mode {stat.S_IMODE(st.st_mode):03o}) and "
+            f"names the keys, the endpoints and the mission; chmod go-w {path}"
+        )
 
 
 def load_key_file(path: str | Path) -> bytes:
-    """The key in a key file (64 hex characters); refuses a file the group or others can read, and anything
+    """The key in a key file (64 hex characters); refuses a file the group or others can read, one owned by
+    another user than the effective one (root's are believed), and anything
     that is not a regular file (opened without blocking, checked on the open file: no FIFO waits, no
     device is read, and nothing can be swapped in between the check and the read)."""
     path = Path(path)
@@ -75,6 +103,7 @@ def load_key_file(path: str | Path) -> bytes:
                 f"{path}: the key file holds a key and is readable by others (mode {stat.S_IMODE(st.st_mode):03o}); "
                 f"chmod 600 {path}"
             )
+        _check_owner(st, path, "key file")
         raw = os.read(fd, MAX_KEY_FILE_BYTES + 1)
     except OSError as exc:
         raise KeyFileError(f"{path}: cannot read the key file: {exc.strerror}") from None

@@ -36,7 +36,8 @@ max_start_distance_m (the farthest the mission's start may be from the vehicle w
 `limits` (flight.loop.LoopLimits' fields: stall_s, telemetry_stale_s, link_lost_s, offboard_loss_wait_s,
 goal_hold_s), and who is believed (docs/companion.md, "Security"): autopilot_system_id and
 autopilot_component_id (1, 1), autopilot_endpoint (IPV4:PORT, for udpin: the only endpoint the MAVLink gate
-believes), mavlink_key_file or mavlink_key (MAVLink 2 signing; UDP only), cloud_key_file or cloud_key (the
+believes), cloud_sender (IPV4:PORT, or IPV4 for any port: the only sender the cloud receiver pins),
+mavlink_key_file or mavlink_key (MAVLink 2 signing; UDP only), cloud_key_file or cloud_key (the
 cloud stream's MAC key: one is required unless --insecure-cloud). A config file that holds a key inline must
 be readable by its owner only, as must a key file. Options on the command line win over the file.
 deploy/companion.yaml is an example.
@@ -125,6 +126,7 @@ class _ConfigFile(BaseModel):
     autopilot_system_id: Annotated[int, Field(ge=1, le=255)] = 1
     autopilot_component_id: Annotated[int, Field(ge=1, le=255)] = 1
     autopilot_endpoint: str | None = None  # udpin: "HOST:PORT", the only endpoint the gate believes
+    cloud_sender: str | None = None  # "HOST:PORT" or "HOST": the only cloud sender pinned (docs/cloud-stream.md)
     limits: _LimitsFile = Field(default_factory=_LimitsFile)
 
 
@@ -150,6 +152,7 @@ class FlightSettings:
     autopilot_system_id: int = 1
     autopilot_component_id: int = 1
     autopilot_endpoint: tuple[str, int] | None = None
+    cloud_sender: tuple[str, int | None] | None = None  # (host, port or None: any port)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -203,6 +206,9 @@ def resolve_settings(args: argparse.Namespace) -> FlightSettings:
     cfg = _ConfigFile()
     if args.config:
         path = Path(args.config)
+        from flight.keys import check_not_writable
+
+        check_not_writable(path, "config file")  # KeyFileError: exit 2, "chmod go-w"
         try:
             data = safe_yaml.load_file(path, what="config file")  # bounded, like a mission file
         except safe_yaml.SafeYamlError as exc:
@@ -261,6 +267,7 @@ def resolve_settings(args: argparse.Namespace) -> FlightSettings:
         autopilot_system_id=cfg.autopilot_system_id,
         autopilot_component_id=cfg.autopilot_component_id,
         autopilot_endpoint=_endpoint(cfg.autopilot_endpoint, mavlink),
+        cloud_sender=_cloud_sender(cfg.cloud_sender),
     )
 
 
@@ -278,6 +285,25 @@ def _endpoint(text: str | None, mavlink: str) -> tuple[str, int] | None:
     if not mavlink.startswith("udpin://"):
         raise ConfigError("autopilot_endpoint: only for a udpin:// MAVLink address (udpout names its autopilot)")
     return host, int(port)
+
+
+def _cloud_sender(text: str | None) -> tuple[str, int | None] | None:
+    """`cloud_sender: HOST:PORT` or `HOST` (an IPv4 address in dotted-quad form, as a socket gives it; any
+    port without one): the only address the cloud receiver pins (docs/cloud-stream.md)."""
+    if text is None:
+        return None
+    import ipaddress
+
+    host, colon, port = text.rpartition(":") if ":" in text else (text, "", "")
+    try:
+        host = str(ipaddress.IPv4Address(host))  # strict: "127.1" or "010.0.0.1" would never match a socket's
+        if colon and not (port.isascii() and port.isdigit() and 0 < int(port) < 65536):
+            raise ValueError
+    except ValueError:
+        raise ConfigError(
+            f"cloud_sender: expected IPV4:PORT or IPV4, e.g. 10.41.10.2:7502 or 10.41.10.2, got {text[:60]!r}"
+        ) from None
+    return host, int(port) if colon else None
 
 
 def _key(option_file: str | None, inline: str | None, config_file: Path | None, name: str, config) -> bytes | None:
@@ -506,6 +532,8 @@ class Flight:
                 vehicle_clock=self.link.clock.now,
                 max_age_s=self.brain.config.stale_cloud_s,
                 future_tolerance_s=CLOUD_FUTURE_TOLERANCE_S,
+                sender_host=s.cloud_sender[0] if s.cloud_sender else None,
+                sender_port=s.cloud_sender[1] if s.cloud_sender else None,
                 on_event=self._cloud_event,
             )
         except OSError as exc:
@@ -579,11 +607,12 @@ class Flight:
                     f"came (an old sender?); this flight process reads version {CLOUD_STREAM_VERSION} only "
                     "(docs/cloud-stream.md): update the LiDAR bridge"
                 ) from None
-            if cs.unauthenticated or cs.wrong_sender or cs.from_future or cs.too_old:
+            if cs.unauthenticated or cs.wrong_sender or cs.from_future or cs.too_old or cs.stale_replays:
                 raise FlightFailure(
                     f"{exc}: {cs.unauthenticated} datagrams failed authentication ({cs.wrong_key} of them signed "
                     f"with another key than {describe(s.cloud_key)}), {cs.wrong_sender} came from another sender "
-                    f"than {self.clouds.reassembler.pinned_sender}, {cs.from_future} scans were stamped in the "
+                    f"than {self.clouds.reassembler.pinned_sender}, {cs.stale_replays} were authentic but stale "
+                    f"(a replay, or a bridge stamping on another clock), {cs.from_future} scans were stamped in the "
                     f"future and {cs.too_old} too old on the vehicle's clock (docs/cloud-stream.md)"
                 ) from None
             raise
@@ -852,6 +881,8 @@ def cloud_stream_summary(stats) -> str:
             (stats.late, "late"),
             (stats.unauthenticated, "unauthenticated"),
             (stats.wrong_sender, "from another sender"),
+            (stats.stale_replays, "replayed (authentic but stale, from another sender)"),
+            (stats.unpinned_unsynced, "before the vehicle's clock was known"),
         )
         if n
     ]
@@ -904,7 +935,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"flight: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
-        log = FlightLog.open(settings.log_dir, meta, mission)
+        log = FlightLog.open(settings.log_dir, meta, mission, brain=brain)
     except OSError as exc:
         print(f"flight: error: cannot write the log to {settings.log_dir}: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

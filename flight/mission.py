@@ -18,7 +18,7 @@ import difflib
 import math
 import os
 import stat
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
@@ -324,6 +324,22 @@ class Mission(_Strict):
         path = Path(obstacle.file)
         return path if path.is_absolute() or self.base_dir is None else self.base_dir / path
 
+    # The exact text this Mission was validated from (parse_mission / load_mission), for the flight log's
+    # provenance: what was checked is what is logged, the file is never read again. Kept in the instance's
+    # __dict__ outside the fields, so that it is neither validated, serialised nor compared (pydantic's
+    # __eq__ compares fields only); a Mission built otherwise has none.
+    @property
+    def source_text(self) -> str | None:
+        """The YAML text parse_mission validated into this Mission, or None (built from data, or a copy
+        with fields changed)."""
+        return self.__dict__.get("_source_text")
+
+    def model_copy(self, *, update: Mapping[str, Any] | None = None, deep: bool = False) -> Mission:
+        copy = super().model_copy(update=update, deep=deep)
+        if update:  # no longer what the text says
+            copy.__dict__.pop("_source_text", None)
+        return copy
+
 
 class _FieldError(ValueError):
     """Raised inside a model validator to blame one field (pydantic would blame the whole model)."""
@@ -367,6 +383,7 @@ def parse_mission(text: str, source: str = "<mission>", base_dir: str | Path | N
         except ValidationError as exc:
             raise MissionError(source, _problems_from_validation(exc, data, lines)) from None
         _check_mesh_files(mission, source, lines)
+        object.__setattr__(mission, "_source_text", text)  # what was validated: Mission.source_text
     except (MemoryError, RecursionError, OverflowError) as exc:  # the caps should make these impossible
         raise MissionError(source, [Problem("", f"the mission is too large to check ({type(exc).__name__})")]) from None
     return mission
@@ -374,7 +391,9 @@ def parse_mission(text: str, source: str = "<mission>", base_dir: str | Path | N
 
 def check_mesh_file(path: Path, max_bytes: int = MAX_MESH_FILE_BYTES) -> tuple[int, int]:
     """Read a mesh with Open3D; return (vertices, triangles). Raises ValueError if it is not a usable mesh:
-    not a regular file, larger than max_bytes, more than MAX_WORLD_TRIANGLES triangles, or not finite."""
+    not a regular file, larger than max_bytes, a header that announces more than the file holds (checked
+    before Open3D reads it: Open3D sizes its arrays from the header), more than MAX_WORLD_TRIANGLES
+    triangles, not finite, or triangles that name vertices it does not have."""
     name = short_repr(str(path), 160)
     try:
         info = os.stat(path)
@@ -387,8 +406,8 @@ def check_mesh_file(path: Path, max_bytes: int = MAX_MESH_FILE_BYTES) -> tuple[i
     if info.st_size > max_bytes:
         raise ValueError(f"mesh file {name} is {info.st_size:,} bytes; at most {max_bytes:,}")
     try:
-        with open(path, "rb"):
-            pass
+        with open(path, "rb") as f:
+            _check_mesh_header(f, Path(path).suffix.lower(), info.st_size, name)
     except OSError as exc:
         raise ValueError(f"mesh file {name} cannot be read: {exc.strerror or exc}") from None
     import open3d as o3d  # heavy: only when a mission has a mesh
@@ -405,7 +424,103 @@ def check_mesh_file(path: Path, max_bytes: int = MAX_MESH_FILE_BYTES) -> tuple[i
         raise ValueError(f"mesh file {name} has NaN or infinite vertex coordinates")
     if np.max(np.abs(vertices)) > MAX_COORDINATE_M:
         raise ValueError(f"mesh file {name} has vertex coordinates beyond {MAX_COORDINATE_M:g} m")
+    if triangles.min() < 0 or triangles.max() >= len(vertices):
+        raise ValueError(f"mesh file {name} has triangles with vertex indices beyond its {len(vertices):,} vertices")
     return len(vertices), len(triangles)
+
+
+MAX_PLY_HEADER_BYTES = 64 << 10
+_PLY_SIZES = {
+    **dict.fromkeys(("char", "uchar", "int8", "uint8"), 1),
+    **dict.fromkeys(("short", "ushort", "int16", "uint16"), 2),
+    **dict.fromkeys(("int", "uint", "int32", "uint32", "float", "float32"), 4),
+    **dict.fromkeys(("double", "float64"), 8),
+}
+_STL_HEADER_BYTES = 84  # 80 bytes of header, the triangle count (uint32, little-endian)
+_STL_TRIANGLE_BYTES = 50  # normal, 3 vertices (12 float32), 2 bytes of attributes
+
+
+def _check_mesh_header(f, suffix: str, size: int, name: str) -> None:
+    """Refuse a mesh file whose header announces more than the file can hold, before Open3D sizes its
+    arrays from the header: a PLY's element counts (binary: count x record size; ASCII: at least 2 bytes a
+    value), a binary STL's triangle count (exactly (size - 84) / 50, unless it starts "solid": ASCII STL).
+    OBJ and ASCII STL have no counts: what Open3D makes of them grows with the file (an OBJ's face lines
+    are counted first: more than MAX_WORLD_TRIANGLES is refused before Open3D reads it)."""
+    if suffix == ".stl":
+        head = f.read(_STL_HEADER_BYTES)
+        if len(head) < _STL_HEADER_BYTES:
+            raise ValueError(f"mesh file {name} is not a binary STL ({size:,} bytes; the header alone is 84)")
+        count = int.from_bytes(head[80:84], "little")
+        fits = (size - _STL_HEADER_BYTES) // _STL_TRIANGLE_BYTES
+        if count * _STL_TRIANGLE_BYTES + _STL_HEADER_BYTES != size and not head.startswith(b"solid"):
+            raise ValueError(  # (text that starts "solid" is ASCII STL: what Open3D makes of it grows with the file)
+                f"mesh file {name} is not a readable .obj/.stl/.ply triangle mesh: it says it has {count:,} "
+                f"triangles; its {size:,} bytes hold {fits:,} "
+                "(binary STL: 84 bytes, then 50 a triangle)"
+            )
+    elif suffix == ".ply":
+        _check_ply_header(f.read(MAX_PLY_HEADER_BYTES), size, name)
+    elif suffix == ".obj":  # a face is a triangle at least: count the lines that start with "f" first
+        faces, last = 0, b"\n"
+        while chunk := f.read(1 << 20):
+            faces += (last + chunk).count(b"\nf ") + (last + chunk).count(b"\nf\t")
+            last = chunk[-1:]
+        if faces > MAX_WORLD_TRIANGLES:
+            raise ValueError(f"mesh file {name} has {faces:,} faces; at most {MAX_WORLD_TRIANGLES:,} triangles")
+
+
+def _check_ply_header(head: bytes, size: int, name: str) -> None:
+    def bad(why: str) -> ValueError:
+        return ValueError(f"mesh file {name} is not a usable PLY file: {short_repr(why, 120)}")
+
+    end = head.find(b"end_header")
+    if end < 0 or head[end:].split(b"\n", 1)[0].strip() != b"end_header" or b"\n" not in head[end:]:
+        raise bad(f"no end_header line in its first {MAX_PLY_HEADER_BYTES:,} bytes")
+    data_bytes = size - (end + head[end:].index(b"\n") + 1)
+    try:
+        lines = head[:end].decode("ascii").splitlines()
+    except UnicodeDecodeError:
+        raise bad("its header is not ASCII text") from None
+    if not lines or lines[0].strip() != "ply":
+        raise bad("it does not start with a 'ply' line")
+    fmt = None
+    elements: list[list] = []  # [name, count, bytes of a record at least]
+    for line in lines[1:]:
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format" and len(words) == 3 and fmt is None:
+            fmt = words[1]
+            if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+                raise bad(f"unknown format {fmt!r}")
+        elif words[0] == "element" and len(words) == 3 and words[2].isdigit():
+            elements.append([words[1], int(words[2]), 0])
+        elif words[0] == "property" and elements and len(words) == 3 and words[1] in _PLY_SIZES:
+            elements[-1][2] += 2 if fmt == "ascii" else _PLY_SIZES[words[1]]
+        elif (
+            words[0] == "property"
+            and elements
+            and len(words) == 5
+            and words[1] == "list"
+            and words[2] in _PLY_SIZES
+            and words[3] in _PLY_SIZES
+        ):  # a list of no items holds its count alone
+            elements[-1][2] += 2 if fmt == "ascii" else _PLY_SIZES[words[2]]
+        else:
+            raise bad(f"header line {line.strip()!r}")
+    if fmt is None:
+        raise bad("no format line")
+    need = sum(count * max(record, 1) for _, count, record in elements)
+    if need > data_bytes:
+        counts = ", ".join(
+            f"{count:,} {element if element.isidentifier() and len(element) <= 20 else short_repr(element, 20)}"
+            for element, count, _ in elements[:4]
+        )
+        raise ValueError(
+            f"mesh file {name} says it has {counts}, which take at least {need:,} bytes "
+            f"({'2 a value as text' if fmt == 'ascii' else 'the record sizes of its header'}); "
+            f"it has {max(data_bytes, 0):,} after its header"
+        )
 
 
 def _check_mesh_files(mission: Mission, source: str, lines: dict[tuple, int]) -> None:

@@ -9,6 +9,7 @@ clock, no I/O).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -51,10 +52,13 @@ class PolicyInfo:
 class PolicyModel:
     """One loaded policy. Use `PolicyModel.load`; `act` maps an observation to an action in [-1, 1]^3."""
 
-    def __init__(self, path: Path, session: ort.InferenceSession, info: PolicyInfo):
+    def __init__(self, path: Path, session: ort.InferenceSession, info: PolicyInfo, model_bytes: bytes | None = None):
         self.path = path
         self._session = session
         self.info = info
+        # The exact bytes onnxruntime was given (the flight log attaches these, never the file read again).
+        self.model_bytes = model_bytes
+        self.model_sha256 = None if model_bytes is None else hashlib.sha256(model_bytes).hexdigest()
         self._input = session.get_inputs()[0].name
         self._output = session.get_outputs()[0].name
 
@@ -104,7 +108,7 @@ class PolicyModel:
             raise PolicyLoadError(path, "obs_dim", f"the graph's input is {[i.shape for i in inputs]}")
         if len(outputs) != 1 or list(outputs[0].shape)[-1] != info.act_dim:
             raise PolicyLoadError(path, "act_dim", f"the graph's output is {[o.shape for o in outputs]}")
-        return cls(path, session, info)
+        return cls(path, session, info, model_bytes)
 
     def act(self, obs: np.ndarray) -> np.ndarray:
         """The action (3,) float32 in [-1, 1] for one observation (obs_dim,) float32.

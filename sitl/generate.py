@@ -29,9 +29,15 @@ goal have at least 0.8 m of clearance), a candidate obstacle that breaks this is
 accepted only if a disc of `GAP_M` = 1.0 m diameter can travel, in the top view, from the start to the
 goal inside the band (forest) or corridor (mixed), i.e. the obstacles leave a gap at least 1.0 m wide
 across every cross-section of the way. This is checked on a 5 cm grid (cells whose centres are at least
-0.5 m from every obstacle, flood-filled from the start), so a gap within a few centimetres of 1.0 m may
+0.5 m from every obstacle, connected from the start in one pass), so a gap within a few centimetres of 1.0 m may
 be judged closed. A world that fails is discarded and the next one is drawn from the same seeded
 generator, up to `MAX_TRIES` times; then it is a ValueError (lower the density).
+
+Bounds (a spec is input: no value makes a draw run for more than about a second): each key's range (see
+KINDS: width and lateral at most 20 m, length at most 500 m), at most 1,000 obstacles, and the way's
+length x width at most `MAX_AREA_M2` = 5,000 m^2 (forest: length x width, refused before the first
+draw; mixed: length x width before the first draw, then the drawn spline's length x width, at each draw
+before the gap check). A refusal is a one-line ValueError that names the bound.
 """
 
 from __future__ import annotations
@@ -56,6 +62,10 @@ KEEPOUT_M = 1.0  # no obstacle surface within this horizontal distance of the st
 GAP_M = 1.0  # the narrowest way through that a world must leave
 GRID_M = 0.05  # resolution of the gap check
 MAX_TRIES = 200
+# The gap check's work per draw grows as the way's length x the width^2 (a disc of the width's cells for
+# every 0.1 m of the way), its grid as length x width: at most MAX_AREA_M2 (path length x width, m^2) and
+# a width of at most 20 m keep one draw near a second (250 m x 20 m: about 1 s on a shared core here).
+MAX_AREA_M2 = 5_000.0
 DECIMALS = 4  # generated numbers are rounded to 0.1 mm, so that the YAML text is exact
 
 
@@ -74,18 +84,18 @@ class Param:
 
 KINDS: dict[str, dict[str, Param]] = {
     "forest": {
-        "density": Param(float, 4.0, 0.0, False, "cylinders per 100 m^2 of the band", 50.0),
+        "density": Param(float, 4.0, 0.0, False, "cylinders per 100 m^2 of the band", 1000.0),
         "length": Param(float, 20.0, 2.0 * KEEPOUT_M + 1.0, False, "reference length, m", 500.0),
         "radius": Param(float, 0.3, 0.0, True, "cylinder radius, m", 5.0),
-        "width": Param(float, 8.0, GAP_M + 1.0, False, "band width across the reference, m", 100.0),
+        "width": Param(float, 8.0, GAP_M + 1.0, False, "band width across the reference, m", 20.0),
         "seed": Param(int, 0, 0, False, "seed of the generator", 2**32 - 1),
     },
     "mixed": {
-        "density": Param(float, 3.0, 0.0, False, "obstacles per 100 m^2 of the corridor", 50.0),
+        "density": Param(float, 3.0, 0.0, False, "obstacles per 100 m^2 of the corridor", 1000.0),
         "length": Param(float, 20.0, 2.0 * KEEPOUT_M + 1.0, False, "start-to-goal distance northwards, m", 500.0),
         "waypoints": Param(int, 3, 0, False, "random interior waypoints of the spline", 50),
-        "lateral": Param(float, 3.0, 0.0, False, "largest east offset of a waypoint, m", 100.0),
-        "width": Param(float, 8.0, GAP_M + 1.0, False, "corridor width around the path, m", 100.0),
+        "lateral": Param(float, 3.0, 0.0, False, "largest east offset of a waypoint, m", 20.0),
+        "width": Param(float, 8.0, GAP_M + 1.0, False, "corridor width around the path, m", 20.0),
         "size_min": Param(float, 0.3, 0.0, True, "smallest box side / cylinder diameter, m", 10.0),
         "size_max": Param(float, 1.5, 0.0, True, "largest box side / cylinder diameter, m", 10.0),
         "seed": Param(int, 0, 0, False, "seed of the generator", 2**32 - 1),
@@ -166,6 +176,14 @@ def _convert(kind: str, key: str, value: Any, p: Param) -> float | int:
     return number
 
 
+def _check_area(kind: str, path_length_m: float, width_m: float, what: str) -> None:
+    if path_length_m * width_m > MAX_AREA_M2:
+        raise ValueError(
+            f"{kind}: {what} ({path_length_m:.6g} m) x width ({width_m:g} m) is {path_length_m * width_m:,.0f} m^2; "
+            f"at most {MAX_AREA_M2:,.0f} m^2 (the gap check's 5 cm grid): lower the length or the width"
+        )
+
+
 def _check_count(count: int) -> None:
     from flight.mission import MAX_OBSTACLES
 
@@ -189,6 +207,7 @@ def generate(kind: str, params: Mapping[str, Any] | None = None) -> Mission:
     """The mission of generator `kind` with `params` (missing keys take their defaults)."""
     full = validate_params(kind, params or {})
     spec = format_spec(kind, full)
+    _check_area(kind, float(full["length"]), float(full["width"]), "length")  # mixed: the path, checked per draw
     rng = np.random.default_rng(int(full["seed"]))
     build = _forest if kind == "forest" else _mixed
     for _ in range(MAX_TRIES):
@@ -232,6 +251,7 @@ def _mixed(rng: np.random.Generator, p: Mapping[str, Any]) -> tuple | None:
     points = np.round(np.stack([north, east, np.full(n + 2, ALTITUDE_Z_M)], axis=1), DECIMALS)
     reference = Reference(points, "spline", SPEED_MPS)
     path = reference.sample(step_m=0.25)[:, :2]  # chords within 5 mm of the curve for radii over 2 m
+    _check_area("mixed", reference.length_m, width, "the drawn path's length")
     ends = points[[0, -1], :2]
     band = _Band(path, width)
     count = round(float(p["density"]) * reference.length_m * width / 100.0)
@@ -375,29 +395,79 @@ def _has_passage(obstacles: list, band: _Band, ends: np.ndarray, gap_m: float = 
     north = lo[0] + GRID_M * np.arange(shape[0])
     east = lo[1] + GRID_M * np.arange(shape[1])
     for obstacle in obstacles:
-        idx = np.flatnonzero(free)
-        if not len(idx):
-            break
-        cells = np.stack([north[idx // shape[1]], east[idx % shape[1]]], axis=1)
-        free.flat[idx] = _surface_distance(obstacle, cells) >= gap_m / 2.0
+        window = _window(obstacle, lo, shape, gap_m / 2.0)
+        sub = free[window]  # a view: only cells near the obstacle can be closed by it
+        ii, jj = np.nonzero(sub)
+        if len(ii):
+            cells = np.stack([north[window[0]][ii], east[window[1]][jj]], axis=1)
+            sub[ii, jj] = _surface_distance(obstacle, cells) >= gap_m / 2.0
     cells = [tuple(np.round((end - lo) / GRID_M).astype(int)) for end in ends]  # the nearest cells
     (i0, j0), (i1, j1) = cells
     if not (free[i0, j0] and free[i1, j1]):
         return False
-    reached = np.zeros_like(free)
-    reached[i0, j0] = True
-    while True:  # flood fill, 4-connected, one ring per pass
-        grown = reached.copy()
-        grown[1:, :] |= reached[:-1, :]
-        grown[:-1, :] |= reached[1:, :]
-        grown[:, 1:] |= reached[:, :-1]
-        grown[:, :-1] |= reached[:, 1:]
-        grown &= free
-        if grown[i1, j1]:
+    return _connected(free, (i0, j0), (i1, j1))
+
+
+def _window(obstacle: Obstacle | dict, lo: np.ndarray, shape: tuple[int, int], clearance_m: float) -> tuple:
+    """Slices of the grid holding every cell whose centre is within clearance_m of the obstacle's outline
+    (with 0.1 m to spare, far more than any rounding); the whole grid for a kind of unknown extent."""
+    spec = obstacle if isinstance(obstacle, dict) else obstacle.model_dump()
+    if spec["kind"] == "cylinder":
+        extent = float(spec["radius_m"])
+    elif spec["kind"] == "box":
+        extent = math.hypot(float(spec["size"][0]), float(spec["size"][1])) / 2.0
+    else:
+        return (slice(None), slice(None))  # _surface_distance says what it does not know
+    reach = extent + clearance_m + 2.0 * GRID_M
+    c = np.asarray(spec["center"][:2], dtype=float)
+    first = np.floor((c - reach - lo) / GRID_M).astype(int)
+    last = np.ceil((c + reach - lo) / GRID_M).astype(int) + 1
+    return tuple(
+        slice(min(max(int(a), 0), n), min(max(int(b), 0), n)) for a, b, n in zip(first, last, shape, strict=True)
+    )
+
+
+def _connected(free: np.ndarray, start: tuple[int, int], goal: tuple[int, int]) -> bool:
+    """Whether free cells connect start to goal, 4-connected (both free), in one pass: the free cells of
+    each row are cut into runs, a run touches the runs of the next row that share a column with it, and a
+    breadth-first search goes over the runs (a few per row, not one per cell)."""
+    from collections import deque
+
+    rows, cols = free.shape
+    step = np.diff(free.astype(np.int8), axis=1, prepend=np.int8(0), append=np.int8(0))
+    run_row, run_start = np.nonzero(step == 1)  # row-major: the runs in order, row by row
+    _, run_end = np.nonzero(step == -1)  # exclusive
+    stride = cols + 2
+    start_key = run_row * stride + run_start
+    end_key = run_row * stride + run_end
+    # The runs of the row above that run k overlaps: [above_first[k], above_last[k]) in run order.
+    above_first = np.searchsorted(end_key, (run_row - 1) * stride + run_start, side="right")
+    above_last = np.searchsorted(start_key, (run_row - 1) * stride + run_end, side="left")
+    count = np.maximum(above_last - above_first, 0)
+    lower = np.repeat(np.arange(len(run_row)), count)
+    upper = np.repeat(above_first, count) + (np.arange(int(count.sum())) - np.repeat(np.cumsum(count) - count, count))
+    a = np.concatenate([lower, upper])
+    b = np.concatenate([upper, lower])
+    order = np.argsort(a, kind="stable")
+    neighbours = b[order].tolist()
+    bounds = np.searchsorted(a[order], np.arange(len(run_row) + 1)).tolist()
+
+    def run_of(cell: tuple[int, int]) -> int:
+        return int(np.searchsorted(start_key, cell[0] * stride + cell[1], side="right")) - 1
+
+    source, target = run_of(start), run_of(goal)
+    seen = bytearray(len(run_row))
+    seen[source] = 1
+    queue = deque([source])
+    while queue:
+        k = queue.popleft()
+        if k == target:
             return True
-        if np.array_equal(grown, reached):
-            return False
-        reached = grown
+        for m in neighbours[bounds[k] : bounds[k + 1]]:
+            if not seen[m]:
+                seen[m] = 1
+                queue.append(m)
+    return False
 
 
 def _densify(path: np.ndarray, step_m: float) -> np.ndarray:

@@ -556,7 +556,12 @@ def test_every_shipped_mission_still_loads_and_flies_the_same_limits():
     "spec, message",
     [
         ("forest:length=1e6", "<= 500"),
-        ("forest:length=500,density=50,width=100", "at most 1,000"),
+        ("forest:length=500,density=50,width=20", "at most 5,000 m^2"),
+        ("forest:length=200,density=50,width=20", "at most 1,000"),
+        ("forest:length=500,width=100,density=0.1", "<= 20"),  # the red team's: a 20M-cell grid
+        ("mixed:length=500,width=100,lateral=100,density=0.25,waypoints=50", "<= 20"),
+        ("mixed:length=500,width=20,lateral=20,density=0.25,waypoints=50", "at most 5,000 m^2"),
+        ("mixed:length=240,width=20,lateral=20,density=0.25,waypoints=50", "the drawn path's length"),
         ("mixed:waypoints=100000", "<= 50"),
         ("forest:seed=99999999999999", "<= 4.29497e+09"),
     ],
@@ -568,3 +573,111 @@ def test_generator_specs_are_bounded_and_refused_in_one_line(spec, message):
     with pytest.raises(BenchInputError, match=re.escape(message)) as info:
         generated_missions(spec)
     assert "\n" not in str(info.value) and len(str(info.value)) <= 500
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        "forest:length=250,width=20,density=0.1",
+        "forest:length=500,width=10,density=0.2",
+        "mixed:length=100,width=20,lateral=20,density=0.25,waypoints=10",
+    ],
+)
+def test_generator_specs_at_the_bounds_draw_within_seconds(spec):
+    """At the bounds one draw takes about a second (the gap check's grid: 2M cells of 5 cm)."""
+    import time
+
+    from sitl.generate import generate_mission
+
+    t0 = time.perf_counter()
+    mission = generate_mission(spec)
+    assert mission.obstacles and time.perf_counter() - t0 < 20.0  # generous: two shared cores
+
+
+# ---------------------------------------------------------------------------------------------------
+# Mesh headers: Open3D sizes its arrays from a PLY's (or STL's) counts, so they are checked first
+
+MESH_PROBE_LIMIT_BYTES = 2 << 30  # RLIMIT_AS of the probe: the 2e8-vertex PLY made Open3D take 4.7 GB
+
+
+def _ply(count: int, fmt: str = "binary_little_endian") -> bytes:
+    return (
+        f"ply\nformat {fmt} 1.0\ncomment 238 bytes or so\nelement vertex {count}\nproperty float x\n"
+        "property float y\nproperty float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+    ).encode()
+
+
+MESH_HEADERS = {
+    "ply_2e8_vertices": ("v.ply", _ply(200_000_000), "says it has 200,000,000 vertex, 1 face"),
+    "ply_2e9_vertices": ("v.ply", _ply(2_000_000_000), "says it has 2,000,000,000 vertex"),
+    "ply_ascii_2e9": ("v.ply", _ply(2_000_000_000, "ascii"), "2 a value as text"),
+    "ply_big_endian": ("v.ply", _ply(10**12, "binary_big_endian"), "1,000,000,000,000 vertex"),
+    "ply_no_end_header": ("v.ply", b"ply\nformat ascii 1.0\nelement vertex 2000000000\n", "no end_header"),
+    "ply_unknown_type": ("v.ply", _ply(3).replace(b"float x", b"float128 x"), "not a usable PLY"),
+    "stl_count_beyond_the_file": ("v.stl", bytes(80) + (400_000_000).to_bytes(4, "little") + bytes(50), "bytes hold 1"),
+}
+
+
+@pytest.mark.parametrize("name", list(MESH_HEADERS))
+def test_a_mesh_header_that_announces_more_than_the_file_holds_is_refused_cheaply(name, tmp_path):
+    """In a process that cannot map 2 GiB: refused with MissionError in well under a second, never a
+    MemoryError or a kill."""
+    file, data, words = MESH_HEADERS[name]
+    (tmp_path / file).write_bytes(data)
+    mission = _write(tmp_path, "m", mission_text(f"[{{kind: mesh, file: {file}, center: [5, 3, -2]}}]").encode())
+    probe = (
+        "import resource, sys, time\n"
+        f"resource.setrlimit(resource.RLIMIT_AS, ({MESH_PROBE_LIMIT_BYTES}, {MESH_PROBE_LIMIT_BYTES}))\n"
+        "from flight.mission import MissionError, load_mission\n"
+        "t0 = time.perf_counter()\n"
+        "try:\n"
+        "    load_mission(sys.argv[1])\n"
+        "except MissionError as exc:\n"
+        "    print(f'{time.perf_counter() - t0:.3f}', exc)\n"
+        "    raise SystemExit(3)\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", probe, str(mission)], capture_output=True, text=True, cwd=REPO, timeout=60
+    )
+    assert result.returncode == 3, result.stderr[-2000:]
+    seconds, message = result.stdout.strip().split(" ", 1)
+    assert words in message and float(seconds) < 0.5, result.stdout
+    assert_one_bounded_line(message)
+
+
+def test_meshes_whose_headers_fit_still_load(tmp_path):
+    box = o3d.geometry.TriangleMesh.create_box()
+    box.compute_triangle_normals()
+    for file, ascii_ in [("b.ply", True), ("c.ply", False), ("d.stl", False), ("e.obj", True)]:
+        o3d.io.write_triangle_mesh(str(tmp_path / file), box, write_ascii=ascii_)
+        assert mission_module.check_mesh_file(tmp_path / file)[1] == 12
+    text = (
+        b"solid x\n" + b"facet normal 0 0 1\nouter loop\nvertex 0 0 0\nvertex 1 0 0\nvertex 0 1 0\nendloop\nendfacet\n"
+    )
+    (tmp_path / "f.stl").write_bytes(text + b"endsolid x\n")  # ASCII STL: no count to check
+    assert mission_module.check_mesh_file(tmp_path / "f.stl")[1] == 1
+
+
+def test_mesh_triangles_must_name_vertices_the_file_has(tmp_path):
+    (tmp_path / "t.ply").write_bytes(
+        b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+        b"element face 1\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 0 0\n0 1 0\n3 0 1 7\n"
+    )
+    with pytest.raises(ValueError, match="vertex indices beyond its 3 vertices"):
+        mission_module.check_mesh_file(tmp_path / "t.ply")
+
+
+def test_a_config_the_group_or_others_can_write_is_refused(tmp_path):
+    path = _write(tmp_path, "companion", b"connect_timeout_s: 5\n")
+    os.chmod(path, 0o664)
+    result = run(sys.executable, "flight/main.py", "--config", str(path), "--insecure-cloud", "--log", str(tmp_path))
+    assert_refused(result, "chmod go-w")
+    assert result.stderr.startswith("flight: error: " + str(path))
+
+
+def test_an_obj_with_more_faces_than_the_triangle_cap_is_refused_before_open3d(tmp_path, monkeypatch):
+    monkeypatch.setattr(mission_module, "MAX_WORLD_TRIANGLES", 10)
+    (tmp_path / "f.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n" + "f 1 2 3\n" * 11)
+    monkeypatch.setattr(o3d.io, "read_triangle_mesh", lambda *a: pytest.fail("Open3D was called"))
+    with pytest.raises(ValueError, match="has 11 faces; at most 10 triangles"):
+        mission_module.check_mesh_file(tmp_path / "f.obj")

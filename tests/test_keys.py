@@ -146,3 +146,64 @@ def test_signing_over_a_serial_port_is_refused(tmp_path):
     )
     with pytest.raises(ConfigError, match="UDP only"):
         resolve_settings(args)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Who owns a key, who can write a config (as ssh insists: the effective user's or root's, not writable)
+
+OTHER_UID = 65534  # nobody
+
+
+def _owned_by_another_user(path):
+    if os.geteuid() != 0:
+        pytest.skip("only root can give a file away")
+    os.chown(path, OTHER_UID, -1)
+    return path
+
+
+def test_a_key_file_owned_by_another_user_is_refused(tmp_path):
+    path = _owned_by_another_user(write_key_file(tmp_path / "k", KEY))
+    with pytest.raises(KeyFileError, match=f"owned by uid {OTHER_UID}") as info:
+        load_key_file(path)
+    assert KEY.hex() not in str(info.value) and "\n" not in str(info.value)
+    os.chown(path, os.geteuid(), -1)
+    assert load_key_file(path) == KEY
+
+
+def test_a_config_with_an_inline_key_owned_by_another_user_is_refused(tmp_path):
+    from flight.main import build_parser, resolve_settings
+
+    config = tmp_path / "companion.yaml"
+    config.write_text(f"mission: {REPO / 'missions' / 'five_obstacles.yaml'}\ncloud_key: {KEY.hex()}\n")
+    os.chmod(config, 0o600)
+    _owned_by_another_user(config)
+    with pytest.raises(KeyFileError, match=f"owned by uid {OTHER_UID}") as info:
+        resolve_settings(build_parser().parse_args(["--config", str(config)]))
+    assert KEY.hex() not in str(info.value)
+
+
+@pytest.mark.parametrize("mode", [0o620, 0o602, 0o666])
+def test_a_config_the_group_or_others_can_write_is_refused_with_exit_2(tmp_path, mode):
+    config = tmp_path / "companion.yaml"
+    config.write_text(f"mission: {REPO / 'missions' / 'five_obstacles.yaml'}\n")
+    os.chmod(config, mode)
+    result = subprocess.run(
+        [sys.executable, str(REPO / "flight" / "main.py"), "--config", str(config), "--insecure-cloud"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 2, result.stderr
+    assert "chmod go-w" in result.stderr and "writable by the group or others" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+
+
+def test_a_config_only_its_owner_can_write_is_read(tmp_path):
+    from flight.main import build_parser, resolve_settings
+
+    config = tmp_path / "companion.yaml"
+    config.write_text(f"mission: {REPO / 'missions' / 'five_obstacles.yaml'}\n")
+    for mode in (0o644, 0o600, 0o444):
+        os.chmod(config, mode)
+        settings = resolve_settings(build_parser().parse_args(["--config", str(config), "--insecure-cloud"]))
+        assert settings.mission == REPO / "missions" / "five_obstacles.yaml"

@@ -72,7 +72,7 @@ def write_flight(folder: Path) -> Path:
         "models": {"trt": str(models / "trt.onnx"), "cva": str(models / "cva.onnx")},
         "brain_config": dataclasses.asdict(config),
     }
-    log = FlightLog.open(folder / "run", meta, mission)
+    log = FlightLog.open(folder / "run", meta, mission, brain=brain)
     rng = np.random.default_rng(7)
     position, velocity = np.array(mission.start_ned, dtype=float), np.zeros(3)
     cloud = None
@@ -448,13 +448,14 @@ def test_a_mission_with_control_characters_is_refused(tmp_path, good):
     [
         ("{not json", "not valid JSON"),
         ("[1, 2, 3]", "not an object"),
-        ('{"brain_config": ' + "[" * 5000 + "]" * 5000 + "}", "nested"),
+        ('{"brain_config": ' + "[" * 3000 + "]" * 3000 + "}", "nested"),  # past json's recursion limit
         ('{"brain_config": ' + "[" * 100 + "]" * 100 + "}", "nested"),
+        ('{"brain_config": ' + "[" * 5000 + "]" * 5000 + "}", "objects and arrays"),  # refused before decoding
         ('{"pad": "' + "x" * (5 << 20) + '"}', "over the cap"),
         ('{"brain_config": "fast"}', "brain_config"),
         ('{"brain_config": NaN}', "not valid JSON"),
     ],
-    ids=["not-json", "a-list", "deep", "nested-100", "huge", "wrong-type", "nan"],
+    ids=["not-json", "a-list", "deep", "nested-100", "many-containers", "huge", "wrong-type", "nan"],
 )
 def test_bad_meta_json_is_refused(tmp_path, good, meta_json, words):
     path = crafted_log(tmp_path / "meta.mcap", {"meta_json": meta_json}, good=good)
