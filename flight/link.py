@@ -228,6 +228,8 @@ class Link:
             await self._mavsdk.add_any_connection(mavsdk_url)
         except MavsdkConnectionError as exc:
             raise LinkAddressError(f"cannot open MAVLink address {url}: {exc}") from exc
+        if self.gate is not None:
+            self.gate.mavsdk_opened()
         system = await self._first_autopilot(timeout_s)
         if system is None:
             raise LinkError(

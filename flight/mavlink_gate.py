@@ -47,6 +47,7 @@ import os
 import selectors
 import socket
 import struct
+import termios
 import threading
 import time
 import tty
@@ -343,6 +344,17 @@ class MavlinkGate:
             raise GateError(
                 f"cannot open MAVLink address {self.url.mode}://{self.url.host}:{self.url.port}: {exc}"
             ) from exc
+
+    def mavsdk_opened(self) -> None:
+        """Call once MAVSDK has opened the channel: MAVSDK 4.1 sets VMIN = 0 on a serial port, and on a
+        pseudo-terminal its reader then spins on empty reads (a whole core, measured); VMIN = 1 makes it wait
+        for a byte, as it does on a UART. The terminal's settings are the device's, so the gate's end of
+        the slave sets them for MAVSDK's."""
+        if self._slave is None:
+            return
+        attrs = termios.tcgetattr(self._slave)
+        attrs[6][termios.VMIN], attrs[6][termios.VTIME] = 1, 0
+        termios.tcsetattr(self._slave, termios.TCSANOW, attrs)
 
     @property
     def mavsdk_url(self) -> str:

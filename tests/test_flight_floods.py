@@ -136,7 +136,8 @@ def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path
         f"{gate['foreign_datagrams']} foreign datagrams read "
         f"({gate['foreign_heartbeats']} heartbeats), {gate['to_mavsdk']} frames to MAVSDK. Cloud: "
         f"{clouds['unauthenticated']} unauthenticated, {clouds['wrong_version']} wrong version, "
-        f"{clouds['wrong_sender']} wrong sender, {clouds['scans_completed']} scans completed. Loop during the "
+        f"{clouds['wrong_sender']} wrong sender, {clouds['stale_replays']} stale replays, "
+        f"{clouds['scans_completed']} scans completed. Loop during the "
         f"flood: {len(during)} ticks, {sum(t['timing']['skipped'] for t in during)} skipped, lateness p50 "
         f"{lateness[len(lateness) // 2]:.1f} ms max {lateness[-1]:.1f} ms, longest period {max(periods):.1f} ms"
     )
@@ -153,8 +154,12 @@ def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path
     assert gate["foreign_datagrams"] <= min(sent["mavlink"], gate_rate * (sent["seconds"] + 1.0))
     assert gate["unsigned"] == gate["bad_signature"] == gate["replayed"] == gate["wrong_system"] == 0
     assert gate["to_mavsdk"] > 1_000
-    assert clouds["unauthenticated"] > 1_000 and clouds["wrong_version"] > 100 and clouds["wrong_sender"] > 100
-    cloud_refused = clouds["unauthenticated"] + clouds["wrong_version"] + clouds["wrong_sender"]
+    # The authentic datagrams it sends are an old scan's (capture time 1 s): from another address they are
+    # stale replays (docs/cloud-stream.md: only a fresh datagram may pin or count as a rival sender).
+    assert clouds["unauthenticated"] > 1_000 and clouds["wrong_version"] > 100 and clouds["stale_replays"] > 100
+    cloud_refused = (
+        clouds["unauthenticated"] + clouds["wrong_version"] + clouds["wrong_sender"] + clouds["stale_replays"]
+    )
     assert cloud_refused <= min(sent["cloud"], OTHERS_READ_BUDGET / OTHERS_PAUSE_S * (sent["seconds"] + 1.0))
     assert clouds["repins"] == 0 and clouds["scans_completed"] > 100
     assert "POSCTL" not in {e["mode"] for e in events if e["event"] == "flight_mode"}

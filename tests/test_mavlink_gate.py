@@ -392,3 +392,36 @@ def test_a_flood_of_tiny_frames_from_another_process_does_not_delay_the_autopilo
     assert len(delays) == 40, f"{40 - len(delays)} heartbeats never reached MAVSDK"
     assert sorted(delays)[-2] < 0.1, sorted(delays)  # all but the worst within 100 ms on this slow machine
     assert gate.stats.foreign_datagrams <= 64 * (3.5 / 0.01) + 64  # the counting budget held
+
+
+def _thread_cpu_s() -> dict[str, float]:
+    ticks = os.sysconf("SC_CLK_TCK")
+    out = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        out[tid] = (int(fields[11]) + int(fields[12])) / ticks
+    return out
+
+
+async def test_mavsdk_waits_on_its_channel_instead_of_spinning(cleanup):
+    """MAVSDK 4.1 opens a serial port with VMIN = 0, and on the gate's pseudo-terminal its reader then spun
+    on empty reads, a whole core; the gate sets VMIN = 1 once MAVSDK has opened it. Over 2 s of a connected
+    link, no thread of MAVSDK's (native threads: not Python's) takes more than a fraction of a core."""
+    sitl = start_sitl(mavlink_key=KEY)
+    cleanup.append(sitl)
+    link = await _link_to(sitl.mavlink_port, signing_key=KEY)
+    try:
+        await asyncio.sleep(0.5)
+        python_threads = {str(t.native_id) for t in threading.enumerate()}
+        before = _thread_cpu_s()
+        await asyncio.sleep(2.0)
+        after = _thread_cpu_s()
+        native = {t: (after[t] - before.get(t, 0.0)) / 2.0 for t in after if t not in python_threads}
+        assert max(native.values()) < 0.3, native
+        assert link.telemetry.flight_mode is not None and link.gate.stats.to_mavsdk > 50
+    finally:
+        await link.close()
