@@ -84,6 +84,12 @@ def test_forged_clouds_and_heartbeats_leave_the_flight_unchanged(tmp_path, clean
     # Every forgery was refused and counted; the real streams went through.
     final = next(e for e in events if e["event"] == "exit")
     gate, clouds = final["mavlink_gate"], final["cloud_stats"]
+    print(
+        f"forger: {sent['heartbeats']} heartbeats, {sent['cloud_datagrams']} cloud datagrams. Gate: "
+        f"{gate['foreign_heartbeats']} foreign heartbeats refused, {gate['to_mavsdk']} autopilot frames passed, "
+        f"pinned {gate['pinned']}. Cloud: {clouds['unauthenticated']} unauthenticated, {clouds['wrong_version']} "
+        f"wrong version, {clouds['scans_completed']} real scans completed"
+    )
     assert sent["heartbeats"] > 500 and sent["cloud_datagrams"] > 1000
     assert gate["foreign_heartbeats"] == gate["foreign_datagrams"] >= sent["heartbeats"] * 0.9  # all after the pin
     assert gate["pinned"] == "{}:{}".format(*sitl.sim.mav_link.local_address)
