@@ -49,6 +49,11 @@ def check_private(path: Path, what: str) -> None:
         st = os.stat(path)
     except OSError as exc:
         raise KeyFileError(f"{path}: cannot read the {what}: {exc.strerror}") from None
+    _check_secret_file(st, path, what)
+
+
+def _check_secret_file(st: os.stat_result, path: Path, what: str) -> None:
+    """A regular file, readable by its owner only, owned by this user or root (check_private's rules)."""
     if not stat.S_ISREG(st.st_mode):
         raise KeyFileError(f"{path}: the {what} is not a regular file")
     if st.st_mode & 0o077:
@@ -95,15 +100,7 @@ def load_key_file(path: str | Path) -> bytes:
     except OSError as exc:
         raise KeyFileError(f"{path}: cannot read the key file: {exc.strerror}") from None
     try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise KeyFileError(f"{path}: the key file is not a regular file")
-        if st.st_mode & 0o077:
-            raise KeyFileError(
-                f"{path}: the key file holds a key and is readable by others (mode {stat.S_IMODE(st.st_mode):03o}); "
-                f"chmod 600 {path}"
-            )
-        _check_owner(st, path, "key file")
+        _check_secret_file(os.fstat(fd), path, "key file")
         raw = os.read(fd, MAX_KEY_FILE_BYTES + 1)
     except OSError as exc:
         raise KeyFileError(f"{path}: cannot read the key file: {exc.strerror}") from None

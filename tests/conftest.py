@@ -37,3 +37,13 @@ def mission_text(
         "goal_radius_m: 0.3\ntimeout_s: 120\n"
         f"obstacles: {obstacles}\n{extra}"
     )
+
+
+@pytest.fixture
+def cleanup():
+    """Things a test started (a SITL, a flight process, a socket, a gate): closed or stopped afterwards, the
+    last first, whatever the test's outcome."""
+    things: list = []
+    yield things
+    for thing in reversed(things):
+        (thing.close if hasattr(thing, "close") else thing.stop)()

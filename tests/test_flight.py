@@ -138,14 +138,6 @@ class FlightProcess:
             self._out.close()
 
 
-@pytest.fixture
-def cleanup():
-    things: list = []
-    yield things
-    for thing in reversed(things):
-        (thing.close if hasattr(thing, "close") else thing.stop)()
-
-
 def sitl_kinds(sitl) -> list[str]:
     return [e.kind for e in sitl.sim.px4.events]
 

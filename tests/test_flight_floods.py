@@ -29,7 +29,7 @@ from flight.mavlink_gate import FOREIGN_READ_BUDGET, READ_PAUSE_S
 from flight.mission import load_mission
 from tests.conftest import MISSIONS_DIR, REPO
 from tests.sitl_support.harness import CLOUD_KEY, start_sitl
-from tests.test_flight import FlightProcess, cleanup, read_events  # noqa: F401  (cleanup: a fixture)
+from tests.test_flight import FlightProcess, read_events
 
 MISSION = "five_obstacles"
 FLOOD_S = 4.0
@@ -56,7 +56,7 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path, cleanup):  # noqa: F811
+def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path, cleanup):
     mavlink_key = new_key()
     mavlink_key_file = write_key_file(tmp_path / "mavlink.key", mavlink_key)
     sitl = start_sitl(MISSION, "simple", mavlink_key=mavlink_key)

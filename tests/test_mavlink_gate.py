@@ -54,14 +54,6 @@ def _pymavlink_parser(key: bytes | None) -> mavlink.MAVLink:
     return mav
 
 
-@pytest.fixture
-def cleanup():
-    things: list = []
-    yield things
-    for thing in reversed(things):
-        (thing.close if hasattr(thing, "close") else thing.stop)()
-
-
 # ---------------------------------------------------------------------------------------------------
 # Signing, against pymavlink
 

@@ -22,12 +22,12 @@ from flight.keys import new_key, write_key_file
 from flight.mission import load_mission
 from tests.conftest import MISSIONS_DIR, REPO
 from tests.sitl_support.harness import start_sitl
-from tests.test_flight import FlightProcess, cleanup, read_events  # noqa: F401  (cleanup: a fixture)
+from tests.test_flight import FlightProcess, read_events
 
 MISSION = "five_obstacles"
 
 
-def test_forged_clouds_and_heartbeats_leave_the_flight_unchanged(tmp_path, cleanup):  # noqa: F811
+def test_forged_clouds_and_heartbeats_leave_the_flight_unchanged(tmp_path, cleanup):
     # A signing key for MAVLink; the cloud stream is signed with the harness's key (CLOUD_KEY), which
     # FlightProcess hands to the flight process.
     mavlink_key = new_key()

@@ -27,29 +27,16 @@ import struct
 import time
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
 
 from flight.cloud_wire import encode_scan
 from perception.cloud import Cloud
+from tests.sitl_support.forger import forged_heartbeat
 
-POSCTL_CUSTOM_MODE = 3 << 16
 BATCH = 32
 
 
 def heartbeat(system: int, key: bytes | None = None) -> bytes:
-    mav = mavlink.MAVLink(None, srcSystem=system, srcComponent=1)
-    if key is not None:
-        mav.signing.secret_key, mav.signing.sign_outgoing = key, True
-        mav.signing.timestamp = int((time.time() - 1420070400) * 100_000)
-    msg = mavlink.MAVLink_heartbeat_message(
-        mavlink.MAV_TYPE_QUADROTOR,
-        mavlink.MAV_AUTOPILOT_PX4,
-        mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED,
-        POSCTL_CUSTOM_MODE,
-        mavlink.MAV_STATE_ACTIVE,
-        3,
-    )
-    return msg.pack(mav)
+    return forged_heartbeat(system, key)
 
 
 def mavlink_payloads(rng: np.random.Generator) -> list[bytes]:
