@@ -128,6 +128,18 @@ def write_key_file(path: str | Path, key: bytes) -> Path:
     return path
 
 
+def redacted(config) -> dict:
+    """A dataclass as a dict for a log (dataclasses.asdict), every key in it (a field named *_key) replaced by
+    its fingerprint (`describe`), never the key: the flight process's settings, the SITL's configuration."""
+    import dataclasses
+
+    out = dataclasses.asdict(config)
+    for name in out:
+        if name.endswith("_key"):
+            out[name] = describe(out[name])
+    return out
+
+
 def describe(key: bytes | None) -> str:
     """A key's fingerprint for logs and messages (the first 8 hex characters of its SHA-256), never the key."""
     if key is None:

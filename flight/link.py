@@ -230,7 +230,7 @@ class Link:
             raise LinkAddressError(f"cannot open MAVLink address {url}: {exc}") from exc
         if self.gate is not None:
             self.gate.mavsdk_opened()
-        system = await self._first_autopilot(timeout_s)
+        system = await self._mavsdk.first_autopilot(timeout_s=timeout_s)  # through the gate: the pinned one only
         if system is None:
             raise LinkError(
                 f"no autopilot (system {self.system_id}, component {self.component_id}) heard on {url} "
@@ -242,10 +242,6 @@ class Link:
         self.telemetry.connected = True
         self.telemetry.received_at_s = time.monotonic()
         self._start_telemetry(system)
-
-    async def _first_autopilot(self, timeout_s: float):
-        """MAVSDK's first autopilot: through the gate, the only system MAVSDK can hear is the pinned one."""
-        return await self._mavsdk.first_autopilot(timeout_s=timeout_s)
 
     def _gate_note(self) -> str:
         if self.gate is None:

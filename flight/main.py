@@ -66,7 +66,6 @@ import dataclasses  # noqa: E402
 import math  # noqa: E402
 import platform  # noqa: E402
 import signal  # noqa: E402
-import socket  # noqa: E402
 from collections.abc import Callable  # noqa: E402
 from datetime import datetime  # noqa: E402
 from typing import Annotated, Any  # noqa: E402
@@ -271,39 +270,40 @@ def resolve_settings(args: argparse.Namespace) -> FlightSettings:
     )
 
 
-def _endpoint(text: str | None, mavlink: str) -> tuple[str, int] | None:
-    """`autopilot_endpoint: HOST:PORT` (an IPv4 address and a port), for a udpin MAVLink address only."""
-    if text is None:
-        return None
-    host, colon, port = text.rpartition(":")
-    try:
-        socket.inet_aton(host)
-        if not colon or not port.isdigit() or not 0 < int(port) < 65536:
-            raise ValueError
-    except (OSError, ValueError):
-        raise ConfigError(f"autopilot_endpoint: expected IPV4:PORT, e.g. 10.41.10.1:14580, got {text[:60]!r}") from None
-    if not mavlink.startswith("udpin://"):
-        raise ConfigError("autopilot_endpoint: only for a udpin:// MAVLink address (udpout names its autopilot)")
-    return host, int(port)
-
-
-def _cloud_sender(text: str | None) -> tuple[str, int | None] | None:
-    """`cloud_sender: HOST:PORT` or `HOST` (an IPv4 address in dotted-quad form, as a socket gives it; any
-    port without one): the only address the cloud receiver pins (docs/cloud-stream.md)."""
-    if text is None:
-        return None
+def _ipv4_endpoint(text: str, name: str, example: str, port_required: bool) -> tuple[str, int | None]:
+    """`IPV4:PORT` (or `IPV4` alone when the port is not required: None, any port), strict: an address in
+    dotted-quad form, as a socket reports it ("127.1" or "010.0.0.1" would never match one). ConfigError."""
     import ipaddress
 
     host, colon, port = text.rpartition(":") if ":" in text else (text, "", "")
     try:
-        host = str(ipaddress.IPv4Address(host))  # strict: "127.1" or "010.0.0.1" would never match a socket's
-        if colon and not (port.isascii() and port.isdigit() and 0 < int(port) < 65536):
+        host = str(ipaddress.IPv4Address(host))
+        if (port_required and not colon) or (
+            colon and not (port.isascii() and port.isdigit() and 0 < int(port) < 65536)
+        ):
             raise ValueError
     except ValueError:
-        raise ConfigError(
-            f"cloud_sender: expected IPV4:PORT or IPV4, e.g. 10.41.10.2:7502 or 10.41.10.2, got {text[:60]!r}"
-        ) from None
+        raise ConfigError(f"{name}: expected {example}, got {text[:60]!r}") from None
     return host, int(port) if colon else None
+
+
+def _endpoint(text: str | None, mavlink: str) -> tuple[str, int] | None:
+    """`autopilot_endpoint: IPV4:PORT`, for a udpin MAVLink address only."""
+    if text is None:
+        return None
+    endpoint = _ipv4_endpoint(text, "autopilot_endpoint", "IPV4:PORT, e.g. 10.41.10.1:14580", port_required=True)
+    if not mavlink.startswith("udpin://"):
+        raise ConfigError("autopilot_endpoint: only for a udpin:// MAVLink address (udpout names its autopilot)")
+    return endpoint
+
+
+def _cloud_sender(text: str | None) -> tuple[str, int | None] | None:
+    """`cloud_sender: IPV4:PORT` or `IPV4` (any port): the only address the cloud receiver pins
+    (docs/cloud-stream.md)."""
+    if text is None:
+        return None
+    example = "IPV4:PORT or IPV4, e.g. 10.41.10.2:7502 or 10.41.10.2"
+    return _ipv4_endpoint(text, "cloud_sender", example, port_required=False)
 
 
 def _key(option_file: str | None, inline: str | None, config_file: Path | None, name: str, config) -> bytes | None:
@@ -797,16 +797,9 @@ def prepare(args: argparse.Namespace):
 
 def loggable_settings(settings: FlightSettings) -> dict:
     """The settings for the log: every key (a field named *_key) replaced by its fingerprint, never itself."""
-    from flight.keys import describe
+    from flight.keys import redacted
 
-    out = {}
-    for f in dataclasses.fields(settings):
-        value = getattr(settings, f.name)
-        if f.name.endswith("_key"):
-            out[f.name] = describe(value)
-        else:
-            out[f.name] = dataclasses.asdict(value) if dataclasses.is_dataclass(value) else value
-    return out
+    return redacted(settings)
 
 
 def warmed_agent(reference, models_dir, config=None):

@@ -17,14 +17,14 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from flight.cloud_wire import encode_scan
-from flight.keys import KEY_BYTES, describe, load_key_file
+from flight.keys import KEY_BYTES, load_key_file, redacted
 from flight.mission import Mission
 from flight.udp_url import parse_udp_url
 from sitl.link import LinkFaults, UdpEndpoint
@@ -189,7 +189,7 @@ class Simulator:
             meta = {
                 "mission": mission.name,
                 "mission_file": str(mission.base_dir),
-                "config": _loggable(config),
+                "config": redacted(config),  # a key only as its fingerprint
                 "home": {
                     "lat_deg": self.px4.home.lat_deg,
                     "lon_deg": self.px4.home.lon_deg,
@@ -374,16 +374,6 @@ class Simulator:
             self.truth = None
         self.mav_link.close()
         self.cloud_link.close()
-
-
-def _loggable(config: SitlConfig) -> dict:
-    """The configuration as the truth log records it: every key (a field named *_key) replaced by its
-    fingerprint (flight.keys.describe), never the key."""
-    out = asdict(config)
-    for name in out:
-        if name.endswith("_key"):
-            out[name] = describe(out[name])
-    return out
 
 
 def run_sitl(mission: Mission, config: SitlConfig) -> int:

@@ -20,16 +20,12 @@ import subprocess
 import sys
 import time
 
-import numpy as np
-
 from flight.cloud_rx import OTHERS_PAUSE_S, OTHERS_READ_BUDGET
 from flight.flightlog import read_ticks
-from flight.keys import new_key, write_key_file
 from flight.mavlink_gate import FOREIGN_READ_BUDGET, READ_PAUSE_S
-from flight.mission import load_mission
-from tests.conftest import MISSIONS_DIR, REPO
-from tests.sitl_support.harness import CLOUD_KEY, start_sitl
-from tests.test_flight import FlightProcess, read_events
+from tests.conftest import REPO
+from tests.sitl_support.harness import CLOUD_KEY
+from tests.test_security_flight import assert_flown_to_the_goal, start_signed_flight
 
 MISSION = "five_obstacles"
 FLOOD_S = 4.0
@@ -57,21 +53,7 @@ def cpu_seconds(pid: int) -> float:
 
 
 def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path, cleanup):
-    mavlink_key = new_key()
-    mavlink_key_file = write_key_file(tmp_path / "mavlink.key", mavlink_key)
-    sitl = start_sitl(MISSION, "simple", mavlink_key=mavlink_key)
-    cleanup.append(sitl)
-    mission_file = MISSIONS_DIR / f"{MISSION}.yaml"
-    flight = FlightProcess(
-        tmp_path,
-        sitl.mavlink_port,
-        sitl.cloud_port,
-        REPO / "policies" / "models",  # the shipped policies
-        "--mavlink-key-file",
-        str(mavlink_key_file),
-        mission=mission_file,
-    )
-    cleanup.append(flight)
+    sitl, flight, mission_file = start_signed_flight(tmp_path, cleanup, MISSION)
     flight.wait_phase("track", 60.0)
     cpu0, quiet_start = cpu_seconds(flight.proc.pid), time.monotonic()
     time.sleep(QUIET_S)  # the flight process's own CPU, tracking, before the flood
@@ -106,16 +88,7 @@ def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path
     rc = flight.wait(120.0)
     assert rc == 0, flight.output
 
-    # The goal reached, landed, no collision, no failsafe: PX4 saw OFFBOARD then LAND only.
-    mission = load_mission(mission_file)
-    events = read_events(flight.log_dir)
-    assert any(e["event"] == "phase" and e["phase"] == "hold_goal" for e in events)
-    px4 = sitl.sim.px4
-    assert np.linalg.norm(px4.state.position_ned[:2] - mission.goal_ned[:2]) < 2.5  # the landing spot's reach
-    assert not px4.crashed and px4.landed == px4.landed.ON_GROUND and not px4.armed
-    kinds = [e.kind for e in px4.events]
-    assert "failsafe" not in kinds and "crash" not in kinds
-    assert [e.text for e in px4.events if e.kind == "mode"] == ["OFFBOARD", "AUTO.LAND"]
+    events = assert_flown_to_the_goal(sitl, flight, mission_file)
     cuts = [e["reason"] for e in events if e["event"] == "setpoint_stream_cut"]
     assert cuts == ["landing"], cuts  # the landing's own cut only: no stall cut
     assert not any(e["event"] == "mavlink_gate_error" for e in events)

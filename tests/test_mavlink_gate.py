@@ -324,7 +324,9 @@ async def test_a_replayed_signed_heartbeat_never_wins_the_pin(cleanup):
     events = []
     link = Link(lambda name, **f: events.append((name, f)), signing_key=KEY)
     connecting = asyncio.ensure_future(link.connect(f"udpin://127.0.0.1:{port}", timeout_s=10.0))
-    await asyncio.sleep(0.5)  # the replayer is heard and challenged first
+    deadline = time.monotonic() + 5.0  # the replayer is heard and challenged first
+    while (link.gate is None or link.gate.stats.challenges < 1) and time.monotonic() < deadline:
+        await asyncio.sleep(0.05)
     assert link.gate.stats.challenges >= 1 and link.gate.stats.pinned is None
     sitl = start_sitl(mavlink_port=port, mavlink_key=KEY)
     cleanup.append(sitl)
@@ -332,7 +334,11 @@ async def test_a_replayed_signed_heartbeat_never_wins_the_pin(cleanup):
         await connecting
         assert link.gate.stats.pinned == "{}:{}".format(*sitl.sim.mav_link.local_address)
         assert link.gate.stats.challenges_unanswered >= 1 or link.gate.stats.challenges >= 2
-        await asyncio.sleep(1.0)
+        deadline = time.monotonic() + 5.0  # MAVSDK hears the SITL; the replayer goes on, now a foreign endpoint
+        while time.monotonic() < deadline and (
+            link.telemetry.flight_mode is None or link.gate.stats.foreign_datagrams < 5
+        ):
+            await asyncio.sleep(0.05)
         assert link.telemetry.flight_mode is not None and link.gate.stats.foreign_datagrams >= 5
     finally:
         await link.close()

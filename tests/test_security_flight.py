@@ -27,14 +27,15 @@ from tests.test_flight import FlightProcess, read_events
 MISSION = "five_obstacles"
 
 
-def test_forged_clouds_and_heartbeats_leave_the_flight_unchanged(tmp_path, cleanup):
-    # A signing key for MAVLink; the cloud stream is signed with the harness's key (CLOUD_KEY), which
-    # FlightProcess hands to the flight process.
+def start_signed_flight(tmp_path, cleanup, mission_name: str = MISSION):
+    """The SITL (simple) and the flight process with the shipped policies, as `dualtrack fly` flies them:
+    MAVLink signed with a new key, the cloud stream signed with the harness's key (CLOUD_KEY, which
+    FlightProcess hands to the flight process). (sitl, flight, mission file)."""
     mavlink_key = new_key()
     mavlink_key_file = write_key_file(tmp_path / "mavlink.key", mavlink_key)
-    sitl = start_sitl(MISSION, "simple", mavlink_key=mavlink_key)
+    sitl = start_sitl(mission_name, "simple", mavlink_key=mavlink_key)
     cleanup.append(sitl)
-    mission_file = MISSIONS_DIR / f"{MISSION}.yaml"
+    mission_file = MISSIONS_DIR / f"{mission_name}.yaml"
     flight = FlightProcess(
         tmp_path,
         sitl.mavlink_port,
@@ -45,6 +46,26 @@ def test_forged_clouds_and_heartbeats_leave_the_flight_unchanged(tmp_path, clean
         mission=mission_file,
     )
     cleanup.append(flight)
+    return sitl, flight, mission_file
+
+
+def assert_flown_to_the_goal(sitl, flight, mission_file) -> list[dict]:
+    """The goal reached (the hold there; the landing may then move beside what stands under the goal),
+    landed, no collision, no failsafe; PX4 saw OFFBOARD then LAND only. The flight log's events."""
+    mission = load_mission(mission_file)
+    events = read_events(flight.log_dir)
+    assert any(e["event"] == "phase" and e["phase"] == "hold_goal" for e in events)
+    px4 = sitl.sim.px4
+    assert np.linalg.norm(px4.state.position_ned[:2] - mission.goal_ned[:2]) < 2.5  # the landing spot's reach
+    assert not px4.crashed and px4.landed == px4.landed.ON_GROUND and not px4.armed
+    kinds = [e.kind for e in px4.events]
+    assert "failsafe" not in kinds and "crash" not in kinds
+    assert [e.text for e in px4.events if e.kind == "mode"] == ["OFFBOARD", "AUTO.LAND"]
+    return events
+
+
+def test_forged_clouds_and_heartbeats_leave_the_flight_unchanged(tmp_path, cleanup):
+    sitl, flight, mission_file = start_signed_flight(tmp_path, cleanup)
     flight.wait_event(lambda e: e["event"] == "cloud_listening", 30.0)
     forger = subprocess.run(
         [
@@ -68,18 +89,7 @@ def test_forged_clouds_and_heartbeats_leave_the_flight_unchanged(tmp_path, clean
     rc = flight.wait(90.0)
     assert rc == 0, flight.output
 
-    # The goal reached (the hold there; the landing may then move beside what stands under the goal), landed,
-    # no collision, no failsafe; PX4 saw OFFBOARD then LAND only.
-    mission = load_mission(mission_file)
-    events = read_events(flight.log_dir)
-    hold = next(e for e in events if e["event"] == "phase" and e["phase"] == "hold_goal")
-    assert hold is not None
-    px4 = sitl.sim.px4
-    assert np.linalg.norm(px4.state.position_ned[:2] - mission.goal_ned[:2]) < 2.5  # the landing spot's reach
-    assert not px4.crashed and px4.landed == px4.landed.ON_GROUND and not px4.armed
-    kinds = [e.kind for e in px4.events]
-    assert "failsafe" not in kinds and "crash" not in kinds
-    assert [e.text for e in px4.events if e.kind == "mode"] == ["OFFBOARD", "AUTO.LAND"]
+    events = assert_flown_to_the_goal(sitl, flight, mission_file)
 
     # Every forgery was refused and counted; the real streams went through.
     final = next(e for e in events if e["event"] == "exit")
