@@ -528,8 +528,7 @@ class MavlinkGate:
         self._seq = (self._seq + 1) & 0xFF
         sysid, compid = self._mavsdk_ids
         header = bytes([MAGIC_V2, len(payload), 0, 0, self._seq, sysid, compid, MSG_TIMESYNC, 0, 0])
-        crc = _x25(bytes([TIMESYNC_CRC_EXTRA]), _x25(header[1:] + payload))
-        frame = self.signer.sign(header + payload + struct.pack("<H", crc))
+        frame = self.signer.sign(header + payload + b"\0\0")  # sign() computes the CRC, with the signed flag
         self._challenges[addr] = (nonce, time.monotonic() + CHALLENGE_TIMEOUT_S)
         try:
             self._main.sendto(frame, addr)
