@@ -5,6 +5,7 @@ behaviour bounds with wide margins for a slow, shared machine, not benchmarks.""
 
 from __future__ import annotations
 
+import gc
 import socket
 import subprocess
 import sys
@@ -65,6 +66,14 @@ def flood(port: int, seconds: float, kind: str) -> subprocess.Popen:
 
 def gaps(times: list[float]) -> float:
     return max((b - a for a, b in zip(times, times[1:], strict=False)), default=float("inf"))
+
+
+@pytest.fixture(autouse=True)
+def _no_garbage_of_earlier_tests():
+    """The SITL runs as a thread of the pytest process here (as its own process in a flight): a full garbage
+    collection of the hundreds of tests before these, falling inside a timed window, would pause that
+    thread for reasons that are not the SITL's. One suspected cause of a 1 s pause seen once in a full run."""
+    gc.collect()
 
 
 @pytest.mark.parametrize(("kind", "fdm"), [("junk", "simple"), ("mavlink", "simple"), ("junk", "jsbsim")])
