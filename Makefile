@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.installed-stamp
 # After the packages, the decision core's compiled kernels go into numba's cache (seconds the first time,
 # a fraction of one after): the first flight then loads them instead of compiling (docs/companion.md).
 install: system-deps $(STAMP)
-	@$(BIN)/python flight/main.py --warm-up
+	@$(BIN)/python -m flight --warm-up
 
 system-deps:
 	@./deploy/install-system-deps.sh
@@ -17,11 +17,13 @@ system-deps:
 # Re-installs only when the project's dependencies change.
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet -e '.[train,dev]'
+	$(BIN)/python -m pip install --quiet -e '.[sim,train,dev]'
 	touch $(STAMP)
 
+# The layers (docs/DESIGN.md, "Layers") are checked before any test runs: lint-imports reads pyproject.toml.
 test: install
 	$(BIN)/ruff check flight perception policies sitl tests
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -p no:dash -q
 
 # Flies missions/five_obstacles.yaml end to end (the SITL and the flight process, over MAVLink; the JSBSim
@@ -44,6 +46,7 @@ demo: install
 
 lint: install
 	$(BIN)/ruff check flight perception policies sitl tests
+	$(BIN)/lint-imports
 	$(BIN)/ruff format --check flight perception policies sitl tests
 
 clean:

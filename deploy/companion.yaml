@@ -1,5 +1,5 @@
 # dualtrack flight process on a companion computer (Raspberry Pi 5, Jetson):
-#     /opt/dualtrack/.venv/bin/python /opt/dualtrack/flight/main.py --config /opt/dualtrack/deploy/companion.yaml
+#     /opt/dualtrack/.venv/bin/python -m flight --config /opt/dualtrack/deploy/companion.yaml
 # (or the systemd unit deploy/dualtrack-flight.service). Every key is optional; options on the command
 # line win over this file. Relative paths are relative to this file's folder. The keys are those of
 # flight/main.py's config loader (see its docstring); an unknown key is refused with exit status 2.

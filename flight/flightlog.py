@@ -95,8 +95,8 @@ from mcap.records import (
 )
 from mcap.writer import CompressionType, Writer
 
-from flight.frames import quat_multiply
 from perception.cloud import Cloud, Coverage, SensorMount
+from perception.frames import quat_multiply
 from policies.brain import Decision, Observation
 
 FLIGHT_FILE = "flight.mcap"
@@ -398,7 +398,7 @@ def _colour(r: float, g: float, b: float, a: float = 1.0) -> dict:
 def _scene(mission, ns: int) -> dict:
     """The SceneUpdate of a mission: the reference as a line strip, each obstacle (where it is at t = 0;
     moving ones say their velocity in the entity's metadata), the start and the goal."""
-    from flight.reference import Reference
+    from policies.reference import Reference
 
     stamp = _stamp(ns)
     reference = Reference.from_mission(mission)
@@ -826,7 +826,7 @@ class FlightLog:
 
 
 def _quat_to_matrix(q) -> np.ndarray:
-    from flight.frames import quat_wxyz_to_matrix
+    from perception.frames import quat_wxyz_to_matrix
 
     return quat_wxyz_to_matrix(q)
 

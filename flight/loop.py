@@ -67,7 +67,7 @@ from perception.level import preprocess
 from policies.brain import Brain, Decision, Observation
 
 CONTROL_PERIOD_S = 0.04  # DESIGN.md: 25 Hz
-ARRIVAL_DISTANCE_M = 0.15  # the climb is done within this of the start ... (as sitl/episode.py)
+ARRIVAL_DISTANCE_M = 0.15  # the climb is done within this of the start ... (as sitl/harness/episode.py)
 ARRIVAL_SPEED_MPS = 0.2  # ... and slower than this
 CLIMB_LIMIT_S = 30.0  # the climb gives up after this plus 2 s per metre from the arming point to the start
 VERTICAL_FIRST_M = 0.3  # a start further than this sideways from the arming point: climb first, then go there

@@ -55,10 +55,6 @@ from pathlib import Path
 
 PROCESS_START_S = time.monotonic()
 
-if __package__ in (None, ""):  # run as a script: the repository root, not flight/, goes on sys.path
-    _HERE = Path(__file__).resolve().parent
-    sys.path[:] = [p for p in sys.path if Path(p or os.getcwd()).resolve() != _HERE]
-    sys.path.insert(0, str(_HERE.parent))
 
 import argparse  # noqa: E402
 import asyncio  # noqa: E402
@@ -74,8 +70,8 @@ import numpy as np  # noqa: E402
 from pydantic import BaseModel, ConfigDict, Field, ValidationError  # noqa: E402
 
 from flight import safe_yaml  # noqa: E402
-from flight.cli import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK  # noqa: E402
 from flight.cloud_wire import VERSION as CLOUD_STREAM_VERSION  # noqa: E402
+from flight.exit_codes import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK, StrictParser  # noqa: E402
 from flight.keys import KeyFileError  # noqa: E402
 from flight.loop import LoopLimits  # noqa: E402
 from flight.udp_url import UrlError, parse_udp_url  # noqa: E402
@@ -155,9 +151,9 @@ class FlightSettings:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from flight.cli import _Parser
-
-    p = _Parser(prog="flight/main.py", description="The dualtrack flight process: fly a mission over PX4 offboard.")
+    p = StrictParser(
+        prog="python -m flight", description="The dualtrack flight process: fly a mission over PX4 offboard."
+    )
     p.add_argument("--mission", metavar="M", help="mission file (YAML)")
     p.add_argument("--mavlink", metavar="URL", help=f"MAVLink address (default {DEFAULT_MAVLINK})")
     p.add_argument("--cloud", metavar="URL", help=f"LiDAR cloud stream address (default {DEFAULT_CLOUD})")
@@ -771,8 +767,8 @@ class Flight:
 def prepare(args: argparse.Namespace):
     """Validate every input; (settings, mission, brain, meta) or raise the error that means status 2."""
     from flight.mission import load_mission
-    from flight.reference import Reference
     from policies.brain import BrainConfig
+    from policies.reference import Reference
 
     settings = resolve_settings(args)
     mission = load_mission(settings.mission)
@@ -825,7 +821,7 @@ def warm_up_only(args: argparse.Namespace) -> int:
     """`--warm-up`: warm the decision core with the policies (--models, or the shipped ones) on a straight
     line (`warmed_agent`: the kernels go into numba's cache, NUMBA_CACHE_DIR or __pycache__ beside the
     sources) and say how long it took; exit 0, or 2 for policies that cannot be loaded."""
-    from flight.reference import Reference
+    from policies.reference import Reference
     from policies.runtime import PolicyLoadError
 
     line = Reference(np.array([[0.0, 0.0, -2.0], [10.0, 0.0, -2.0]]))
@@ -947,8 +943,10 @@ def main(argv: list[str] | None = None) -> int:
         loop.close()  # does not wait for executor threads (a MAVSDK call blocked on a dead link)
 
 
-if __name__ == "__main__":
-    status = main()
+def run_and_exit(argv: list[str] | None = None) -> None:
+    """`python -m flight`: main(), then os._exit once the output is flushed (a MAVSDK call still blocked in a
+    worker thread on a dead link never keeps the process alive)."""
+    status = main(argv)
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(status)

@@ -41,6 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flight.exit_codes import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
 from flight.flightlog import (
     LOG_FORMAT,
     MAX_MISSION_TEXT_BYTES,
@@ -57,7 +58,6 @@ from flight.flightlog import (
     steps_from_log,
 )
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 DEFAULT_TOLERANCE = 1e-6
 
 
@@ -152,8 +152,8 @@ def brain_from_log(log: McapLog, models_dir: str | Path | None = None):
     """(Brain, mission, where the models came from) rebuilt from the log's metadata: the mission's text and
     the policies (the log's attachments, or `models_dir`). Raises ReplayError."""
     from flight.mission import MissionError, parse_mission
-    from flight.reference import Reference
     from policies.brain import BrainConfig, load_agent
+    from policies.reference import Reference
     from policies.runtime import PolicyLoadError
 
     record = check_record(log)

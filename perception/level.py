@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from flight.frames import quat_wxyz_to_matrix
 from perception.cloud import Cloud
+from perception.frames import quat_wxyz_to_matrix
 from perception.jit import jit
 
 # Points are rounded to this grid (metres) before voxelising. On integers, the voxel of a point is an

@@ -2,7 +2,7 @@
 `PotentialFieldAgent` ("apf", the cheapest reactive planner) and `SamplingMpcAgent` ("optim", an
 optimisation-based receding-horizon planner, the paper's "SOTA" optimisation baseline in kind).
 
-Both are what `Brain` and `SingleAgent` are to `sitl.episode.fly` and the flight process: `reset()`,
+Both are what `Brain` and `SingleAgent` are to `sitl.harness.episode.fly` and the flight process: `reset()`,
 then `step(observation) -> Decision` once per 0.04 s control period, synchronous and deterministic (no
 clock but the caller's timer, which only reports timings; no random numbers). Both share the decision
 core's refusals and perception, so that a comparison measures the planners and nothing else:
@@ -125,11 +125,11 @@ from typing import Any
 
 import numpy as np
 
-from flight.reference import Reference
 from perception.heuristic import collision_heuristic
 from perception.level import voxel_downsample
 from policies.brain import BrainConfig, Decision, Observation, StepTimings, hold_decision, refuse_or_perceive
 from policies.observations import clip_norm
+from policies.reference import Reference
 
 BASELINES: tuple[str, ...] = ("apf", "optim")
 

@@ -32,10 +32,9 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from flight.frames import euler_to_quat_wxyz
-from flight.reference import Reference
 from perception.cloud import Cloud, Coverage
 from perception.encoding import encode
+from perception.frames import euler_to_quat_wxyz
 from perception.heuristic import HeuristicConfig, blocked_along, collision_heuristic
 from perception.jit import jit
 from perception.level import LevelCloud, LevelConfig, preprocess
@@ -54,6 +53,7 @@ from policies.observations import (
     trt_observation,
     trt_observation_from_points,
 )
+from policies.reference import Reference
 
 Acting = Literal["trt", "cva", "single", "apf", "optim", "transit", "hold"]
 
@@ -214,7 +214,7 @@ class BrainConfig:
     remembered sector may be, and the guard's virtual wall across one that is older.
     heuristic: the switch's collision heuristic, SWITCH_HEURISTIC: Algorithm 1 with a collision cone of
     SWITCH_RADIUS_M, the 0.25 m collision distance plus a margin (see there). pi_cva's reward keeps the
-    plain 0.25 m cone (policies.envs).
+    plain 0.25 m cone (policies.training.envs).
     """
 
     observation: ObservationConfig = field(default_factory=ObservationConfig)

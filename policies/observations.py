@@ -1,6 +1,6 @@
 """What the policies see and what their actions mean: the one place that builds them.
 
-Training (`policies/envs.py`), the flight-time decision core and replay all call these functions, so a
+Training (`policies/training/envs.py`), the flight-time decision core and replay all call these functions, so a
 policy flies on exactly the vectors it was trained on. Pure: no clock, no I/O, numpy in, numpy out.
 
 All vectors are PX4 local NED (metres, m/s). Errors are e = q_u - q (vehicle minus reference point), as
@@ -34,9 +34,9 @@ from typing import Literal
 
 import numpy as np
 
-from flight.reference import Reference
 from perception.encoding import EncodingConfig
 from perception.jit import jit
+from policies.reference import Reference
 
 PolicyKind = Literal["trt", "cva", "single"]
 KINDS: tuple[str, ...] = ("trt", "cva", "single")

@@ -1,7 +1,7 @@
 """A policy file at flight time: load it with onnxruntime, check it against the code, run it.
 
 `PolicyModel.load(path, kind, observation_config)` refuses, with a `PolicyLoadError` naming the file and
-the field, a missing file, a file that is not a valid ONNX model, and any metadata (policies/export.py)
+the field, a missing file, a file that is not a valid ONNX model, and any metadata (policies/training/export.py)
 that does not match what this code would feed it: kind, observation layout and version, obs_dim,
 act_dim, action scale. There is no fallback. `act(obs)` is then a pure function of obs (one thread, no
 clock, no I/O).
@@ -167,7 +167,9 @@ def _read_info(path: Path, meta: dict[str, str]) -> PolicyInfo:
     def get(field: str) -> str:
         key = META_PREFIX + field
         if key not in meta:
-            raise PolicyLoadError(path, field, f"missing metadata {key!r}; was the file written by policies/export.py?")
+            raise PolicyLoadError(
+                path, field, f"missing metadata {key!r}; was the file written by policies/training/export.py?"
+            )
         return meta[key]
 
     def integer(field: str) -> int:

@@ -14,7 +14,7 @@ one stage per class or function:
 
 The simple model uses only the first two stages (it tracks the velocity setpoint with a first-order lag);
 the JSBSim model flies the whole cascade. All vectors are PX4 local NED (m, m/s, m/s^2), body frame FRD,
-quaternions Hamilton (w, x, y, z) body-to-NED, as in `flight/frames.py`.
+quaternions Hamilton (w, x, y, z) body-to-NED, as in `perception/frames.py`.
 
 The first stages also come as `*_xyz` functions on plain floats (a vector is a tuple of its components),
 for the simple model, which steps them a few thousand times a simulated minute and where numpy's cost
@@ -32,7 +32,7 @@ from functools import cached_property
 
 import numpy as np
 
-from flight.frames import quat_multiply, quat_wxyz_to_matrix, wrap_pi
+from perception.frames import quat_multiply, quat_wxyz_to_matrix, wrap_pi
 from sitl.vehicle import Limits, Setpoint
 
 GRAVITY_MPS2 = 9.80665  # standard gravity, as JSBSim and PX4 (CONSTANTS_ONE_G)

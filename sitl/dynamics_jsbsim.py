@@ -30,7 +30,7 @@ from pathlib import Path
 import jsbsim
 import numpy as np
 
-from flight.frames import euler_to_quat_wxyz, quat_wxyz_to_euler
+from perception.frames import euler_to_quat_wxyz, quat_wxyz_to_euler
 from sitl.control import (
     GRAVITY_MPS2,
     MulticopterController,

@@ -27,7 +27,7 @@ import math
 
 import numpy as np
 
-from flight.frames import euler_to_quat_wxyz
+from perception.frames import euler_to_quat_wxyz
 from sitl.control import (
     GRAVITY_MPS2,
     PositionGains,
@@ -231,7 +231,7 @@ def _level(yaw_rad: float) -> tuple[float, float, float, float]:
 
 def _body_rate_between(q_from: tuple[float, ...], q_to: tuple[float, ...], dt_s: float) -> Vec3:
     """Mean body rate (x, y, z) rad/s FRD that turns attitude q_from into q_to (w, x, y, z) in dt_s:
-    2 * the vector part of conj(q_from) * q_to (Hamilton, as flight.frames.quat_multiply), w >= 0."""
+    2 * the vector part of conj(q_from) * q_to (Hamilton, as perception.frames.quat_multiply), w >= 0."""
     aw, ax, ay, az = q_from[0], -q_from[1], -q_from[2], -q_from[3]
     bw, bx, by, bz = q_to
     dw = aw * bw - ax * bx - ay * by - az * bz

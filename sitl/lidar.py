@@ -22,9 +22,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from flight.frames import quat_wxyz_to_matrix
 from flight.mission import Mission
 from perception.cloud import Cloud, SensorMount
+from perception.frames import quat_wxyz_to_matrix
 from sitl.world import World
 
 

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from flight.frames import quat_wxyz_to_euler, yaw_matrix_ned
 from flight.mission import COLLISION_CLEARANCE_M
+from perception.frames import quat_wxyz_to_euler, yaw_matrix_ned
 from sitl.px4_params import ParamError, ParamTable
 from sitl.vehicle import Limits, Setpoint, VehicleModel, VehicleState
 from sitl.world import World

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from flight.frames import enu_to_ned, yaw_matrix_ned
 from flight.mission import COLLISION_CLEARANCE_M, Box, Cylinder, Hoop, Mesh, Mission, Sphere
+from perception.frames import enu_to_ned, yaw_matrix_ned
 
 GROUND_Z_M = 0.0
 

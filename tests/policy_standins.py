@@ -1,5 +1,5 @@
 """Stand-in policies for tests: tiny analytic actors exported and loaded through the same path as
-trained ones (policies.export.export_actor, policies.runtime.PolicyModel), so that tests run real
+trained ones (policies.training.export.export_actor, policies.runtime.PolicyModel), so that tests run real
 ONNX models without waiting for training."""
 
 from __future__ import annotations
@@ -8,9 +8,9 @@ from pathlib import Path
 
 import torch
 
-from policies.export import export_actor
 from policies.observations import ObservationConfig
 from policies.runtime import PolicyModel
+from policies.training.export import export_actor
 
 
 class TrackAhead(torch.nn.Module):

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from flight.mission import parse_mission
-from flight.reference import Reference
 from perception.cloud import Cloud
 from policies.baselines import (
     BASELINES,
@@ -21,8 +20,9 @@ from policies.baselines import (
     make_baseline,
 )
 from policies.brain import BrainConfig, Observation
-from sitl.episode import Agent, fly
-from sitl.generate import generate
+from policies.reference import Reference
+from sitl.harness.episode import Agent, fly
+from sitl.harness.generate import generate
 
 LEVEL = np.array([1.0, 0.0, 0.0, 0.0])
 MAX_CHANGE_MPS = 0.08  # max_accel_mps2 * period_s = 2.0 * 0.04

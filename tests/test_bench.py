@@ -1,5 +1,5 @@
-"""`dualtrack bench` (sitl/bench.py) and its report (sitl/report.py), called in-process through
-`flight.cli.main`, on real flights: short line missions, the real LiDAR and perception, the baselines,
+"""`dualtrack bench` (sitl/harness/bench.py) and its report (sitl/harness/report.py), called in-process through
+`flight.cli.main.main`, on real flights: short line missions, the real LiDAR and perception, the baselines,
 and the dual and single agents on stand-in ONNX policies (tests/policy_standins.py) passed with --models,
 so that the tests do not wait for training."""
 
@@ -11,9 +11,9 @@ from pathlib import Path
 import matplotlib.image
 import pytest
 
-from flight.cli import main
+from flight.cli.main import main
 from policies.observations import ObservationConfig
-from sitl.metrics import RUN_KEYS
+from sitl.harness.metrics import RUN_KEYS
 from tests.conftest import BROKEN_DIR
 from tests.policy_standins import standin_policies, standin_single
 
@@ -202,7 +202,7 @@ def test_report_figures_failures_draws_only_failed_generated_worlds(tmp_path, ca
 def test_report_compares_the_first_agent_with_each_other_on_the_same_worlds(tmp_path, capsys):
     """The paired comparison counts, per other agent, the generated worlds only the first agent flew to
     the goal and those only the other did, as the per-world rows show, with the exact McNemar p."""
-    from policies.evaluate_worlds import mcnemar_one_sided
+    from sitl.harness.stats import mcnemar_one_sided
 
     report = tmp_path / "report"
     args = ("--generate", "forest:count=3,seed=5,length=8", "--agents", "apf,optim", "--report", report)

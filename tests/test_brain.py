@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from flight.reference import Reference
 from perception.cloud import Cloud
 from policies.brain import Brain, BrainConfig, Observation, VelocityResponse
 from policies.guard import GuardConfig, free_distance, speed_bound
 from policies.observations import ObservationConfig
+from policies.reference import Reference
 from tests.policy_standins import standin_policies
 
 CONFIG = ObservationConfig()
@@ -165,7 +165,7 @@ def test_same_inputs_same_decisions(policies):
 
 def test_the_cloud_is_turned_by_the_attitude(policies):
     """A wall seen straight ahead by a vehicle yawed 90 deg is east of it: flying north is not blocked."""
-    from flight.frames import euler_to_quat_wxyz
+    from perception.frames import euler_to_quat_wxyz
 
     brain = make_brain(policies)
     d = brain.step(obs(velocity=(1.0, 0.0, 0.0), points=wall(1.2), q=euler_to_quat_wxyz(0, 0, math.pi / 2)))

@@ -451,12 +451,8 @@ def test_a_bad_cloud_sender_exits_2(tmp_path):
     import subprocess
     import sys
 
-    from tests.conftest import REPO
-
     args = flight_config(tmp_path, "cloud_sender: '10.41.10.2:99999'\n")
-    result = subprocess.run(
-        [sys.executable, str(REPO / "flight" / "main.py"), *args], capture_output=True, text=True, timeout=60
-    )
+    result = subprocess.run([sys.executable, "-m", "flight", *args], capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "cloud_sender" in result.stderr and "Traceback" not in result.stderr
 
 

@@ -35,9 +35,9 @@ from flight.cloud_wire import (
     stream_version,
     verify_datagram,
 )
-from flight.frames import euler_to_quat_wxyz
 from flight.mission import parse_mission
 from perception.cloud import Cloud, Coverage, SensorMount
+from perception.frames import euler_to_quat_wxyz
 from sitl.lidar import LidarSimulator
 from sitl.world import World
 from tests.conftest import mission_text

@@ -14,7 +14,7 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from flight.frames import quat_wxyz_to_euler, quat_wxyz_to_matrix, wrap_pi
+from perception.frames import quat_wxyz_to_euler, quat_wxyz_to_matrix, wrap_pi
 from sitl.control import (
     GRAVITY_MPS2,
     QuadXGeometry,

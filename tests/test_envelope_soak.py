@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sitl.adversary import AdversaryAgent, soak
+from sitl.harness.adversary import AdversaryAgent, soak
 
 WORLDS = "mixed:density=6"  # twice the bench's clutter: every run meets obstacles
 SEEDS = range(9000, 9002)  # the soak's own range (neither the test nor the validation worlds)
@@ -28,9 +28,9 @@ def test_without_the_guard_the_same_commands_collide():
 
 
 def test_an_adversary_is_deterministic_and_refuses_an_unknown_mode():
-    from flight.reference import Reference
-    from sitl.episode import fly
-    from sitl.generate import generate_mission
+    from policies.reference import Reference
+    from sitl.harness.episode import fly
+    from sitl.harness.generate import generate_mission
 
     mission = generate_mission(f"{WORLDS},seed=9000").model_copy(update={"timeout_s": 4.0})
     a = fly(mission, AdversaryAgent("random", seed=3), fdm="simple")

@@ -1,4 +1,4 @@
-"""Flying a mission in one process (sitl/episode.py) and generated worlds (sitl/generate.py).
+"""Flying a mission in one process (sitl/harness/episode.py) and generated worlds (sitl/harness/generate.py).
 
 The runner is flown by a pure-python oracle (follows the reference, ignores obstacles) and by the real
 decision core (`Brain`) on real ONNX policies: analytic torch actors exported through the same path as
@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 
 from flight.mission import load_mission, parse_mission
-from flight.reference import Reference
 from policies.brain import Brain, BrainConfig, Decision, Observation, StepTimings
 from policies.observations import ObservationConfig
-from sitl.episode import Agent, ReferenceFollower, fly, spawn_position
-from sitl.generate import (
+from policies.reference import Reference
+from sitl.harness.episode import Agent, ReferenceFollower, fly, spawn_position
+from sitl.harness.generate import (
     KINDS,
     generate,
     generate_mission,
@@ -25,8 +25,8 @@ from sitl.generate import (
     parse_generate_spec,
     passage_exists,
 )
+from sitl.harness.metrics import METRIC_KEYS
 from sitl.lidar import LidarConfig, LidarSimulator
-from sitl.metrics import METRIC_KEYS
 from sitl.world import World
 from tests.policy_standins import standin_policies
 
@@ -333,12 +333,12 @@ def test_generated_missions_round_trip_through_yaml(tmp_path):
 
 
 def test_the_command_line_writes_a_mission_that_loads_back(tmp_path, capsys):
-    from sitl.generate import main
+    from sitl.harness.generate import main
 
     out = tmp_path / "gen" / "forest.yaml"
     assert main(["forest:density=3,length=10,seed=2", "--out", str(out)]) == 0
     assert load_mission(out).obstacles == generate_mission("forest:density=3,length=10,seed=2").obstacles
-    assert "python -m sitl.generate 'forest:density=3.0,length=10.0" in out.read_text()
+    assert "python -m sitl.harness.generate 'forest:density=3.0,length=10.0" in out.read_text()
     assert main(["forest:colour=red"]) == 2
     assert "unknown key 'colour'" in capsys.readouterr().err
 

@@ -1,4 +1,4 @@
-"""policies.evaluate_worlds: the decision core's acceptance run on generated worlds, end to end on one
+"""sitl.harness.evaluate_worlds: the decision core's acceptance run on generated worlds, end to end on one
 world with real ONNX stand-in policies, and its refusals of bad input."""
 
 from __future__ import annotations
@@ -7,8 +7,9 @@ import json
 
 import pytest
 
-from policies.evaluate_worlds import main, summarize, wilson, world_spec
 from policies.observations import ObservationConfig
+from sitl.harness.evaluate_worlds import main, world_spec
+from sitl.harness.stats import summarize, wilson
 from tests.policy_standins import standin_policies
 
 METRIC_KEYS = {
@@ -55,7 +56,7 @@ def test_worlds_alternate_kinds_and_rates_have_wilson_intervals():
 
 
 def test_mcnemar_one_sided_is_the_binomial_tail_of_the_discordant_pairs():
-    from policies.evaluate_worlds import mcnemar_one_sided
+    from sitl.harness.stats import mcnemar_one_sided
 
     assert mcnemar_one_sided(0, 0) == 1.0  # no discordant pair: nothing shows either ahead
     assert mcnemar_one_sided(8, 0) == pytest.approx(0.5**8)
@@ -67,7 +68,7 @@ def test_mcnemar_one_sided_is_the_binomial_tail_of_the_discordant_pairs():
 
 
 def test_paired_successes_match_runs_by_mission_and_seed():
-    from policies.evaluate_worlds import paired_successes
+    from sitl.harness.stats import paired_successes
 
     def run(mission, seed, success):
         return {"mission": mission, "seed": seed, "success": success}

@@ -24,10 +24,10 @@ import pytest
 
 from flight.flightlog import read_events, read_ticks
 from flight.mission import load_mission
-from flight.reference import Reference
 from perception import jit as kernels
 from policies.brain import load_agent
-from sitl.episode import fly
+from policies.reference import Reference
+from sitl.harness.episode import fly
 from tests.conftest import DUALTRACK, MISSIONS_DIR, REPO
 
 STEP_LIMIT_MS = 20.0
@@ -61,7 +61,7 @@ def test_sealed_refuses_a_signature_that_was_not_compiled():
 def test_a_first_flight_with_an_empty_kernel_cache_never_waits_for_a_compiler(tmp_path):
     out = tmp_path / "run"
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "empty-numba-cache")}
-    cmd = [str(DUALTRACK)] if DUALTRACK.exists() else [sys.executable, "-m", "flight.cli"]
+    cmd = [str(DUALTRACK)] if DUALTRACK.exists() else [sys.executable, "-m", "flight.cli.main"]
     result = subprocess.run(
         [*cmd, "fly", str(MISSIONS_DIR / "five_obstacles.yaml"), "--out", str(out)],
         cwd=REPO,

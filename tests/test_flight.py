@@ -39,10 +39,10 @@ from flight.flightlog import (
 from flight.link import VehicleClock
 from flight.loop import FixedRateTicker
 from flight.mission import load_mission
-from flight.reference import Reference
 from perception.cloud import Cloud, SensorMount
 from policies.brain import BrainConfig, Decision, Observation, load_agent
 from policies.observations import ObservationConfig
+from policies.reference import Reference
 from sitl.truth_log import read_truth
 from tests.conftest import BROKEN_DIR, DUALTRACK, MISSIONS_DIR, REPO
 from tests.policy_standins import standin_policies
@@ -50,7 +50,6 @@ from tests.sitl_support.harness import CLOUD_KEY, MavClient, free_udp_port, star
 
 MISSION = "curriculum_trt_lines"
 MISSION_FILE = MISSIONS_DIR / f"{MISSION}.yaml"
-FLIGHT = REPO / "flight" / "main.py"
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -73,7 +72,8 @@ class FlightProcess:
         self._out = open(self.out_path, "w")  # noqa: SIM115
         cmd = [
             sys.executable,
-            str(FLIGHT),
+            "-m",
+            "flight",
             "--mission",
             str(mission or MISSION_FILE),
             "--mavlink",

@@ -20,9 +20,9 @@ from pathlib import Path
 import pytest
 
 from flight.flightlog import read_log
-from policies.export import export_actor
 from policies.observations import ObservationConfig
-from sitl.metrics import RUN_KEYS
+from policies.training.export import export_actor
+from sitl.harness.metrics import RUN_KEYS
 from tests.conftest import BROKEN_DIR, DUALTRACK, MISSIONS_DIR, REPO
 from tests.policy_standins import Sidestep, TrackAhead, standin_policies
 
@@ -30,7 +30,7 @@ MISSION_FILE = MISSIONS_DIR / "curriculum_trt_lines.yaml"
 
 
 def dualtrack(*args: str, timeout_s: float = 60.0) -> subprocess.CompletedProcess:
-    cmd = [str(DUALTRACK)] if DUALTRACK.exists() else [sys.executable, "-m", "flight.cli"]
+    cmd = [str(DUALTRACK)] if DUALTRACK.exists() else [sys.executable, "-m", "flight.cli.main"]
     return subprocess.run([*cmd, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
 
 

@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given
 from hypothesis import strategies as st
 
-from flight.frames import (
+from perception.frames import (
     enu_to_ned,
     euler_to_quat_wxyz,
     ned_to_enu,

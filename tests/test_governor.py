@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from flight.mission import load_mission
-from flight.reference import Reference
 from policies.brain import BrainConfig, load_agent, with_governor, without_governor
 from policies.governor import (
     GovernorConfig,
@@ -20,8 +19,9 @@ from policies.governor import (
     smallest_clear_move,
     stopping_speed,
 )
-from sitl.bench import config_for, generated_missions
-from sitl.episode import fly
+from policies.reference import Reference
+from sitl.harness.bench import config_for, generated_missions
+from sitl.harness.episode import fly
 from tests.conftest import MISSIONS_DIR
 
 CFG = GovernorConfig()

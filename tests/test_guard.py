@@ -346,9 +346,9 @@ def test_the_links_round_trip_is_dead_time_of_the_loop():
     import math
 
     from flight.mission import load_mission
-    from flight.reference import Reference
     from perception.cloud import Cloud
     from policies.brain import Observation, guard_with_round_trip, load_agent
+    from policies.reference import Reference
     from tests.conftest import MISSIONS_DIR
 
     base = GuardConfig()

@@ -10,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flight.frames import euler_to_quat_wxyz
 from perception.cloud import Cloud
+from perception.frames import euler_to_quat_wxyz
 from perception.heuristic import (
     HeuristicConfig,
     HeuristicResult,

@@ -277,7 +277,7 @@ def test_limits_at_their_edge_load():
 
 
 def test_a_huge_reference_is_refused_before_reference_construction(monkeypatch):
-    from flight import reference
+    from policies import reference
 
     monkeypatch.setattr(reference.Reference, "__init__", lambda *a, **k: pytest.fail("sampled"))
     with pytest.raises(MissionError, match="at most 2000 m"):
@@ -347,7 +347,7 @@ def test_dualtrack_check_exits_2_on_hostile_paths(name, tmp_path):
 def test_flight_process_exits_2_on_hostile_missions(name, tmp_path):
     data, words = HOSTILE[name]
     path = _write(tmp_path, name, data)
-    result = run(sys.executable, "flight/main.py", "--mission", str(path), "--insecure-cloud", "--log", str(tmp_path))
+    result = run(sys.executable, "-m", "flight", "--mission", str(path), "--insecure-cloud", "--log", str(tmp_path))
     assert_refused(result, words)
     assert "flight: error: invalid mission: " in result.stderr
 
@@ -369,13 +369,13 @@ CONFIGS = {
 def test_flight_process_exits_2_on_hostile_config_files(name, tmp_path):
     data, words = CONFIGS[name]
     path = _write(tmp_path, name, data)
-    result = run(sys.executable, "flight/main.py", "--config", str(path), "--insecure-cloud", "--log", str(tmp_path))
+    result = run(sys.executable, "-m", "flight", "--config", str(path), "--insecure-cloud", "--log", str(tmp_path))
     assert_refused(result, words)
     assert result.stderr.startswith("flight: error: " + str(path))
 
 
 def test_flight_process_exits_2_on_a_fifo_config(tmp_path):
-    result = run(sys.executable, "flight/main.py", "--config", str(_fifo(tmp_path)), "--insecure-cloud")
+    result = run(sys.executable, "-m", "flight", "--config", str(_fifo(tmp_path)), "--insecure-cloud")
     assert_refused(result, "is a FIFO")
 
 
@@ -568,7 +568,7 @@ def test_every_shipped_mission_still_loads_and_flies_the_same_limits():
 )
 def test_generator_specs_are_bounded_and_refused_in_one_line(spec, message):
     """A `--generate` spec is input like a file: no value makes the generator run or allocate without bound."""
-    from sitl.bench import BenchInputError, generated_missions
+    from sitl.harness.bench import BenchInputError, generated_missions
 
     with pytest.raises(BenchInputError, match=re.escape(message)) as info:
         generated_missions(spec)
@@ -587,7 +587,7 @@ def test_generator_specs_at_the_bounds_draw_within_seconds(spec):
     """At the bounds one draw takes about a second (the gap check's grid: 2M cells of 5 cm)."""
     import time
 
-    from sitl.generate import generate_mission
+    from sitl.harness.generate import generate_mission
 
     t0 = time.perf_counter()
     mission = generate_mission(spec)
@@ -670,7 +670,7 @@ def test_mesh_triangles_must_name_vertices_the_file_has(tmp_path):
 def test_a_config_the_group_or_others_can_write_is_refused(tmp_path):
     path = _write(tmp_path, "companion", b"connect_timeout_s: 5\n")
     os.chmod(path, 0o664)
-    result = run(sys.executable, "flight/main.py", "--config", str(path), "--insecure-cloud", "--log", str(tmp_path))
+    result = run(sys.executable, "-m", "flight", "--config", str(path), "--insecure-cloud", "--log", str(tmp_path))
     assert_refused(result, "chmod go-w")
     assert result.stderr.startswith("flight: error: " + str(path))
 

@@ -15,9 +15,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flight.frames import euler_to_quat_wxyz
 from perception.cloud import Cloud, SensorMount
 from perception.encoding import EncodingConfig, _pseudo_angle, encode_nearest_range
+from perception.frames import euler_to_quat_wxyz
 from perception.level import kernel_input, preprocess, sensor_to_level_transform, within_box
 from policies.brain import warm_up
 from policies.guard import _free_distances
@@ -187,9 +187,8 @@ def test_warm_up_compiles_every_point_kernel_for_float32_and_float64_clouds():
         dtypes = {str(signature[0].dtype) for signature in kernel.signatures}
         assert {"float32", "float64"} <= dtypes, (kernel, kernel.signatures)
     assert level._centroids.signatures and guard._out_of_view.signatures
-    from flight import reference
     from perception import heuristic
-    from policies import brain, observations
+    from policies import brain, observations, reference
 
     for kernel in (heuristic._blocked_states, observations._trt_features, observations._next_command):
         assert kernel.signatures, kernel

@@ -117,7 +117,7 @@ def test_an_inline_key_in_a_config_others_can_read_is_refused_with_exit_2(tmp_pa
     )
     os.chmod(config, 0o644)
     result = subprocess.run(
-        [sys.executable, str(REPO / "flight" / "main.py"), "--config", str(config)],
+        [sys.executable, "-m", "flight", "--config", str(config)],
         capture_output=True,
         text=True,
         timeout=60,
@@ -188,7 +188,7 @@ def test_a_config_the_group_or_others_can_write_is_refused_with_exit_2(tmp_path,
     config.write_text(f"mission: {REPO / 'missions' / 'five_obstacles.yaml'}\n")
     os.chmod(config, mode)
     result = subprocess.run(
-        [sys.executable, str(REPO / "flight" / "main.py"), "--config", str(config), "--insecure-cloud"],
+        [sys.executable, "-m", "flight", "--config", str(config), "--insecure-cloud"],
         capture_output=True,
         text=True,
         timeout=60,

@@ -120,7 +120,7 @@ def standins(tmp_path_factory) -> Path:
 
 
 def fly(mission: Path, standins: Path, out: Path) -> subprocess.CompletedProcess:
-    cmd = [str(DUALTRACK)] if DUALTRACK.exists() else [sys.executable, "-m", "flight.cli"]
+    cmd = [str(DUALTRACK)] if DUALTRACK.exists() else [sys.executable, "-m", "flight.cli.main"]
     args = ["fly", str(mission), "--fdm", "simple", "--models", str(standins), "--out", str(out)]
     return subprocess.run([*cmd, *args], cwd=REPO, capture_output=True, text=True, timeout=150.0)
 

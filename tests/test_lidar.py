@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from flight.frames import euler_to_quat_wxyz
 from flight.mission import parse_mission
 from perception.cloud import SensorMount
+from perception.frames import euler_to_quat_wxyz
 from sitl.lidar import LidarConfig, LidarSimulator
 from sitl.world import World
 from tests.conftest import mission_text

@@ -54,10 +54,10 @@ MAX_STDERR = 300
 def write_flight(folder: Path) -> Path:
     """A flight.mcap from a real Brain and the real logger: 88 Brain steps, a chunk every 10 ticks."""
     from flight.mission import load_mission
-    from flight.reference import Reference
     from perception.cloud import Cloud, SensorMount
     from policies.brain import BrainConfig, Observation, load_agent
     from policies.observations import ObservationConfig
+    from policies.reference import Reference
     from tests.policy_standins import standin_policies
 
     models = folder / "models"
@@ -111,7 +111,7 @@ def good_steps(good) -> list:
 
 
 def dualtrack(*args: str, timeout_s: float = 90.0) -> subprocess.CompletedProcess:
-    cmd = [str(DUALTRACK)] if DUALTRACK.exists() else [sys.executable, "-m", "flight.cli"]
+    cmd = [str(DUALTRACK)] if DUALTRACK.exists() else [sys.executable, "-m", "flight.cli.main"]
     return subprocess.run([*cmd, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout_s)
 
 

@@ -103,10 +103,10 @@ def test_a_mission_not_read_from_text_logs_no_text_and_reads_no_file(tmp_path, s
 
 def test_the_attached_policies_are_the_bytes_that_were_loaded_even_if_the_files_are_swapped(tmp_path, secret):
     from flight.mission import load_mission
-    from flight.reference import Reference
     from flight.replay import _logged_models
     from policies.brain import BrainConfig, load_agent
     from policies.observations import ObservationConfig
+    from policies.reference import Reference
     from tests.policy_standins import standin_policies
 
     models = tmp_path / "models"

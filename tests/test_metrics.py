@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from flight.mission import parse_mission
-from sitl.metrics import METRIC_KEYS, RUN_KEYS, compute_metrics, count_switches
+from sitl.harness.metrics import METRIC_KEYS, RUN_KEYS, compute_metrics, count_switches
 from tests.conftest import mission_text
 
 # A 10 m line north at 2 m, a cylinder of radius 0.5 whose axis stands 2 m east of its middle.

@@ -9,9 +9,9 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from flight.cli import main
+from flight.cli.main import main
 from flight.mission import Box, Cylinder, Hoop, Mesh, MissionError, Sphere, load_mission, parse_mission
-from sitl.paper_worlds import PAPER_SCENARIOS
+from sitl.harness.paper_worlds import PAPER_SCENARIOS
 from sitl.world import World
 from tests.conftest import BROKEN_DIR, DUALTRACK, SHIPPED_MISSIONS, mission_text
 

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from flight.frames import enu_to_ned, heading_enu_to_ned
 from flight.mission import Hoop, load_mission
-from flight.reference import Reference
-from sitl import paper_worlds
+from perception.frames import enu_to_ned, heading_enu_to_ned
+from policies.reference import Reference
+from sitl.harness import paper_worlds
 from sitl.world import World
 from tests.conftest import MISSIONS_DIR
 

@@ -18,11 +18,11 @@ import pytest
 
 from flight.cloud_wire import Reassembler, encode_scan
 from flight.mission import load_mission
-from flight.reference import Reference
 from perception.cloud import Cloud, Coverage
 from perception.level import LevelCloud, sensor_to_level_transform
 from perception.sectors import SectorConfig, SectorMemory
 from policies.brain import Observation, load_agent
+from policies.reference import Reference
 from tests.conftest import DUALTRACK, MISSIONS_DIR, REPO
 from tests.sitl_support.harness import CLOUD_KEY as KEY
 
@@ -131,7 +131,7 @@ def test_the_guard_brakes_towards_an_unknown_sector_and_not_away_from_it():
 
 def test_five_obstacles_at_20_percent_cloud_loss_reaches_its_goal_and_replays(tmp_path):
     out = tmp_path / "run"
-    cmd = [str(DUALTRACK)] if DUALTRACK.exists() else [sys.executable, "-m", "flight.cli"]
+    cmd = [str(DUALTRACK)] if DUALTRACK.exists() else [sys.executable, "-m", "flight.cli.main"]
     result = subprocess.run(
         [*cmd, "fly", str(MISSIONS_DIR / "five_obstacles.yaml"), "--cloud-loss", "0.2", "--out", str(out)],
         cwd=REPO,

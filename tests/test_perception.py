@@ -11,9 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flight.frames import euler_to_quat_wxyz, quat_wxyz_to_matrix
 from perception.cloud import Cloud, SensorMount
 from perception.encoding import EncodingConfig, encode_nearest_range, encode_raw_points
+from perception.frames import euler_to_quat_wxyz, quat_wxyz_to_matrix
 from perception.heuristic import collision_heuristic
 from perception.level import LevelConfig, preprocess, voxel_downsample
 

@@ -10,10 +10,7 @@ import onnx
 import pytest
 import torch
 
-from flight.reference import Reference
 from perception.encoding import EncodingConfig
-from policies.envs import DualtrackVecEnv, EnvConfig
-from policies.export import export_checkpoint
 from policies.observations import (
     ObservationConfig,
     apply_action,
@@ -22,9 +19,12 @@ from policies.observations import (
     single_observation,
     trt_observation,
 )
+from policies.reference import Reference
 from policies.runtime import PolicyLoadError, PolicyModel
-from policies.td3 import TD3Config, load_actor, train
-from policies.train_cli import add_train_parser, run_train
+from policies.training.envs import DualtrackVecEnv, EnvConfig
+from policies.training.export import export_checkpoint
+from policies.training.td3 import TD3Config, load_actor, train
+from policies.training.train_cli import add_train_parser, run_train
 
 OBS = ObservationConfig()
 LINE = Reference(np.array([[0.0, 0.0, -2.0], [10.0, 0.0, -2.0]]), "polyline", 1.0)
@@ -331,8 +331,8 @@ def test_train_command_refuses_a_bad_config(tmp_path, capsys):
 
 
 def test_train_cli_kinds_match_the_observations():
-    from policies import train_cli
     from policies.observations import KINDS
+    from policies.training import train_cli
 
     assert tuple(train_cli.KINDS) == tuple(KINDS)
 
@@ -363,7 +363,7 @@ def test_demonstrations_fill_the_buffer_with_the_experts_actions(tmp_path):
     import csv
 
     from policies.baselines import PotentialFieldAgent
-    from policies.td3 import ReplayBuffer, _CsvLog, _fill_with_demonstrations
+    from policies.training.td3 import ReplayBuffer, _CsvLog, _fill_with_demonstrations
 
     env_cfg = EnvConfig(kind="cva", num_envs=2, cva_max_steps=30)
     rb = ReplayBuffer(1000, env_cfg.observation.obs_dim("cva"), 3)

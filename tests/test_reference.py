@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from flight.mission import load_mission
-from flight.reference import NaturalCubicSpline, Reference
+from policies.reference import NaturalCubicSpline, Reference
 from tests.conftest import MISSIONS_DIR
 
 WAYPOINTS = np.array([[0, 0, -2], [4, 3, -2.5], [8, -1, -3], [12, 2, -2], [15, 0, -2.2]], dtype=float)

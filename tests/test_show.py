@@ -6,9 +6,9 @@ import matplotlib.image
 import numpy as np
 import pytest
 
-from flight.cli import main
+from flight.cli.main import main
 from flight.mission import load_mission
-from sitl.plot import FlownPath, plot_mission
+from sitl.harness.plot import FlownPath, plot_mission
 from tests.conftest import SHIPPED_MISSIONS
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from flight.frames import yaw_matrix_ned
 from flight.mission import COLLISION_CLEARANCE_M, parse_mission
+from perception.frames import yaw_matrix_ned
 from sitl.world import World
 from tests.conftest import mission_text
 

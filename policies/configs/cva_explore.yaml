@@ -1,5 +1,5 @@
 # pi_cva, run B: a smaller network updated twice as often, 3x the exploration noise, a 4 s horizon, c(t) blind
-# beyond the goal, a step penalty, alpha_7 = 0.3, and a shorter curriculum (see policies/envs.py RewardConfig).
+# beyond the goal, a step penalty, alpha_7 = 0.3, and a shorter curriculum (see policies/training/envs.py RewardConfig).
 td3:
   seed: 4
   total_timesteps: 500000

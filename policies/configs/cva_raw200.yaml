@@ -11,7 +11,7 @@ td3:
   checkpoint_every: 10000
   eval_every: 20000
   eval_episodes: 24
-  demo_transitions: 60000          # apf demonstrations prefill the replay buffer (policies/td3.py)
+  demo_transitions: 60000          # apf demonstrations prefill the replay buffer (policies/training/td3.py)
   stage_starts: [60000, 140000]    # 0.25 m cylinders from 60k, cuboids from 140k transitions
 env:
   num_envs: 4

@@ -1,6 +1,6 @@
 # pi_trt: the trajectory tracker (paper, "Trajectory Tracking"; curriculum in "Simulation setup").
-# `dualtrack train trt` reads this file; every key is a field of policies.td3.TD3Config (td3:) or
-# policies.envs.EnvConfig (env:). Units: metres, seconds, m/s.
+# `dualtrack train trt` reads this file; every key is a field of policies.training.td3.TD3Config (td3:) or
+# policies.training.envs.EnvConfig (env:). Units: metres, seconds, m/s.
 td3:
   seed: 1
   total_timesteps: 2000000

@@ -10,7 +10,7 @@ pi_cva holds control.
 Those steps are a stress test: the scans are taken at fixed points along the reference, and the vehicle's
 state does not follow the commands, so pi_cva holds control in about a third of them and the look-ahead
 runs in most of those. `--worlds N` measures the steps of real flights instead: the dual agent flies the
-first N of the generated worlds of `policies.evaluate_worlds` (seeds 1000 on, the `simple` model, in
+first N of the generated worlds of `sitl.harness.evaluate_worlds` (seeds 1000 on, the `simple` model, in
 this process), and the timings of all their steps are pooled. `--full` adds clouds in which all 21,600
 rays return: the synthetic worst case for perception (every point in its own voxel) and real scans of
 a closed room. Not a test:
@@ -36,12 +36,12 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 from flight.mission import load_mission  # noqa: E402
-from flight.reference import Reference  # noqa: E402
 from policies.brain import Brain, BrainConfig, Observation  # noqa: E402
-from policies.export import export_actor  # noqa: E402
 from policies.observations import ObservationConfig  # noqa: E402
+from policies.reference import Reference  # noqa: E402
 from policies.runtime import PolicyModel  # noqa: E402
-from policies.td3 import Actor  # noqa: E402
+from policies.training.export import export_actor  # noqa: E402
+from policies.training.td3 import Actor  # noqa: E402
 from sitl.lidar import LidarConfig, LidarSimulator  # noqa: E402
 from sitl.world import World  # noqa: E402
 
@@ -236,10 +236,10 @@ def room_mission():
 
 def flown(worlds: int) -> None:
     """Pool the decision timings of every step of the dual agent's flights on `worlds` generated worlds."""
-    from policies.evaluate_worlds import world_spec
-    from sitl.bench import AgentMaker
-    from sitl.episode import fly
-    from sitl.generate import generate
+    from sitl.harness.bench import AgentMaker
+    from sitl.harness.episode import fly
+    from sitl.harness.evaluate_worlds import world_spec
+    from sitl.harness.generate import generate
 
     steps, acting, maker = [], [], None
     for i in range(worlds):

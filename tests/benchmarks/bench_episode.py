@@ -1,4 +1,4 @@
-"""Benchmark (not a test): how much faster than real time `sitl.episode.fly` flies a mission in one process.
+"""Benchmark (not a test): how much faster than real time `sitl.harness.episode.fly` flies a mission in one process.
 
     .venv/bin/python tests/benchmarks/bench_episode.py [--mission missions/five_obstacles.yaml] [--repeats 3]
         [--fdm simple|jsbsim]
@@ -6,10 +6,10 @@
 Flies the mission with the `simple` vehicle model (0.01 s steps; `--fdm jsbsim`: 0.004 s), 25 Hz control
 and the paper's 21,600-ray LiDAR at the mission's rate, with two agents:
 - `brain`: the real decision core (`policies.brain.Brain`: perception, heuristic, switch with look-ahead)
-  on real ONNX policies, analytic stand-ins exported through `policies.export.export_actor` (a pi_trt
+  on real ONNX policies, analytic stand-ins exported through `policies.training.export.export_actor` (a pi_trt
   that accelerates towards q(t + 0.2 s); a pi_cva that heads for the rejoin point, pushed away from and
   slid around near obstacles), until trained models are ready;
-- `oracle`: `sitl.episode.ReferenceFollower`, a pure-python velocity controller (the runner's own cost).
+- `oracle`: `sitl.harness.episode.ReferenceFollower`, a pure-python velocity controller (the runner's own cost).
 
 Each is flown `--repeats` times (seeds 0, 1, ...); the table gives the simulated seconds (spawn to end,
 climb included) per wall-clock second, the control steps per wall second, and the decision time per
@@ -35,12 +35,12 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from flight.mission import load_mission  # noqa: E402
-from flight.reference import Reference  # noqa: E402
 from policies.brain import Brain, BrainConfig  # noqa: E402
-from policies.export import export_actor  # noqa: E402
 from policies.observations import ObservationConfig  # noqa: E402
+from policies.reference import Reference  # noqa: E402
 from policies.runtime import PolicyModel  # noqa: E402
-from sitl.episode import EpisodeResult, ReferenceFollower, fly  # noqa: E402
+from policies.training.export import export_actor  # noqa: E402
+from sitl.harness.episode import EpisodeResult, ReferenceFollower, fly  # noqa: E402
 from sitl.world import World  # noqa: E402
 
 

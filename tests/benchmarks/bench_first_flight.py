@@ -32,9 +32,7 @@ BIN = Path(sys.executable).parent / "dualtrack"
 
 def warm(cache: Path) -> float:
     env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
-    done = subprocess.run(
-        [sys.executable, str(REPO / "flight" / "main.py"), "--warm-up"], env=env, capture_output=True, text=True
-    )
+    done = subprocess.run([sys.executable, "-m", "flight", "--warm-up"], env=env, capture_output=True, text=True)
     if done.returncode != 0:
         raise SystemExit(done.stdout + done.stderr)
     return float(re.search(r"warmed up in ([0-9.]+) s", done.stdout).group(1))

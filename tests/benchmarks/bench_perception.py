@@ -22,9 +22,9 @@ import time
 import numpy as np
 import open3d as o3d
 
-from flight.frames import euler_to_quat_wxyz, quat_wxyz_to_matrix
 from perception.cloud import Cloud, SensorMount
 from perception.encoding import encode_nearest_range, encode_raw_points
+from perception.frames import euler_to_quat_wxyz, quat_wxyz_to_matrix
 from perception.heuristic import collision_heuristic
 from perception.level import LevelConfig, preprocess
 

@@ -22,8 +22,8 @@ import torch
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
-from policies.envs import DualtrackVecEnv, EnvConfig  # noqa: E402
-from policies.td3 import Actor, QNetwork  # noqa: E402
+from policies.training.envs import DualtrackVecEnv, EnvConfig  # noqa: E402
+from policies.training.td3 import Actor, QNetwork  # noqa: E402
 
 
 def env_rate(kind: str, stage: int, steps: int) -> float:
@@ -37,7 +37,7 @@ def env_rate(kind: str, stage: int, steps: int) -> float:
 
 
 def update_rate(obs_dim: int, hidden: tuple[int, ...], updates: int = 200, batch: int = 256) -> float:
-    """Critic + (every other step) actor updates per second, as policies/td3.py makes them."""
+    """Critic + (every other step) actor updates per second, as policies/training/td3.py makes them."""
     actor, q1, q2 = Actor(obs_dim, 3, hidden), QNetwork(obs_dim, 3, hidden), QNetwork(obs_dim, 3, hidden)
     q_opt = torch.optim.Adam(list(q1.parameters()) + list(q2.parameters()), lr=3e-4)
     a_opt = torch.optim.Adam(actor.parameters(), lr=3e-4)

@@ -33,9 +33,9 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))  # runnable as a plain script from anywhere
 
 from flight.cloud_wire import MAC_BYTES, Reassembler, encode_scan  # noqa: E402
-from flight.frames import euler_to_quat_wxyz  # noqa: E402
 from flight.mission import load_mission  # noqa: E402
 from perception.cloud import Cloud  # noqa: E402
+from perception.frames import euler_to_quat_wxyz  # noqa: E402
 from sitl.lidar import LidarConfig, LidarSimulator  # noqa: E402
 from sitl.world import World  # noqa: E402
 

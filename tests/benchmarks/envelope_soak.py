@@ -3,11 +3,11 @@
     .venv/bin/python tests/benchmarks/envelope_soak.py [--worlds 200] [--first-seed 9000] [--fdm jsbsim]
         [--agents push,random] [--duration-s 30] [--kind mixed:density=6] [--guard on|off] [--json OUT]
 
-Generated worlds (`sitl.generate`, `KIND,seed=S` for S = first_seed ...; by default boxes and cylinders at twice the
-bench's clutter, so that every run meets obstacles; the default 9000- range is
+Generated worlds (`sitl.harness.generate`, `KIND,seed=S` for S = first_seed ...; by default boxes and cylinders at
+twice the bench's clutter, so that every run meets obstacles; the default 9000- range is
 neither the test worlds' 1000- nor the validation worlds' 3000- and 7000-), each flown by each
-adversary of `sitl.adversary` (full speed at the nearest point; random commands) for duration_s after
-the climb, through `sitl.episode.fly` (the bench's runner), with the shipped guard (`--guard off`: no
+adversary of `sitl.harness.adversary` (full speed at the nearest point; random commands) for duration_s after
+the climb, through `sitl.harness.episode.fly` (the bench's runner), with the shipped guard (`--guard off`: no
 guard, the control). Prints a line per world that collided and a markdown summary: runs, collisions,
 the smallest clearance, the share of steps the guard changed, wall time. Exit status 0 when no run
 collided, 1 otherwise.
@@ -24,7 +24,7 @@ import time
 
 import numpy as np
 
-from sitl.adversary import ADVERSARIES, soak
+from sitl.harness.adversary import ADVERSARIES, soak
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -79,7 +79,7 @@ def mission_file(name: str, out: Path) -> Path:
         if not path.exists():
             raise SystemExit(f"soak: no mission {path}")
         return path
-    from sitl.generate import generate_mission, mission_to_yaml
+    from sitl.harness.generate import generate_mission, mission_to_yaml
 
     path = out / "missions" / (name.replace(":", "_").replace("=", "").replace(",", "_") + ".yaml")
     path.parent.mkdir(parents=True, exist_ok=True)

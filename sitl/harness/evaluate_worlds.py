@@ -1,12 +1,12 @@
 """Evaluate agents on generated worlds, the decision core's acceptance figures (issue "decision core"):
 
-    python -m policies.evaluate_worlds --worlds 200 --agents dual,single --json runs/eval/worlds.json
+    python -m sitl.harness.evaluate_worlds --worlds 200 --agents dual,single --json runs/eval/worlds.json
 
 World i (0-based) is `forest:seed=S` for even i and `mixed:seed=S` for odd i, S = first_seed + i // 2,
-with the generators' default densities (sitl.generate): cylinders around a straight 20 m reference, and
+with the generators' default densities (sitl.harness.generate): cylinders around a straight 20 m reference, and
 boxes and cylinders around a curved one. Training never sees these worlds (it draws its own curriculum
-worlds in policies.envs, and generate.py is not used there), and the default first seed, 1000, is
-outside every seed range of the tests. Each world is flown once per agent by `sitl.episode.fly`, the
+worlds in policies.training.envs, and generate.py is not used there), and the default first seed, 1000, is
+outside every seed range of the tests. Each world is flown once per agent by `sitl.harness.episode.fly`, the
 bench's in-process flight, on the `simple` vehicle model (or --fdm jsbsim) at the reference's 1 m/s,
 with the LiDAR seeded by the world index.
 
@@ -22,21 +22,21 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from flight.reference import Reference
 from policies.brain import SWITCH_HEURISTIC, BrainConfig, with_governor, without_governor
 from policies.governor import GovernorConfig
 from policies.guard import GuardConfig
+from policies.reference import Reference
 from policies.runtime import PolicyLoadError
-from sitl.bench import AgentMaker
-from sitl.episode import fly
-from sitl.generate import generate
+from sitl.harness.bench import AgentMaker
+from sitl.harness.episode import fly
+from sitl.harness.generate import generate
+from sitl.harness.stats import summarize
 from sitl.world import World
 
 AGENTS = ("dual", "single")
@@ -45,68 +45,6 @@ AGENTS = ("dual", "single")
 def world_spec(index: int, first_seed: int) -> tuple[str, dict]:
     """The generator kind and parameters of world `index`."""
     return ("forest" if index % 2 == 0 else "mixed"), {"seed": first_seed + index // 2}
-
-
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The 95 % Wilson score interval of a rate (lower, upper)."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return (max(0.0, centre - half), min(1.0, centre + half))
-
-
-def mcnemar_one_sided(wins: int, losses: int) -> float:
-    """The exact one-sided McNemar test of paired runs (the same worlds and seeds flown by two agents):
-    wins, the pairs agent A succeeded and agent B failed; losses, the reverse. Returns the p-value of
-    "A succeeds no more often than B", P(X >= wins) for X ~ Binomial(wins + losses, 1/2): small when A
-    is ahead by more than chance. Pairs both agents succeeded or both failed tell nothing about which
-    is ahead, and do not count. 1.0 when there is no discordant pair."""
-    if wins < 0 or losses < 0:
-        raise ValueError(f"mcnemar_one_sided: counts must be >= 0, got {wins}, {losses}")
-    n = wins + losses
-    return sum(math.comb(n, k) for k in range(wins, n + 1)) / 2**n
-
-
-def paired_successes(runs_a: list[dict], runs_b: list[dict]) -> tuple[int, int, int]:
-    """(pairs, wins, losses) of two agents' runs matched by (mission, seed): pairs, how many matched;
-    wins, those A succeeded and B did not; losses, the reverse. Unmatched runs are left out."""
-    b = {(r["mission"], r["seed"]): bool(r["success"]) for r in runs_b}
-    pairs = wins = losses = 0
-    for r in runs_a:
-        key = (r["mission"], r["seed"])
-        if key not in b:
-            continue
-        pairs += 1
-        wins += bool(r["success"]) and not b[key]
-        losses += b[key] and not bool(r["success"])
-    return pairs, wins, losses
-
-
-def summarize(runs: list[dict]) -> dict:
-    """Rates and means of a list of run records (metrics plus end_reason)."""
-    n = len(runs)
-    succ = sum(r["success"] for r in runs)
-    coll = sum(r["collided"] for r in runs)
-    stuck = sum(r["end_reason"] == "timeout" for r in runs)
-    ok = [r for r in runs if r["success"]]
-    p50 = [r["step_ms_p50"] for r in runs if r["step_ms_p50"] is not None]
-    p99 = [r["step_ms_p99"] for r in runs if r["step_ms_p99"] is not None]
-    return {
-        "runs": n,
-        "success": succ / n if n else math.nan,
-        "success_ci95": wilson(succ, n),
-        "collided": coll / n if n else math.nan,
-        "collided_ci95": wilson(coll, n),
-        "stuck": stuck / n if n else math.nan,
-        "M_dev_m": float(np.mean([r["M_dev_m"] for r in ok])) if ok else math.nan,
-        "T_exec_s": float(np.mean([r["T_exec_s"] for r in ok])) if ok else math.nan,
-        "switches": float(np.mean([r["switches"] for r in runs])) if runs else math.nan,
-        "step_ms_p50": float(np.median(p50)) if p50 else math.nan,
-        "step_ms_p99": float(np.median(p99)) if p99 else math.nan,
-        "step_ms_p99_worst": float(np.max(p99)) if p99 else math.nan,
-    }
 
 
 def table(summaries: dict[str, dict]) -> str:

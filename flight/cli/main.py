@@ -11,13 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # argparse's own usage errors are bad input too: status 2
-        self.print_usage(sys.stderr)
-        self.exit(EXIT_BAD_INPUT, f"{self.prog}: error: {message}\n")
+from flight.exit_codes import EXIT_BAD_INPUT, EXIT_OK, StrictParser
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
@@ -28,8 +22,8 @@ def _cmd_show(args: argparse.Namespace) -> int:
     if out.suffix.lower() != ".png":
         print(f"dualtrack show: --out must name a .png file, got {str(out)!r}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    from flight.reference import Reference
-    from sitl.plot import plot_mission
+    from policies.reference import Reference
+    from sitl.harness.plot import plot_mission
     from sitl.world import World
 
     world = World.from_mission(mission)
@@ -42,7 +36,7 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 def _cmd_check(args: argparse.Namespace) -> int:
     from flight.mission import load_mission
-    from flight.reference import Reference
+    from policies.reference import Reference
     from sitl.world import World
 
     for path in args.missions:
@@ -72,7 +66,7 @@ def _cmd_sitl(args: argparse.Namespace) -> int:
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
-    from flight.fly import fly_command
+    from flight.cli.fly import fly_command
 
     return fly_command(args)
 
@@ -112,7 +106,7 @@ def _cmd_keygen(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from sitl.bench import bench_command
+    from flight.cli.bench import bench_command
 
     return bench_command(args)
 
@@ -132,8 +126,8 @@ def _summary(mission, world, reference) -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="dualtrack", description="Dual-agent trajectory tracking through clutter, over PX4.")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = StrictParser(prog="dualtrack", description="Dual-agent trajectory tracking through clutter, over PX4.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=StrictParser)
 
     show = sub.add_parser("show", help="draw a mission: top and side views of its obstacles and reference")
     show.add_argument("mission", help="mission file (YAML)")
@@ -235,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     bench.set_defaults(func=_cmd_bench)
 
-    from policies.train_cli import add_train_parser  # light: torch loads only when training starts
+    from policies.training.train_cli import add_train_parser  # light: torch loads only when training starts
 
     add_train_parser(sub)
     return parser

@@ -32,7 +32,7 @@ The episode ends:
 
 The trajectory is recorded at every model sub-step (dense: the metrics' collision check sees every
 sample) and, per control step, the time, true position, acting policy, command and decision time.
-Metrics come from `sitl.metrics.compute_metrics`, the one definition.
+Metrics come from `sitl.harness.metrics.compute_metrics`, the one definition.
 
 Deterministic: the same mission, agent (reset at the start) and seed give the same trajectory, bit for
 bit; only `wall_s` and the decision timings vary. The vehicle model draws no random numbers here (no
@@ -48,13 +48,13 @@ from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
 
-from flight.frames import wrap_pi
 from flight.mission import COLLISION_CLEARANCE_M, Mission
-from flight.reference import Reference
 from perception.cloud import Cloud
+from perception.frames import wrap_pi
 from policies.brain import Decision, Observation, StepTimings
+from policies.reference import Reference
+from sitl.harness.metrics import RunMetrics, compute_metrics
 from sitl.lidar import LidarConfig, LidarSimulator
-from sitl.metrics import RunMetrics, compute_metrics
 from sitl.runner import FDMS, make_model
 from sitl.vehicle import Setpoint, VehicleState
 from sitl.world import World
@@ -94,7 +94,7 @@ class EpisodeResult:
     end_reason: "goal", "collision", "timeout" or "wall_limit"; end_time_s: the last sample's time, s.
     scans: LiDAR scans cast (those handed to the agent; scan_id is the slot of the schedule).
     wall_s: wall-clock seconds the episode took (the only field that is not deterministic, with step_ms).
-    metrics: `sitl.metrics.compute_metrics` of this flight.
+    metrics: `sitl.harness.metrics.compute_metrics` of this flight.
     """
 
     mission: str

@@ -33,7 +33,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from policies.envs import DualtrackVecEnv, EnvConfig, evaluate, n_stages
+from policies.training.envs import DualtrackVecEnv, EnvConfig, evaluate, n_stages
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ from typing import Literal
 import numpy as np
 
 from flight.mission import COLLISION_CLEARANCE_M, Mission
-from flight.reference import Reference
+from policies.reference import Reference
 from sitl.world import World
 
 METRIC_KEYS = (

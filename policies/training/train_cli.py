@@ -1,10 +1,10 @@
 """`dualtrack train trt|cva|single`: reproduce a shipped policy from its YAML configuration.
 
     dualtrack train trt [--config FILE] [--steps N] [--seed S] [--out DIR] [--resume]
-    python -m policies.train_cli trt ...            (the same, without the dualtrack entry point)
+    python -m policies.training.train_cli trt ...            (the same, without the dualtrack entry point)
 
-The configuration (default policies/configs/KIND.yaml) has two sections, `td3:` (policies.td3.TD3Config)
-and `env:` (policies.envs.EnvConfig, with `reward:` and `observation:` inside); keys that are not fields
+The configuration (default policies/configs/KIND.yaml) has two sections, `td3:` (policies.training.td3.TD3Config)
+and `env:` (policies.training.envs.EnvConfig, with `reward:` and `observation:` inside); keys that are not fields
 of those dataclasses, or values of the wrong type, are refused with exit status 2 before anything runs.
 --steps and --seed override td3.total_timesteps and td3.seed. Output in DIR (default runs/train/KIND):
 checkpoint.pt, episodes.csv, eval.csv, progress.json, curves.png, config.json.
@@ -21,10 +21,12 @@ from pathlib import Path
 
 import yaml
 
+from flight.exit_codes import EXIT_BAD_INPUT, EXIT_OK
+
 # Light imports only: `dualtrack --help` must not wait for torch, Open3D or the simulator.
 KINDS = ("trt", "cva", "single")  # policies.observations.KINDS
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
 
 class ConfigError(ValueError):
@@ -47,8 +49,8 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
 
 def load_train_config(path: str | Path, kind: str):
     """(TD3Config, EnvConfig) from a YAML file; ConfigError naming the file and key on any problem."""
-    from policies.envs import EnvConfig
-    from policies.td3 import TD3Config
+    from policies.training.envs import EnvConfig
+    from policies.training.td3 import TD3Config
 
     path = Path(path)
     try:
@@ -75,8 +77,8 @@ def load_train_config(path: str | Path, kind: str):
 def _build(cls, data, where: str):
     """A frozen dataclass `cls` from a mapping, checking keys and types (nested dataclasses recurse)."""
     from perception.encoding import EncodingConfig
-    from policies.envs import RewardConfig
     from policies.observations import ObservationConfig
+    from policies.training.envs import RewardConfig
 
     nested = {"reward": RewardConfig, "observation": ObservationConfig, "encoding": EncodingConfig}
     if not isinstance(data, dict):
@@ -133,7 +135,7 @@ def _coerce(value, hint, where: str):
 
 def run_train(args: argparse.Namespace) -> int:
     """Run `train` from parsed arguments; 0 when done, 2 on a bad configuration or option."""
-    from policies.td3 import train
+    from policies.training.td3 import train
 
     config_path = Path(args.config) if args.config else CONFIG_DIR / f"{args.kind}.yaml"
     try:
@@ -154,7 +156,7 @@ def run_train(args: argparse.Namespace) -> int:
     init_checkpoint = None
     if td3.init_from is not None and not args.resume:
         try:
-            from policies.td3 import check_init_from
+            from policies.training.td3 import check_init_from
 
             init_checkpoint = check_init_from(td3.init_from, env)
         except (FileNotFoundError, ValueError) as exc:
@@ -167,11 +169,11 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m policies.train_cli")
+    parser = argparse.ArgumentParser(prog="python -m policies.training.train_cli")
     sub = parser.add_subparsers(dest="command", required=True)
     add_train_parser(sub)
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in KINDS:  # `python -m policies.train_cli trt ...` without the word "train"
+    if argv and argv[0] in KINDS:  # `python -m policies.training.train_cli trt ...` without the word "train"
         argv = ["train", *argv]
     args = parser.parse_args(argv)
     return int(args.func(args))

@@ -1,6 +1,6 @@
 """Write a shipped policy's model card from its training run and its evaluations:
 
-    python -m policies.model_card --onnx policies/models/cva.onnx --run runs/train/cva \
+    python -m policies.training.model_card --onnx policies/models/cva.onnx --run runs/train/cva \
         [--worlds runs/eval/worlds.json] [--status "..."] [--config policies/configs/cva.yaml]
 
 The card (`<onnx stem>.md` beside the file) gives what DESIGN.md and the issue ask of one: the layout
@@ -8,7 +8,7 @@ and network (from the file's own metadata, so the card cannot disagree with the 
 (transitions, wall time, throughput, machine, curriculum, randomisation, the configuration file), the
 learning curves (copied beside the card as `<stem>_curves.png`), the held-out evaluations recorded
 during training (`eval.csv`), and, with --worlds, the agent's results on generated worlds
-(`python -m policies.evaluate_worlds --json`). The status paragraph says, in words, what the file is
+(`python -m sitl.harness.evaluate_worlds --json`). The status paragraph says, in words, what the file is
 good for; it is the one part written by hand.
 """
 
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import onnx
 
-from policies.export import META_PREFIX
+from policies.training.export import META_PREFIX
 
 NAMES = {"trt": "pi_trt, the trajectory tracker", "cva": "pi_cva, the collision avoider", "single": "the single agent"}
 
@@ -65,13 +65,13 @@ def card(onnx_path: Path, run: Path, worlds: Path | None, status: str, config_fi
         f"{meta.get('action_scale_mps', '?')} m/s per 0.04 s step |",
         f"| network | MLP {obs_dim} → {' → '.join(str(h) for h in hidden)} → 3, ReLU, tanh output; "
         f"{size_kb:.0f} KB ONNX, onnxruntime with one thread |",
-        f"| algorithm | TD3 (`policies/td3.py`), configuration `{config_file}`, seed {td3.get('seed', '?')}, "
+        f"| algorithm | TD3 (`policies/training/td3.py`), configuration `{config_file}`, seed {td3.get('seed', '?')}, "
         f"gamma {td3.get('gamma', '?')}, {td3.get('updates_per_transition', '?')} updates per transition, "
         f"exploration noise {td3.get('exploration_noise', '?')} |",
         f"| training | {progress['step']:,} transitions ({progress['updates']:,} updates) in {wall_min:.0f} min "
         f"of wall time, {progress['step'] / max(progress['wall_s'], 1e-9):.0f} transitions/s on one core of "
         f"{platform.machine()} Linux with 2 cores (other jobs shared the machine) |",
-        f"| curriculum | stages begin at {td3.get('stage_starts', [])} transitions (`policies/envs.py`) |",
+        f"| curriculum | stages begin at {td3.get('stage_starts', [])} transitions (`policies/training/envs.py`) |",
         f"| randomisation | time constant {env.get('time_constant_s')} s, command delay "
         f"{env.get('command_delay_steps')} periods, range noise {env.get('range_noise_m')} m, "
         f"dropout {env.get('dropout')} |",
@@ -99,12 +99,12 @@ def card(onnx_path: Path, run: Path, worlds: Path | None, status: str, config_fi
         lines += [
             "",
             "## Evaluation: generated worlds",
-            f"`python -m policies.evaluate_worlds --worlds {args.get('worlds')} --agents {args.get('agents')}"
+            f"`python -m sitl.harness.evaluate_worlds --worlds {args.get('worlds')} --agents {args.get('agents')}"
             f" --first-seed {args.get('first_seed')} --switch {args.get('switch')}"
             f" --lookahead-w {args.get('lookahead_w')}` on the `{args.get('fdm')}` model:",
             "",
         ]
-        from policies.evaluate_worlds import table
+        from sitl.harness.evaluate_worlds import table
 
         lines.append(table(data["summaries"]))
     lines.append("")

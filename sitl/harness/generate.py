@@ -10,7 +10,7 @@ names it and lists the accepted keys with their defaults), `generate(kind, param
 `generate_mission(text)`) builds the `flight.mission.Mission`, validated by the same pydantic models as a
 mission file, and `mission_to_yaml(mission)` writes it as a mission file that `load_mission` reads back
 to the same Mission. The same spec gives the same mission, bit for bit, with the pinned numpy.
-`python -m sitl.generate SPEC --out FILE` writes one (exit status 2 on a bad spec).
+`python -m sitl.harness.generate SPEC --out FILE` writes one (exit status 2 on a bad spec).
 
 Kinds (all in PX4 local NED; the reference at 2 m altitude, z = -2.0, flown at 1.0 m/s; goal radius
 0.3 m; timeout 3 x the reference's duration + 20 s; every obstacle 5 m tall, standing on the ground):
@@ -52,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from flight.mission import Mission, Obstacle
-from flight.reference import Reference
+from policies.reference import Reference
 
 ALTITUDE_Z_M = -2.0  # the reference's z: 2 m altitude
 SPEED_MPS = 1.0
@@ -521,10 +521,10 @@ def mission_to_yaml(mission: Mission, header: str | None = None) -> str:
     header: comment lines to put on top (default: how to regenerate a generated mission)."""
     data = mission.model_dump(mode="python", exclude={"base_dir"})
     if header is None:
-        header = "Written by sitl.generate.mission_to_yaml; frame NED (z down, 2 m altitude = -2.0)."
+        header = "Written by sitl.harness.generate.mission_to_yaml; frame NED (z down, 2 m altitude = -2.0)."
         if mission.description.startswith("generated: "):
             spec = mission.description[len("generated: ") :]
-            header += f"\nRegenerate: python -m sitl.generate '{spec}' --out FILE"
+            header += f"\nRegenerate: python -m sitl.harness.generate '{spec}' --out FILE"
     lines = [f"# {line}" if line else "#" for line in header.splitlines()]
     lines += [
         f"name: {_yaml_value(mission.name)}",
@@ -553,12 +553,14 @@ def mission_to_yaml(mission: Mission, header: str | None = None) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """`python -m sitl.generate SPEC [--out FILE]`: write the mission of a spec (stdout without --out).
+    """`python -m sitl.harness.generate SPEC [--out FILE]`: write the mission of a spec (stdout without --out).
     Exit status 0 done, 2 bad spec (nothing written)."""
     import argparse
     import sys
 
-    parser = argparse.ArgumentParser(prog="python -m sitl.generate", description="Write a generated mission file.")
+    parser = argparse.ArgumentParser(
+        prog="python -m sitl.harness.generate", description="Write a generated mission file."
+    )
     parser.add_argument("spec", help="KIND:key=value,... e.g. forest:density=4,length=20,radius=0.3,seed=7")
     parser.add_argument("--out", type=Path, default=None, help="mission file to write (default: stdout)")
     args = parser.parse_args(argv)

@@ -37,7 +37,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from flight.mission import Box, Cylinder
-from flight.reference import Reference
 from perception.encoding import encode
 from perception.heuristic import HeuristicConfig, collision_heuristic
 from perception.level import LevelConfig, preprocess
@@ -51,6 +50,7 @@ from policies.observations import (
     single_observation,
     trt_observation,
 )
+from policies.reference import Reference
 from sitl.dynamics_simple import SimpleQuadModel
 from sitl.lidar import LidarConfig, LidarSimulator
 from sitl.vehicle import Setpoint

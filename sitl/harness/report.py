@@ -4,14 +4,14 @@ results.md holds the bench's realtime factor, then:
 - per mission file, a table laid out as the paper's: one row per agent, with success (n/N), L_traj m,
   T_exec s, M_dev m, min clearance m, switches and the step time p50 / p99 ms (means over the seeds, of
   every run, successful or not; "-" where no run has a value: no obstacles, no timed step). For the
-  paper's six scenarios (`sitl.paper_worlds.PAPER_SCENARIOS`, recognised by the mission's name, which is
+  paper's six scenarios (`sitl.harness.paper_worlds.PAPER_SCENARIOS`, recognised by the mission's name, which is
   the scenario's name there) the paper's rows follow ours: "paper: dual", "paper: single" and "paper:
   optim" from `paper_table` in missions/data/paper-worlds.yaml. The paper's table gives L_traj, T_exec
   and M_dev only, for its dual agent and its "SOTA" optimisation baseline (which failed the warehouse);
   everything it does not give is "-", the whole single-agent row among it. Below each such table, the
   dual agent's M_dev against the paper's dual agent; at the top, in how many of the scenarios flown it
   reached the goal in every run with a mean M_dev below the paper's.
-- for the generated worlds, one summary over all of them per agent (`policies.evaluate_worlds.summarize`:
+- for the generated worlds, one summary over all of them per agent (`sitl.harness.stats.summarize`:
   success and collision rates with their 95 % Wilson intervals, the share of runs stuck, i.e. timed out,
   and the mean M_dev and T_exec of the successful runs), the first agent listed against each other on
   the same worlds and seeds (the worlds only one of the two flew to the goal, and the one-sided exact
@@ -21,7 +21,7 @@ results.md holds the bench's realtime factor, then:
 Figures (about 900 x 450 px at 100 dpi): a top view and a side view of the obstacles (at t = 0), the
 reference, the start and the goal, and each agent's flown path of seed 0 from the start point to its end
 (the true position at every control step): the dual agent's coloured by the policy in control (pi_trt,
-pi_cva, hold), every other agent in a colour of its own. The views are those of `sitl.plot` (the same
+pi_cva, hold), every other agent in a colour of its own. The views are those of `sitl.harness.plot` (the same
 projections, obstacles and path drawing as `dualtrack show`), on a smaller canvas with a shared legend.
 """
 
@@ -32,13 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
-from flight.frames import ned_to_plot_side, ned_to_plot_top
 from flight.mission import Mission
-from flight.reference import Reference
-from policies.evaluate_worlds import mcnemar_one_sided, paired_successes, summarize
-from sitl.bench import BenchMission, BenchResult, BenchRun, FlownTrack
-from sitl.paper_worlds import PAPER_SCENARIOS, paper_table
-from sitl.plot import FlownPath, _draw_obstacles, _draw_path, _side_axis, plt
+from perception.frames import ned_to_plot_side, ned_to_plot_top
+from policies.reference import Reference
+from sitl.harness.bench import BenchMission, BenchResult, BenchRun, FlownTrack
+from sitl.harness.paper_worlds import PAPER_SCENARIOS, paper_table
+from sitl.harness.plot import FlownPath, _draw_obstacles, _draw_path, _side_axis, plt
+from sitl.harness.stats import mcnemar_one_sided, paired_successes, summarize
 from sitl.world import World
 
 FIGSIZE_IN = (9.0, 4.5)  # at DPI: 900 x 450 px
@@ -158,7 +158,7 @@ def generated_summary(result: BenchResult) -> str:
 def generated_comparison(result: BenchResult) -> str:
     """The first agent listed against each other one on the same generated worlds (and seeds): the
     worlds only it flew to the goal, those only the other did, and the one-sided exact McNemar p-value
-    that it is ahead (`policies.evaluate_worlds.mcnemar_one_sided`). "" with fewer than two agents."""
+    that it is ahead (`sitl.harness.stats.mcnemar_one_sided`). "" with fewer than two agents."""
     if len(result.agents) < 2:
         return ""
     by_agent = {agent: [r.metrics for r in _generated_runs(result, agent)] for agent in result.agents}

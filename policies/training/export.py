@@ -110,8 +110,8 @@ def export_actor(
 
 
 def export_checkpoint(checkpoint: str | Path, path: str | Path) -> Path:
-    """Export the actor of a TD3 checkpoint (policies/td3.py) with the configuration it was trained on."""
-    from policies.td3 import _obs_config_from_meta, load_actor
+    """Export the actor of a TD3 checkpoint (policies/training/td3.py) with the configuration it was trained on."""
+    from policies.training.td3 import _obs_config_from_meta, load_actor
 
     actor, meta = load_actor(checkpoint)
     config = _obs_config_from_meta(meta)

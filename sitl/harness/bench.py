@@ -6,9 +6,9 @@ metrics of DESIGN.md for every run.
 
 Missions: mission files, folders (every `*.yaml` directly inside, sorted by name; sub-folders such as
 `missions/data` are not read), and the generated worlds of each `--generate KIND:key=value,...`
-(`sitl.generate`). A spec may hold `count=N` (taken out here, before the generator reads the spec): N
+(`sitl.harness.generate`). A spec may hold `count=N` (taken out here, before the generator reads the spec): N
 worlds with the generator seeds seed, seed + 1, ..., seed + N - 1 (default 1). Every mission is flown
-by every agent `--seeds N` times through `sitl.episode.fly`, the runner of the tests and the evaluation,
+by every agent `--seeds N` times through `sitl.harness.episode.fly`, the runner of the tests and the evaluation,
 in this order: missions as given (files, then folders' files, then generated worlds, in command-line
 order), agents as given, seeds 0 .. N-1. Run k's seed is k: it seeds the LiDAR's noise and dropout and a
 random horizontal start offset of at most `START_JITTER_M` (0.1 m) when N > 1 (none when N = 1, so that a
@@ -25,11 +25,11 @@ generator spec built, and every policy file an agent needs is loaded and checked
 ran exits 0 whatever the agents scored (the scores are its output, not its verdict).
 
 Output: `--json OUT` writes `{"runs": [run, ...], "extra": [info, ...]}`: each run exactly the metric
-keys of DESIGN.md plus mission, agent and seed (`sitl.metrics.RUN_KEYS`); `extra` is parallel to
+keys of DESIGN.md plus mission, agent and seed (`sitl.harness.metrics.RUN_KEYS`); `extra` is parallel to
 `runs` and holds what the contract does not (end_reason, the source, the vehicle model, wall seconds,
 simulated seconds and the realtime factor). The same command gives the same file, byte for byte, but
 for the timings: step_ms_p50/p99 in runs and wall_s/realtime_factor in extra. `--report DIR` writes
-`DIR/results.md` and a figure per mission (`sitl.report`; with `--report-figures failures`, a generated
+`DIR/results.md` and a figure per mission (`sitl.harness.report`; with `--report-figures failures`, a generated
 world gets one only when the first agent listed failed it). stdout gets a line per mission and agent
 and the bench's realtime factor (simulated seconds of all runs, climbs included, over the wall seconds
 of the flying, from the first World built to the last run's end).
@@ -37,12 +37,10 @@ of the flying, from the first World built to the last run's end).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import json
 import math
-import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -51,17 +49,14 @@ from pathlib import Path
 import numpy as np
 
 from flight.mission import Mission, MissionError, Problem, load_mission
-from flight.reference import Reference
 from policies.baselines import make_baseline
-from policies.brain import Brain, BrainConfig, SingleAgent, load_agent, without_governor
-from policies.runtime import PolicyLoadError
-from sitl.episode import Agent, EpisodeResult, fly
-from sitl.generate import format_spec, generate, parse_generate_spec
-from sitl.metrics import AGENTS, RUN_KEYS
-from sitl.runner import FDMS
+from policies.brain import Brain, BrainConfig, SingleAgent, load_agent
+from policies.reference import Reference
+from sitl.harness.episode import Agent, EpisodeResult, fly
+from sitl.harness.generate import format_spec, generate, parse_generate_spec
+from sitl.harness.metrics import AGENTS, RUN_KEYS
 from sitl.world import World
 
-EXIT_OK, EXIT_BAD_INPUT = 0, 2
 START_JITTER_M = 0.1  # the start offset's largest radius when a mission is flown with several seeds, m
 TIMING_KEYS = ("step_ms_p50", "step_ms_p99")  # the runs' only keys that differ between identical benches
 POLICY_AGENTS = ("dual", "single")  # the agents that need policy files
@@ -98,7 +93,7 @@ class FlownTrack:
 
 @dataclass(frozen=True)
 class BenchRun:
-    """One flown run: metrics (exactly `sitl.metrics.RUN_KEYS`) and what the contract does not hold."""
+    """One flown run: metrics (exactly `sitl.harness.metrics.RUN_KEYS`) and what the contract does not hold."""
 
     metrics: dict
     end_reason: str
@@ -436,43 +431,3 @@ def write_json(result: BenchResult, out: str | Path) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result.to_json(), indent=2, allow_nan=False) + "\n", encoding="utf-8")
     return out
-
-
-def _check_outputs(args: argparse.Namespace) -> None:
-    if args.json is not None and Path(args.json).is_dir():
-        raise BenchInputError(f"--json {args.json!r} is a folder; it must name the JSON file to write")
-    if args.report is not None and Path(args.report).exists() and not Path(args.report).is_dir():
-        raise BenchInputError(f"--report {args.report!r} is a file; it must name a folder")
-
-
-def bench_command(args: argparse.Namespace) -> int:
-    """`dualtrack bench` from its parsed arguments (flight/cli.py). Exit status 0 when the bench ran,
-    2 on bad input (printed on stderr; nothing flown)."""
-    try:
-        agents = parse_agents(args.agents)
-        if args.seeds < 1:
-            raise BenchInputError(f"--seeds must be an integer >= 1, got {args.seeds}")
-        if args.fdm not in FDMS:
-            raise BenchInputError(f"--fdm must be one of {', '.join(FDMS)}, got {args.fdm!r}")
-        _check_outputs(args)
-        missions = collect_missions(args.missions, args.generate or [])
-        base = None if getattr(args, "governor", True) else without_governor(BrainConfig())
-        maker = AgentMaker(agents, args.models, missions[0].mission, base)
-    except BenchInputError as exc:
-        print(f"dualtrack bench: error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-    except PolicyLoadError as exc:
-        print(f"dualtrack bench: error: cannot load a policy: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
-
-    result = run_bench(missions, agents, maker, fdm=args.fdm, seeds=args.seeds, progress=not args.no_progress)
-    for line in summary_lines(result):
-        print(line)
-    if args.json is not None:
-        print(f"wrote {write_json(result, args.json)}")
-    if args.report is not None:
-        from sitl.report import write_report
-
-        figures = getattr(args, "report_figures", "all")
-        print(f"wrote {write_report(result, args.report, generated_figures=figures)}")
-    return EXIT_OK

@@ -34,8 +34,8 @@ from policies.brain import (
     refuse_or_perceive,
     warm_up,
 )
-from sitl.episode import fly
-from sitl.generate import generate_mission
+from sitl.harness.episode import fly
+from sitl.harness.generate import generate_mission
 from sitl.world import World
 
 ADVERSARIES = ("push", "random")

@@ -2,7 +2,7 @@
 
 What a user looks at before flying a new mission (`dualtrack show`), and the figure behind every flight
 and bench report. Plots are an edge: NED is converted to map coordinates here, with the functions of
-`flight.frames`, and nowhere else.
+`perception.frames`, and nowhere else.
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
 from matplotlib.patches import Circle, Polygon  # noqa: E402
 
-from flight.frames import ned_to_plot_side, ned_to_plot_top  # noqa: E402
 from flight.mission import Mission  # noqa: E402
-from flight.reference import Reference  # noqa: E402
+from perception.frames import ned_to_plot_side, ned_to_plot_top  # noqa: E402
+from policies.reference import Reference  # noqa: E402
 from sitl.world import World  # noqa: E402
 
 _STATIC_COLOUR = "#7f8c8d"

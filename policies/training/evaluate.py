@@ -1,10 +1,10 @@
 """Evaluate a policy file (ONNX, through policies.runtime as flight loads it) on held-out training episodes.
 
-    python -m policies.evaluate policies/models/trt.onnx --kind trt --stage 1 --episodes 50 --seed 20000
+    python -m policies.training.evaluate policies/models/trt.onnx --kind trt --stage 1 --episodes 50 --seed 20000
 
 Held-out: the episodes are drawn from `--seed`, a seed range training never uses (training seeds its
 environments from td3.seed and td3.seed + 7919 * step; evaluation during training uses td3.eval_seed).
-Prints one JSON object: the summary of policies.envs.evaluate (mean |e(t)|, following share, success...),
+Prints one JSON object: the summary of policies.training.envs.evaluate (mean |e(t)|, following share, success...),
 plus the environment configuration used. Exit status 2 on a bad file.
 """
 
@@ -17,9 +17,9 @@ import sys
 
 import numpy as np
 
-from policies.envs import EnvConfig, evaluate
 from policies.observations import KINDS, ObservationConfig
 from policies.runtime import PolicyLoadError, PolicyModel
+from policies.training.envs import EnvConfig, evaluate
 
 
 def evaluate_file(
@@ -46,7 +46,7 @@ def evaluate_file(
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m policies.evaluate", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m policies.training.evaluate", description=__doc__.splitlines()[0])
     p.add_argument("policy", help="ONNX policy file")
     p.add_argument("--kind", choices=KINDS, required=True)
     p.add_argument("--stage", type=int, default=1)

@@ -13,14 +13,28 @@ The paper's pi_trt sees the errors to the current reference point q(t) and to th
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Literal
+from typing import Literal, Protocol
 
 import numpy as np
 
 from perception.jit import jit
 
-if TYPE_CHECKING:
-    from flight.mission import Mission
+
+class _ReferenceSpec(Protocol):
+    kind: Literal["polyline", "spline"]
+    speed_mps: float
+
+
+class MissionReference(Protocol):
+    """What Reference.from_mission reads of a mission (flight.mission.Mission has it): the decision core
+    does not import the companion's mission loader."""
+
+    @property
+    def reference(self) -> _ReferenceSpec: ...
+
+    @property
+    def reference_points_ned(self) -> np.ndarray: ...
+
 
 # The spline is tabulated densely enough that the chord of a table step is within a few micrometres of
 # the curve for any turn the vehicle can fly (radius >= v^2 / a_max = 0.5 m at 1 m/s, 2 m/s^2).
@@ -131,7 +145,7 @@ class Reference:
             raise ValueError("consecutive reference points must differ")
 
     @classmethod
-    def from_mission(cls, mission: Mission) -> Reference:
+    def from_mission(cls, mission: MissionReference) -> Reference:
         spec = mission.reference
         return cls(mission.reference_points_ned, spec.kind, spec.speed_mps)
 

@@ -19,13 +19,13 @@ processes, over real MAVLink and the real cloud stream on loopback, then the met
    SITL's ground truth reports a crash, the flight is ended at once (a wreck does not land). Then the SITL
    is stopped (SIGINT: it closes its ground-truth log). On every way out (an error, KeyboardInterrupt,
    SIGTERM) both children are ended: SIGINT, then SIGTERM, then SIGKILL, each after a grace period.
-4. DIR/metrics.json: DESIGN.md's metrics (sitl.metrics.compute_metrics) from the SITL's ground truth
+4. DIR/metrics.json: DESIGN.md's metrics (sitl.harness.metrics.compute_metrics) from the SITL's ground truth
    (DIR/sitl/truth.csv: the true positions, the crash flag), from the instant the flight process's loop
    reached the mission's start (its "track" phase event, on the vehicle's clock, which is the SITL's) to
    the goal, the crash (the SITL's "crash" event: the run ends there, as the bench's episodes do) or the
    end of tracking; the acting policy of every Brain step (for `switches`) and the step
    times from the logged decisions (DIR/flight.mcap). DIR/trajectory.png: the true path over the world and
-   the reference, coloured by the acting policy (sitl.plot.plot_mission). A summary is printed.
+   the reference, coloured by the acting policy (sitl.harness.plot.plot_mission). A summary is printed.
 
 Exit status: 0 the mission succeeded (the metrics' success: at the goal before the timeout, no collision)
 and the flight process exited 0 with no PX4 failsafe; 1 the mission failed (a collision, the timeout, a
@@ -50,11 +50,10 @@ from pathlib import Path
 
 import numpy as np
 
+from flight.exit_codes import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
 from flight.keys import new_key, write_key_file
 
-EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
-REPO = Path(__file__).resolve().parents[1]
-FLIGHT_MAIN = REPO / "flight" / "main.py"
+REPO = Path(__file__).resolve().parents[2]
 SITL_READY_TIMEOUT_S = 90.0  # the SITL's start-up (imports, JSBSim, the world) on a slow machine
 STARTUP_ALLOWANCE_S = 60.0  # the flight process's connect, health and first-cloud waits (10 + 20 + 10 s)
 LANDING_ALLOWANCE_S = 90.0  # goal hold, landing (land_timeout_s 60 s) and slack
@@ -119,8 +118,8 @@ def _sitl_fault_args(args: argparse.Namespace) -> list[str]:
 def _check_models(mission, models_dir: str | None) -> None:
     import dataclasses
 
-    from flight.reference import Reference
     from policies.brain import BrainConfig, load_agent
+    from policies.reference import Reference
     from policies.runtime import PolicyLoadError
 
     config = dataclasses.replace(BrainConfig(), max_speed_mps=mission.vehicle.max_speed_mps)
@@ -188,7 +187,7 @@ class Child:
 
 def _dualtrack_command() -> list[str]:
     script = Path(sys.executable).parent / "dualtrack"
-    return [str(script)] if script.exists() else [sys.executable, "-m", "flight.cli"]
+    return [str(script)] if script.exists() else [sys.executable, "-m", "flight.cli.main"]
 
 
 def _follow(path: Path, proc: subprocess.Popen, stop: threading.Event) -> None:
@@ -306,7 +305,8 @@ class FlightRun:
         ]
         flight_cmd = [
             sys.executable,
-            str(FLIGHT_MAIN),
+            "-m",
+            "flight",
             "--mission",
             mission,
             "--mavlink",
@@ -374,7 +374,7 @@ def _tail(path: Path, lines: int = 15) -> str:
 
 @dataclass
 class FlightResult:
-    metrics: object  # sitl.metrics.RunMetrics
+    metrics: object  # sitl.harness.metrics.RunMetrics
     failsafes: list[str]
     track_t0_s: float | None
     positions_ned: np.ndarray  # the plotted true path, from the start point to the end of tracking
@@ -385,7 +385,7 @@ class FlightResult:
 def evaluate(mission, out: Path, seed: int) -> FlightResult:
     """The metrics of a flown run from DIR/sitl (ground truth) and DIR/flight.mcap (the flight log)."""
     from flight.flightlog import T_DECISION, T_EVENTS, T_TELEMETRY, LogReadError, read_log
-    from sitl.metrics import compute_metrics
+    from sitl.harness.metrics import compute_metrics
     from sitl.truth_log import read_truth
 
     truth = read_truth(out / "sitl")
@@ -431,7 +431,7 @@ def evaluate(mission, out: Path, seed: int) -> FlightResult:
 
 
 def plot(mission, result: FlightResult, out_png: Path, fdm: str, ok: bool) -> Path:
-    from sitl.plot import FlownPath, plot_mission
+    from sitl.harness.plot import FlownPath, plot_mission
 
     m = result.metrics
     paths = []
@@ -458,7 +458,7 @@ def _m(value: float | None) -> str:
 def fly_command(args: argparse.Namespace) -> int:
     from flight.mission import load_mission
 
-    mission = load_mission(args.mission)  # MissionError: exit 2 in flight.cli.main
+    mission = load_mission(args.mission)  # MissionError: exit 2 in flight.cli.main.main
     try:
         sitl_args = _sitl_fault_args(args)
         _check_models(mission, args.models)

@@ -1,0 +1,5 @@
+"""`python -m flight`: the dualtrack flight process (flight/main.py)."""
+
+from flight.main import run_and_exit
+
+run_and_exit()
