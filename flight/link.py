@@ -415,7 +415,7 @@ class Link:
             raise LinkError("offboard: the setpoint stream was cut")
         try:
             await asyncio.wait_for(plugin.start(), ACTION_TIMEOUT_S)
-        except (OffboardError, asyncio.TimeoutError) as exc:
+        except (TimeoutError, OffboardError) as exc:
             raise LinkError(f"offboard refused: {exc or 'no answer'}") from exc
 
     # ---- actions ---------------------------------------------------------------------------------
@@ -425,7 +425,7 @@ class Link:
             raise LinkError(f"{name}: not connected")
         try:
             await asyncio.wait_for(getattr(self._action, name)(*args), ACTION_TIMEOUT_S)
-        except asyncio.TimeoutError as exc:
+        except TimeoutError as exc:
             raise LinkError(f"{name}: no answer from the vehicle within {ACTION_TIMEOUT_S:g} s") from exc
         except Exception as exc:  # ActionError and MAVSDK's other errors
             raise LinkError(f"{name} refused: {exc}") from exc

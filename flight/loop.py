@@ -19,13 +19,16 @@ One tick, in order:
 5. telemetry stale (no position for `telemetry_stale_s`, 0.5 s): a zero velocity is commanded (PX4
    brakes and hovers) instead of stepping the Brain on an old state; the Brain is reset before its next
    step (it would otherwise continue from a command that was never sent);
-6. the phase's command: climb (`Brain.transit`: a velocity towards the mission's start, at most 1 m/s,
-   bounded by the same brake guard as every policy command, straight up first when the start is more than
-   0.3 m aside; until within 0.15 m of the start and slower than 0.2 m/s, as the bench's episodes arrive:
-   that instant starts the reference clock. A stale cloud makes the Brain hold here too),
-   track (`Brain.step` on the latest telemetry and the latest complete cloud; a cloud older than 0.3 s
-   makes the Brain itself hold, and its zero velocity is what is sent), hold at the goal (a position
-   setpoint at the last reference point for `goal_hold_s` once within the goal radius), then the landing
+6. the phase (flight.phases, the one phase machine of the flight loop and the bench's episodes) is
+   decided on this tick's state before anything is commanded, then its command is sent (one method per
+   phase). Climb (`Brain.transit`: a velocity towards the mission's start, at most 1 m/s, bounded by the
+   same brake guard as every policy command, straight up first when the start is more than 0.3 m aside;
+   until within 0.15 m of the start and slower than 0.2 m/s: that instant starts the reference clock, and
+   the tick that arrives is the first tracking step, at reference time 0, as in the bench. A stale cloud
+   makes the Brain hold here too), track (`Brain.step` on the latest telemetry and the latest complete
+   cloud; a cloud older than 0.3 s makes the Brain itself hold, and its zero velocity is what is sent;
+   once within the goal radius, the hold begins on that tick; past the mission's timeout the loop ends),
+   hold at the goal (a position setpoint at the last reference point for `goal_hold_s`), then the landing
    check (flight.landing: the LiDAR never sees straight down, so what stands under the goal is known
    only from the clouds seen on the way in, which the loop keeps from the time the goal is in reach):
    land on the goal when its column is clear, else move to the nearest clear spot seen beside it
@@ -55,23 +58,19 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 from mavsdk.plugins.telemetry import FlightMode
 
 from flight.landing import LandingMap
 from flight.mission import Mission
+from flight.phases import VERTICAL_FIRST_M, MissionPhases
 from perception import jit as kernels
 from perception.level import preprocess
 from policies.brain import Brain, Decision, Observation
 
 CONTROL_PERIOD_S = 0.04  # DESIGN.md: 25 Hz
-ARRIVAL_DISTANCE_M = 0.15  # the climb is done within this of the start ... (as sitl/harness/episode.py)
-ARRIVAL_SPEED_MPS = 0.2  # ... and slower than this
-CLIMB_LIMIT_S = 30.0  # the climb gives up after this plus 2 s per metre from the arming point to the start
-VERTICAL_FIRST_M = 0.3  # a start further than this sideways from the arming point: climb first, then go there
-RELOCATE_LIMIT_S = 10.0  # the move to a landing spot beside the goal gives up after this plus 2 s per metre
 
 
 @dataclass(frozen=True)
@@ -214,15 +213,14 @@ class TickCollector:
     """Python's garbage collector, run between ticks instead of inside them.
 
     The cyclic collector runs when allocations pass a threshold, wherever that happens: inside a decision
-    step, a full collection of the flight process's heap (numba, onnxruntime, MAVSDK, numpy) took 56 ms on the
-    2-core development machine, more than a control period. So for the loop's duration the long-lived heap is
-    frozen (`gc.freeze`: what exists at offboard start is never scanned again), automatic collection is off,
-    and the loop collects itself right after a tick's command has been sent: the youngest generation every
-    tick, the middle one every second, everything (the unfrozen part: what the flight allocated) every ten
-    seconds, each only when at least half a period is left before the next deadline (the youngest always: it
-    takes well under a millisecond). Memory stays bounded (reference counting frees almost everything; cycles
-    wait at most ten seconds). `summary()` gives the collections and the longest one, logged
-    as the `gc` event."""
+    step, a full collection of the flight process's heap (numba, onnxruntime, MAVSDK, numpy) can take longer
+    than a control period. So for the loop's duration the long-lived heap is frozen (`gc.freeze`: what exists
+    at offboard start is never scanned again), automatic collection is off, and the loop collects itself
+    right after a tick's command has been sent: the youngest generation every tick, the middle one every
+    second, everything (the unfrozen part: what the flight allocated) every ten seconds, each only when at
+    least half a period is left before the next deadline (the youngest always: it is the smallest).
+    Memory stays bounded (reference counting frees almost everything; cycles wait at most ten seconds).
+    `summary()` gives the collections and the longest one, logged as the `gc` event."""
 
     def __init__(self, period_s: float, clock: Callable[[], float] = time.monotonic):
         self.period_s = period_s
@@ -316,13 +314,16 @@ class FlightLoop:
         self.start_ned = mission.start_ned
         self.goal_ned = mission.goal_ned
         self.yaw_rad = brain.config.yaw_rad
-        self.phase = "climb"
-        self.reference_t0_s: float | None = None  # vehicle clock when the start was reached
         self._arm_position = np.asarray(link.telemetry.position_ned, dtype=float).copy()
-        self._climb_started_s = time.monotonic()
-        self._climb_limit_s = CLIMB_LIMIT_S + 2.0 * float(np.linalg.norm(self.start_ned - self._arm_position))
-        self._vertical_first = float(np.linalg.norm((self.start_ned - self._arm_position)[:2])) > VERTICAL_FIRST_M
-        self._goal_hold_until_s: float | None = None
+        # The mission's phases (flight.phases, as the bench's episodes): timers on the monotonic clock, the
+        # reference clock on the vehicle's.
+        self.phases = MissionPhases(
+            mission,
+            self._arm_position,
+            time.monotonic(),
+            goal_hold_s=self.limits.goal_hold_s,
+            vertical_first_m=VERTICAL_FIRST_M,
+        )
         self._reset_pending = False
         self._telemetry_stale = False
         self._cloud_stale = False
@@ -334,11 +335,19 @@ class FlightLoop:
         # What the LiDAR saw around the goal, for the landing check (the ground: the arming point's z).
         self.landing = LandingMap(self.goal_ned, float(self._arm_position[2]))
         self._landing_scan_id: int | None = None
-        self._landing_spot: np.ndarray | None = None
-        self._relocate_until_s: float | None = None
         # Kernels compiled after warming (perception.jit): each is a step that waited for numba.
         self._signatures = kernels.signature_count()
         self._signature_names = kernels.signatures()
+
+    @property
+    def phase(self) -> str:
+        """The mission's phase now: "climb", "track", "hold_goal" or "relocate" (flight.phases)."""
+        return self.phases.phase
+
+    @property
+    def reference_t0_s(self) -> float | None:
+        """The vehicle clock when the start was reached (None before)."""
+        return self.phases.reference_t0_s
 
     # ---- the stall watchdog's action (its own thread) -----------------------------------------------
 
@@ -402,44 +411,68 @@ class FlightLoop:
 
     def climb_target(self) -> list[float]:
         """Where the climb goes now: straight up first when the start is not above the arming point."""
-        if self._vertical_first:
-            return [float(self._arm_position[0]), float(self._arm_position[1]), float(self.start_ned[2])]
-        return [float(x) for x in self.start_ned]
+        return [float(x) for x in self.phases.climb_target()]
 
     def _tick(self, timing: TickTiming) -> Outcome | None:
+        """One tick, in the module docstring's order: the watchdogs, then the tick of the phase."""
         if not math.isnan(timing.period_s):
             self.periods_s.append(timing.period_s)
         self.lateness_s.append(timing.lateness_s)
         now = timing.start_s
-        link, tel, limits = self.link, self.link.telemetry, self.limits
-        t_s = link.clock.now(now)
+        t_s = self.link.clock.now(now)
+        outcome = self._check_link(now)
+        if outcome is not None:
+            return outcome
+        if self.link.stream_cut:  # the stall watchdog cut the stream: never command again
+            return self._after_cut(timing, now, t_s)
+        outcome = self._check_control()
+        if outcome is not None:
+            return outcome
+        stale = self._watch_telemetry(now)
+        phase_tick = {
+            "climb": self._climb_tick,
+            "track": self._track_tick,
+            "hold_goal": self._hold_tick,
+            "relocate": self._relocate_tick,
+        }[self.phase]
+        return phase_tick(timing, now, self._observation(t_s), stale)
 
+    # ---- the watchdogs ------------------------------------------------------------------------------
+
+    def _check_link(self, now: float) -> Outcome | None:
+        """A signal received, or the link lost: the loop ends at once."""
         signal_name = self._interrupted()
         if signal_name:
             return Outcome("interrupted", f"{signal_name} received: holding and landing")
+        tel = self.link.telemetry
         silence = tel.silence_s(now)
-        if not tel.connected or silence > limits.link_lost_s:
+        if not tel.connected or silence > self.limits.link_lost_s:
             why = "MAVSDK reports the system disconnected" if not tel.connected else f"no telemetry for {silence:.1f} s"
-            return Outcome("link_lost", f"link to the vehicle lost on {link.url}: {why}")
+            return Outcome("link_lost", f"link to the vehicle lost on {self.link.url}: {why}")
+        return None
 
-        if link.stream_cut:  # the stall watchdog cut the stream: never command again
-            self._log(timing, self._observation(t_s), None, {"kind": "none"}, brain=None)
-            if tel.flight_mode != FlightMode.OFFBOARD:
-                mode = tel.flight_mode.name if tel.flight_mode is not None else "unknown"
-                return Outcome("stalled", f"the control loop stalled; PX4's offboard-loss failsafe took over ({mode})")
-            tripped = self.watchdog.tripped_at_s
-            if tripped is not None and now - tripped > limits.offboard_loss_wait_s:
-                return Outcome(
-                    "stalled_no_failsafe",
-                    f"the control loop stalled and PX4 stayed in OFFBOARD {limits.offboard_loss_wait_s:g} s later",
-                )
-            return None
+    def _after_cut(self, timing: TickTiming, now: float, t_s: float) -> Outcome | None:
+        """After a stall cut: nothing is sent; wait for PX4's failsafe to leave OFFBOARD, or give up."""
+        tel = self.link.telemetry
+        self._log(timing, self._observation(t_s), None, {"kind": "none"}, brain=None)
+        if tel.flight_mode != FlightMode.OFFBOARD:
+            mode = tel.flight_mode.name if tel.flight_mode is not None else "unknown"
+            return Outcome("stalled", f"the control loop stalled; PX4's offboard-loss failsafe took over ({mode})")
+        tripped = self.watchdog.tripped_at_s
+        wait_s = self.limits.offboard_loss_wait_s
+        if tripped is not None and now - tripped > wait_s:
+            return Outcome(
+                "stalled_no_failsafe", f"the control loop stalled and PX4 stayed in OFFBOARD {wait_s:g} s later"
+            )
+        return None
 
+    def _check_control(self) -> Outcome | None:
+        """The vehicle disarmed, or left OFFBOARD: the setpoint stream is cut and the loop ends."""
+        link, tel = self.link, self.link.telemetry
         if tel.armed is False:  # a crash (PX4 disarms a crashed vehicle) or the pilot's kill switch
             link.cut_setpoint_stream("vehicle disarmed")
             self.log.log_event("watchdog", check="disarmed", phase=self.phase)
             return Outcome("disarmed", "the vehicle disarmed in flight (a crash, or the pilot's kill switch): stopping")
-
         if tel.flight_mode is not None and tel.flight_mode != FlightMode.OFFBOARD:
             link.cut_setpoint_stream(f"vehicle left OFFBOARD for {tel.flight_mode.name}")
             self.log.log_event("watchdog", check="offboard_left", mode=tel.flight_mode.name, phase=self.phase)
@@ -448,106 +481,107 @@ class FlightLoop:
                 f"the vehicle left OFFBOARD for {tel.flight_mode.name} (the pilot or PX4 took over): "
                 "not commanding any more; the vehicle is the pilot's",
             )
+        return None
 
-        stale = tel.position_age_s(now) > limits.telemetry_stale_s
+    def _watch_telemetry(self, now: float) -> bool:
+        """Whether the position is stale (older than telemetry_stale_s); a change is logged."""
+        age = self.link.telemetry.position_age_s(now)
+        stale = age > self.limits.telemetry_stale_s
         if stale != self._telemetry_stale:
             self._telemetry_stale = stale
-            age = tel.position_age_s(now)
             self.log.log_event(
                 "watchdog", check="telemetry_stale" if stale else "telemetry_fresh", position_age_ms=round(age * 1e3, 1)
             )
-        obs = self._observation(t_s)
-        position, velocity = obs.position_ned, obs.velocity_ned
+        return stale
 
-        if self.phase == "climb":
-            target = np.array(self.climb_target())
-            if self._vertical_first and abs(position[2] - self.start_ned[2]) < VERTICAL_FIRST_M and not stale:
-                self._vertical_first = False
-                target = self.start_ned
-                self.log.log_event("phase", phase="climb", target_ned=self.climb_target())
-            if stale:  # no position: brake and hover, as in tracking, and start afresh after it
-                self._reset_pending = True
-                zero = np.zeros(3)
-                link.set_velocity_ned(zero, self.yaw_rad)
-                self._log(timing, obs, None, _velocity_command(zero, self.yaw_rad, "telemetry stale"), brain=None)
-            else:  # the way to the start, under the brake guard (a stale cloud: the Brain holds)
-                tag = self._reset_if_pending("transit")
-                ground_z = float(self._arm_position[2])
-                decision = self.brain.transit(obs, target, ground_z)
-                link.set_velocity_ned(decision.velocity_ned, decision.yaw_rad)
-                self._watch_cloud(decision)
-                command = _velocity_command(decision.velocity_ned, decision.yaw_rad)
-                transit = {"target_ned": [float(x) for x in target], "ground_z_ned": ground_z}
-                self._log(timing, obs, decision, command, brain=tag, transit=transit)
-            arrived = (
-                not stale
-                and not self._vertical_first
-                and float(np.linalg.norm(position - self.start_ned)) < ARRIVAL_DISTANCE_M
-                and float(np.linalg.norm(velocity)) < ARRIVAL_SPEED_MPS
-            )
-            if arrived:
-                self.phase = "track"
-                self.reference_t0_s = t_s
-                self._reset_pending = True  # a fresh Brain for the flight: nothing commanded yet
-                self.log.log_event("phase", phase="track", vehicle_time_s=t_s, position_ned=position)
-            elif now - self._climb_started_s > self._climb_limit_s:
-                return Outcome(
-                    "timeout", f"the climb did not reach the mission's start within {self._climb_limit_s:.0f} s"
-                )
-            return None
+    # ---- one tick per phase (flight.phases decides, before anything is commanded) -------------------
 
-        if self.phase != "climb":
-            self._remember(obs)
-
-        if self.phase == "hold_goal":
-            link.set_position_ned(self.goal_ned, self.yaw_rad)
-            self._log(timing, obs, None, _position_command(self.goal_ned, self.yaw_rad), brain=None)
-            if now >= self._goal_hold_until_s:
-                return self._choose_landing(position, now)
-            return None
-
-        if self.phase == "relocate":
-            spot = self._landing_spot
-            link.set_position_ned(spot, self.yaw_rad)
-            self._log(timing, obs, None, _position_command(spot, self.yaw_rad), brain=None)
-            if (
-                not stale
-                and float(np.linalg.norm(position - spot)) < ARRIVAL_DISTANCE_M
-                and float(np.linalg.norm(velocity)) < ARRIVAL_SPEED_MPS
-            ):
-                beside_m = float(np.linalg.norm((spot - self.goal_ned)[:2]))
-                return Outcome(
-                    "goal",
-                    f"reached the goal of {self.mission.name}; landing {beside_m:.2f} m beside it, clear of the "
-                    "obstacle under it",
-                )
-            if now > self._relocate_until_s:
-                return Outcome("landing_blocked", "the landing spot beside the goal was not reached in time")
-            return None
-
-        # Track.
-        reference_time_s = obs.reference_time_s
+    def _climb_tick(self, timing: TickTiming, now: float, obs: Observation, stale: bool) -> Outcome | None:
+        """The climb: arrived, the first tracking step at once; else towards the start, under the brake
+        guard (a stale cloud: the Brain holds; stale telemetry: a zero velocity)."""
+        update = self.phases.climb(now, obs.t_s, obs.position_ned, obs.velocity_ned, fresh=not stale)
+        if update.end is not None:
+            limit_s = self.phases.climb_limit_s
+            return Outcome("timeout", f"the climb did not reach the mission's start within {limit_s:.0f} s")
+        if update.phase == "track":
+            self._reset_pending = True  # a fresh Brain for the flight: nothing commanded yet
+            self.log.log_event("phase", phase="track", vehicle_time_s=obs.t_s, position_ned=obs.position_ned)
+            obs = replace(obs, reference_time_s=self.phases.reference_time(obs.t_s))  # 0: the reference starts
+            return self._track_tick(timing, now, obs, stale)
+        if update.entered:  # the vertical leg is done: now to the start
+            self.log.log_event("phase", phase="climb", target_ned=self.climb_target())
         if stale:
-            self._reset_pending = True
-            zero = np.zeros(3)
-            link.set_velocity_ned(zero, self.yaw_rad)
-            self._log(timing, obs, None, _velocity_command(zero, self.yaw_rad, "telemetry stale"), brain=None)
+            self._brake_stale(timing, obs)
+            return None
+        target = self.phases.climb_target()
+        tag = self._reset_if_pending("transit")
+        ground_z = float(self._arm_position[2])
+        decision = self.brain.transit(obs, target, ground_z)
+        self.link.set_velocity_ned(decision.velocity_ned, decision.yaw_rad)
+        self._watch_cloud(decision)
+        command = _velocity_command(decision.velocity_ned, decision.yaw_rad)
+        transit = {"target_ned": [float(x) for x in target], "ground_z_ned": ground_z}
+        self._log(timing, obs, decision, command, brain=tag, transit=transit)
+        return None
+
+    def _track_tick(self, timing: TickTiming, now: float, obs: Observation, stale: bool) -> Outcome | None:
+        """Tracking: at the goal, the hold at once; past the mission's timeout, the end; else a Brain step
+        (stale telemetry: a zero velocity, and a reset before the next step)."""
+        self._remember(obs)
+        update = self.phases.track(now, obs.t_s, obs.position_ned, fresh=not stale)
+        if update.phase == "hold_goal":
+            reference_time_s, position = obs.reference_time_s, obs.position_ned
+            self.log.log_event("phase", phase="hold_goal", reference_time_s=reference_time_s, position_ned=position)
+            return self._hold_tick(timing, now, obs, stale)
+        if update.end is not None:
+            return Outcome("timeout", f"the goal was not reached within the mission's {self.mission.timeout_s:g} s")
+        if stale:
+            self._brake_stale(timing, obs)
         else:
             tag = self._reset_if_pending("step")
             decision = self.brain.step(obs)
-            link.set_velocity_ned(decision.velocity_ned, decision.yaw_rad)
+            self.link.set_velocity_ned(decision.velocity_ned, decision.yaw_rad)
             if self.first_track_setpoint_s is None:
                 self.first_track_setpoint_s = time.monotonic()
             self._watch_cloud(decision)
             self._log(timing, obs, decision, _velocity_command(decision.velocity_ned, decision.yaw_rad), brain=tag)
-            if float(np.linalg.norm(position - self.goal_ned)) <= self.mission.goal_radius_m:
-                self.phase = "hold_goal"
-                self._goal_hold_until_s = now + limits.goal_hold_s
-                self.log.log_event("phase", phase="hold_goal", reference_time_s=reference_time_s, position_ned=position)
-        if reference_time_s > self.mission.timeout_s:
-            return Outcome("timeout", f"the goal was not reached within the mission's {self.mission.timeout_s:g} s")
-        self._debug_stall(reference_time_s)
+        self._debug_stall(obs.reference_time_s)
         return None
+
+    def _hold_tick(self, timing: TickTiming, now: float, obs: Observation, stale: bool) -> Outcome | None:
+        """The hold at the goal (a position setpoint there); at its end, the landing check."""
+        self._remember(obs)
+        if self.phases.hold(now).landing_due:
+            return self._choose_landing(timing, now, obs, stale)
+        self.link.set_position_ned(self.goal_ned, self.yaw_rad)
+        self._log(timing, obs, None, _position_command(self.goal_ned, self.yaw_rad), brain=None)
+        return None
+
+    def _relocate_tick(self, timing: TickTiming, now: float, obs: Observation, stale: bool) -> Outcome | None:
+        """The move to the landing spot beside the goal (a position setpoint there), until arrived or its
+        time limit."""
+        self._remember(obs)
+        spot = self.phases.landing_spot_ned
+        update = self.phases.relocate(now, obs.position_ned, obs.velocity_ned, fresh=not stale)
+        if update.end == "goal":
+            beside_m = float(np.linalg.norm((spot - self.goal_ned)[:2]))
+            return Outcome(
+                "goal",
+                f"reached the goal of {self.mission.name}; landing {beside_m:.2f} m beside it, clear of the "
+                "obstacle under it",
+            )
+        if update.end == "landing_blocked":
+            return Outcome("landing_blocked", "the landing spot beside the goal was not reached in time")
+        self.link.set_position_ned(spot, self.yaw_rad)
+        self._log(timing, obs, None, _position_command(spot, self.yaw_rad), brain=None)
+        return None
+
+    def _brake_stale(self, timing: TickTiming, obs: Observation) -> None:
+        """No fresh position: brake and hover, and start the Brain afresh after it."""
+        self._reset_pending = True
+        zero = np.zeros(3)
+        self.link.set_velocity_ned(zero, self.yaw_rad)
+        self._log(timing, obs, None, _velocity_command(zero, self.yaw_rad, "telemetry stale"), brain=None)
 
     def _reset_if_pending(self, kind: str) -> str:
         """Reset the Brain before this step if a reset is pending (tracking begins, or the zero sent while
@@ -571,9 +605,9 @@ class FlightLoop:
             return
         self.landing.add(level.points, obs.position_ned)
 
-    def _choose_landing(self, position: np.ndarray, now: float) -> Outcome | None:
+    def _choose_landing(self, timing: TickTiming, now: float, obs: Observation, stale: bool) -> Outcome | None:
         """At the end of the goal hold: land on the goal, move beside it, or refuse to land."""
-        choice = self.landing.choose(float(position[2]))
+        choice = self.landing.choose(float(obs.position_ned[2]))
         spot = None if choice.spot_ned is None else [float(x) for x in choice.spot_ned]
         self.log.log_event(
             "landing_check",
@@ -583,24 +617,20 @@ class FlightLoop:
             voxels=self.landing.voxels,
             clouds=self.landing.clouds_added,
         )
-        if choice.spot_ned is None:
+        update = self.phases.landing(now, choice.spot_ned, on_goal=choice.blocking_voxels == 0)
+        if update.end == "landing_blocked":
             return Outcome("landing_blocked", f"not landing: {choice.reason}; holding, the vehicle is the pilot's")
-        if choice.blocking_voxels == 0:
+        if update.end == "goal":
             return Outcome("goal", f"reached the goal of {self.mission.name} and held it {self.limits.goal_hold_s:g} s")
         print(f"flight: {choice.reason}", file=sys.stderr, flush=True)
-        self.phase = "relocate"
-        self._landing_spot = choice.spot_ned.copy()
-        distance_m = float(np.linalg.norm((choice.spot_ned - self.goal_ned)[:2]))
-        self._relocate_until_s = now + RELOCATE_LIMIT_S + 2.0 * distance_m
         self.log.log_event("phase", phase="relocate", target_ned=spot)
-        return None
+        return self._relocate_tick(timing, now, obs, stale)
 
     def _observation(self, t_s: float) -> Observation:
         tel = self.link.telemetry
-        reference_time_s = math.nan if self.reference_t0_s is None else t_s - self.reference_t0_s
         return Observation(
             t_s=t_s,
-            reference_time_s=reference_time_s,
+            reference_time_s=self.phases.reference_time(t_s),
             position_ned=tel.position_ned.copy(),
             velocity_ned=tel.velocity_ned.copy(),
             quaternion_wxyz=tel.quaternion_wxyz.copy(),

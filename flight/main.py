@@ -27,7 +27,7 @@ The sequence:
    status 1 and no further command. SIGINT or SIGTERM: hold, land, exit 1 (a second signal exits at
    once, leaving the vehicle in LAND).
 
-The log (flight/flightlog.py) goes to --log DIR/flight.mcap (default runs/flights/<timestamp>).
+The log (flight/log/writer.py) goes to --log DIR/flight.mcap (default runs/flights/<timestamp>).
 
 --config FILE is a YAML mapping of any of: mission, mavlink (udpin://, udpout:// or serial://DEVICE:BAUD, e.g.
 serial:///dev/ttyAMA0:921600), cloud, log (`{timestamp}` in it is replaced by the start time), models (paths
@@ -515,11 +515,30 @@ class Flight:
         return code
 
     async def _run(self) -> int:
-        from flight.cloud_rx import CloudReceiver
-        from flight.link import LinkError
-        from flight.loop import FlightLoop
+        """The sequence (the module's steps 2 to 5): listen for the cloud, connect, wait until the vehicle
+        and the cloud are ready, arm, start offboard, fly the loop, then land or not (`_finish`)."""
+        if not await self._listen_for_clouds():
+            return EXIT_BAD_INPUT
+        await self._connect_until_healthy()
+        if not self._start_within_reach():
+            return EXIT_BAD_INPUT
+        await self._wait_for_clouds()
+        flight_loop = await self._arm_and_start_offboard()
+        outcome = await flight_loop.run()
+        self.log.log_event("outcome", kind=outcome.kind, message=outcome.message)
+        if flight_loop.first_track_setpoint_s is not None:
+            self.log.log_event(
+                "first_track_setpoint",
+                since_process_start_s=round(flight_loop.first_track_setpoint_s - PROCESS_START_S, 3),
+            )
+        return await self._finish(outcome)
 
-        s, tel = self.settings, self.link.telemetry
+    async def _listen_for_clouds(self) -> bool:
+        """Open the cloud receiver (self.clouds) and log it; False, said, when the address cannot be listened on."""
+        from flight.cloud_rx import CloudReceiver
+        from flight.keys import describe
+
+        s = self.settings
         try:
             self.clouds = await CloudReceiver.open(
                 s.cloud,
@@ -534,9 +553,7 @@ class Flight:
             )
         except OSError as exc:
             self.warn(f"error: cannot listen for the cloud on {s.cloud}: {exc}")
-            return EXIT_BAD_INPUT
-        from flight.keys import describe
-
+            return False
         self.log.log_event(
             "cloud_listening",
             url=s.cloud,
@@ -549,36 +566,45 @@ class Flight:
                 f"WARNING: --insecure-cloud: the cloud stream on {s.cloud} is read without authentication; anyone "
                 "who can reach that port can feed the vehicle obstacles, or none"
             )
+        return True
 
+    async def _connect_until_healthy(self) -> None:
+        """Connect to the autopilot and wait for its telemetry and health; FlightFailure unless the vehicle
+        is on the ground, disarmed."""
+        from mavsdk.plugins.telemetry import LandedState
+
+        s, tel = self.settings, self.link.telemetry
         self.say(f"connecting to the vehicle on {s.mavlink}")
         await self.interruptible(self.link.connect(s.mavlink, s.connect_timeout_s), "connecting")
         self.say("autopilot found; waiting for its telemetry and health")
-
-        def health_ok() -> bool:
-            h, now = tel.health, time.monotonic()
-            return (
-                h is not None
-                and h.is_local_position_ok
-                and h.is_home_position_ok
-                and h.is_armable
-                and tel.position_age_s(now) < s.limits.telemetry_stale_s
-                and bool(np.all(np.isfinite(tel.position_ned)) and np.all(np.isfinite(tel.quaternion_wxyz)))
-                and now - tel.attitude_at_s < s.limits.telemetry_stale_s
-                and self.link.clock.synced
-                and tel.flight_mode is not None
-                and tel.armed is not None
-                and tel.landed_state is not None
-            )
-
-        await self.until(health_ok, s.ready_timeout_s, "the vehicle's telemetry and health (local position, home)")
-        from mavsdk.plugins.telemetry import FlightMode, LandedState
-
+        await self.until(self._healthy, s.ready_timeout_s, "the vehicle's telemetry and health (local position, home)")
         if tel.armed or tel.landed_state != LandedState.ON_GROUND:
             raise FlightFailure(
                 f"the vehicle is {'armed' if tel.armed else 'not on the ground'}; dualtrack takes off from the "
                 "ground, disarmed"
             )
 
+    def _healthy(self) -> bool:
+        """Whether the vehicle may arm: PX4's health checks, fresh and finite telemetry, the clock synced."""
+        s, tel = self.settings, self.link.telemetry
+        h, now = tel.health, time.monotonic()
+        return (
+            h is not None
+            and h.is_local_position_ok
+            and h.is_home_position_ok
+            and h.is_armable
+            and tel.position_age_s(now) < s.limits.telemetry_stale_s
+            and bool(np.all(np.isfinite(tel.position_ned)) and np.all(np.isfinite(tel.quaternion_wxyz)))
+            and now - tel.attitude_at_s < s.limits.telemetry_stale_s
+            and self.link.clock.synced
+            and tel.flight_mode is not None
+            and tel.armed is not None
+            and tel.landed_state is not None
+        )
+
+    def _start_within_reach(self) -> bool:
+        """Whether the mission's start is within max_start_distance_m of the vehicle; False, said, if not."""
+        s, tel = self.settings, self.link.telemetry
         start_distance_m = float(np.linalg.norm(self.mission.start_ned - tel.position_ned))
         if not start_distance_m <= s.max_start_distance_m:  # `not <=`: a NaN position is refused too
             self.warn(
@@ -588,7 +614,13 @@ class Flight:
                 "arming. Place the vehicle below the start, or check the mission's origin (docs/companion.md)",
                 start_distance_m=start_distance_m,
             )
-            return EXIT_BAD_INPUT
+            return False
+        return True
+
+    async def _wait_for_clouds(self) -> None:
+        """Wait for a first cloud (FlightFailure saying what came instead, when nothing valid did), then
+        for a fresh one; say that the vehicle is ready."""
+        s, tel = self.settings, self.link.telemetry
         try:
             await self.until(
                 lambda: self.clouds.latest is not None,
@@ -596,21 +628,7 @@ class Flight:
                 f"a first LiDAR cloud on {s.cloud} (no cloud: not arming)",
             )
         except FlightFailure as exc:
-            cs = self.clouds.stats
-            if cs.wrong_version:
-                raise FlightFailure(
-                    f"{exc}: {cs.wrong_version} datagrams of another version of the cloud stream "
-                    f"came (an old sender?); this flight process reads version {CLOUD_STREAM_VERSION} only "
-                    "(docs/cloud-stream.md): update the LiDAR bridge"
-                ) from None
-            if cs.unauthenticated or cs.wrong_sender or cs.from_future or cs.too_old or cs.stale_replays:
-                raise FlightFailure(
-                    f"{exc}: {cs.unauthenticated} datagrams failed authentication ({cs.wrong_key} of them signed "
-                    f"with another key than {describe(s.cloud_key)}), {cs.wrong_sender} came from another sender "
-                    f"than {self.clouds.reassembler.pinned_sender}, {cs.stale_replays} were authentic but stale "
-                    f"(a replay, or a bridge stamping on another clock), {cs.from_future} scans were stamped in the "
-                    f"future and {cs.too_old} too old on the vehicle's clock (docs/cloud-stream.md)"
-                ) from None
+            self._raise_why_no_cloud(exc)
             raise
         stale_s = self.brain.config.stale_cloud_s
         await self.until(
@@ -623,6 +641,36 @@ class Flight:
             f"points, {self._cloud_age_s() * 1e3:.0f} ms old"
         )
 
+    def _raise_why_no_cloud(self, exc: FlightFailure) -> None:
+        """No first cloud came in time (exc): a FlightFailure that says so with what was refused, if
+        datagrams came and were refused; returns if none was."""
+        from flight.keys import describe
+
+        s, cs = self.settings, self.clouds.stats
+        if cs.wrong_version:
+            raise FlightFailure(
+                f"{exc}: {cs.wrong_version} datagrams of another version of the cloud stream "
+                f"came (an old sender?); this flight process reads version {CLOUD_STREAM_VERSION} only "
+                "(docs/cloud-stream.md): update the LiDAR bridge"
+            ) from None
+        if cs.unauthenticated or cs.wrong_sender or cs.from_future or cs.too_old or cs.stale_replays:
+            raise FlightFailure(
+                f"{exc}: {cs.unauthenticated} datagrams failed authentication ({cs.wrong_key} of them signed "
+                f"with another key than {describe(s.cloud_key)}), {cs.wrong_sender} came from another sender "
+                f"than {self.clouds.reassembler.pinned_sender}, {cs.stale_replays} were authentic but stale "
+                f"(a replay, or a bridge stamping on another clock), {cs.from_future} scans were stamped in the "
+                f"future and {cs.too_old} too old on the vehicle's clock (docs/cloud-stream.md)"
+            ) from None
+
+    async def _arm_and_start_offboard(self):
+        """Arm, send the first (zero velocity) setpoint and start OFFBOARD; the flight loop, ready to run.
+        Offboard not started: the setpoint stream cut, the vehicle disarmed, the error raised."""
+        from mavsdk.plugins.telemetry import FlightMode
+
+        from flight.link import LinkError
+        from flight.loop import FlightLoop
+
+        s, tel = self.settings, self.link.telemetry
         await self.interruptible(self.link.arm(), "arming")
         self.say("armed")
         arm_position = tel.position_ned.copy()
@@ -657,14 +705,7 @@ class Flight:
             await self._disarm_on_ground()
             raise
         self.say(f"offboard: climbing to the start {target.tolist()} from {np.round(arm_position, 2).tolist()}")
-        outcome = await flight_loop.run()
-        self.log.log_event("outcome", kind=outcome.kind, message=outcome.message)
-        if flight_loop.first_track_setpoint_s is not None:
-            self.log.log_event(
-                "first_track_setpoint",
-                since_process_start_s=round(flight_loop.first_track_setpoint_s - PROCESS_START_S, 3),
-            )
-        return await self._finish(outcome)
+        return flight_loop
 
     def _cloud_event(self, kind: str, **fields: Any) -> None:
         """The cloud receiver pinned a sender (a re-pin: the one before was silent): say it and log it."""
@@ -902,7 +943,7 @@ def _versions() -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from flight.flightlog import FlightLog
+    from flight.log.writer import FlightLog
     from flight.mission import MissionError
     from policies.runtime import PolicyLoadError
 

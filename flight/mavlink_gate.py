@@ -347,9 +347,9 @@ class MavlinkGate:
 
     def mavsdk_opened(self) -> None:
         """Call once MAVSDK has opened the channel: MAVSDK 4.1 sets VMIN = 0 on a serial port, and on a
-        pseudo-terminal its reader then spins on empty reads (a whole core, measured); VMIN = 1 makes it wait
-        for a byte, as it does on a UART. The terminal's settings are the device's, so the gate's end of
-        the slave sets them for MAVSDK's."""
+        pseudo-terminal its reader then spins on empty reads (docs/BENCHMARKS.md, "Floods and MAVLink
+        signing"); VMIN = 1 makes it wait for a byte, as it does on a UART. The terminal's settings are the
+        device's, so the gate's end of the slave sets them for MAVSDK's."""
         if self._slave is None:
             return
         attrs = termios.tcgetattr(self._slave)

@@ -29,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from flight import safe_yaml
 from flight.safe_yaml import SafeYamlError, bounded_path, one_line, short_repr
+from perception.frames import enu_to_ned, yaw_matrix_ned
 
 # ---------------------------------------------------------------------------------------------------
 # Limits (docs/missions.md, "Limits"). The YAML caps (file size, nodes, aliases, depth) are safe_yaml's.
@@ -393,7 +394,12 @@ def check_mesh_file(path: Path, max_bytes: int = MAX_MESH_FILE_BYTES) -> tuple[i
     """Read a mesh with Open3D; return (vertices, triangles). Raises ValueError if it is not a usable mesh:
     not a regular file, larger than max_bytes, a header that announces more than the file holds (checked
     before Open3D reads it: Open3D sizes its arrays from the header), more than MAX_WORLD_TRIANGLES
-    triangles, not finite, or triangles that name vertices it does not have."""
+    triangles, not finite, or triangles that name vertices it does not have.
+
+    Without Open3D (the flight-only install, `pip install '.[flight]'`) only the checks before Open3D are
+    made (a regular file, its size, its header); the triangles are not read, and (0, 0) comes back, which
+    counts nothing towards MAX_WORLD_TRIANGLES. The flight process never uses the obstacles; the simulator,
+    which has Open3D, checks them fully when it loads the mission."""
     name = short_repr(str(path), 160)
     try:
         info = os.stat(path)
@@ -410,12 +416,10 @@ def check_mesh_file(path: Path, max_bytes: int = MAX_MESH_FILE_BYTES) -> tuple[i
             _check_mesh_header(f, Path(path).suffix.lower(), info.st_size, name)
     except OSError as exc:
         raise ValueError(f"mesh file {name} cannot be read: {exc.strerror or exc}") from None
-    import open3d as o3d  # heavy: only when a mission has a mesh
-
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        mesh = o3d.io.read_triangle_mesh(str(path))
-    vertices = np.asarray(mesh.vertices)
-    triangles = np.asarray(mesh.triangles)
+    try:
+        vertices, triangles = _read_mesh(path)
+    except ImportError:  # no Open3D: the checks above are all (the docstring)
+        return 0, 0
     if len(triangles) == 0 or len(vertices) == 0:
         raise ValueError(f"mesh file {name} is not a readable .obj/.stl/.ply triangle mesh (no triangles in it)")
     if len(triangles) > MAX_WORLD_TRIANGLES:
@@ -427,6 +431,32 @@ def check_mesh_file(path: Path, max_bytes: int = MAX_MESH_FILE_BYTES) -> tuple[i
     if triangles.min() < 0 or triangles.max() >= len(vertices):
         raise ValueError(f"mesh file {name} has triangles with vertex indices beyond its {len(vertices):,} vertices")
     return len(vertices), len(triangles)
+
+
+def _read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (V, 3), triangles (T, 3) vertex indices) of a mesh file, as Open3D reads it (ImportError
+    without Open3D, which is imported here only: it is heavy, and absent from the flight-only install)."""
+    import open3d as o3d
+
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh = o3d.io.read_triangle_mesh(str(path))
+    return np.array(mesh.vertices), np.array(mesh.triangles)  # copies: nothing refers into the mesh
+
+
+def placed_mesh(obstacle: Mesh, mission: Mission) -> tuple[np.ndarray, np.ndarray]:
+    """A mesh obstacle's triangles where the mission puts them at t = 0: (vertices (V, 3), NED metres;
+    triangles (T, 3), vertex indices). The file's vertices are scaled, turned from ENU to NED where its
+    file_frame says ENU (the triangles' vertex order reversed: the swap mirrors, and the normals stay
+    outward), yawed about NED z and moved to the obstacle's centre. The one placement of a mesh: the
+    simulator's world (sitl/world.py) and the flight log's scene (flight/log/scene.py) both draw these.
+    Reading the file needs Open3D: ImportError without it."""
+    vertices, triangles = _read_mesh(mission.mesh_path(obstacle))
+    vertices = vertices * obstacle.scale
+    if obstacle.file_frame == "ENU":
+        vertices = enu_to_ned(vertices)
+        triangles = triangles[:, ::-1]  # the ENU -> NED swap mirrors; keep the normals outward
+    vertices = vertices @ yaw_matrix_ned(obstacle.yaw_rad).T
+    return vertices + np.asarray(obstacle.center, dtype=float), triangles
 
 
 MAX_PLY_HEADER_BYTES = 64 << 10

@@ -1,7 +1,7 @@
 """`dualtrack replay LOG [--models DIR] [--tolerance T]`: re-run the decision core on a flight's logged
 inputs and fail on any change of behaviour (DESIGN.md, the third job).
 
-LOG is a flight.mcap (flight/flightlog.py) or the folder that holds it. Replay reads its /brain/input and
+LOG is a flight.mcap (flight/log/) or the folder that holds it. Replay reads its /brain/input and
 /brain/decision messages (the exact Observations each Brain step got, and what it decided), rebuilds the
 Brain from the log alone (the mission file's text in the "dualtrack" metadata record, the policies from
 the log's attachments, checked against their SHA-256 hashes), or with `--models DIR` from the trt.onnx
@@ -11,7 +11,7 @@ imposed). Each replayed decision is compared with the logged one: the velocity s
 within the tolerance (default 1e-6: m/s and rad), the acting policy exactly.
 
 Every input is checked before it is used (docs/companion.md, "Log integrity"): the file by
-flight.flightlog.read_log (a regular file, CRCs, lengths, caps, the summary against the data), the
+flight.log.reader.read_log (a regular file, CRCs, lengths, caps, the summary against the data), the
 "dualtrack" metadata record (bounded JSON of the right shapes), the mission's text by
 flight.mission.parse_mission, the policies as `--models` are (PolicyModel.load) after their bytes were
 checked against the SHA-256 the log recorded (a named file must be a regular file of bounded size).
@@ -42,21 +42,18 @@ from pathlib import Path
 import numpy as np
 
 from flight.exit_codes import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_OK
-from flight.flightlog import (
-    LOG_FORMAT,
+from flight.log.reader import (
     MAX_MISSION_TEXT_BYTES,
     MAX_MODEL_BYTES,
-    T_DECISION,
-    T_INPUT,
     LoggedStep,
     LogIntegrityError,
     LogReadError,
     McapLog,
-    _clean,
     read_log,
     read_regular_file,
     steps_from_log,
 )
+from flight.log.schemas import LOG_FORMAT, T_DECISION, T_INPUT, clean
 
 DEFAULT_TOLERANCE = 1e-6
 
@@ -168,7 +165,7 @@ def brain_from_log(log: McapLog, models_dir: str | Path | None = None):
         raise ReplayError(f"the logged mission cannot be loaded: {exc}") from exc
     config = dataclasses.replace(BrainConfig(), max_speed_mps=mission.vehicle.max_speed_mps)
     logged_config = log.meta.get("brain_config")
-    if logged_config is not None and _clean(dataclasses.asdict(config)) != logged_config:
+    if logged_config is not None and clean(dataclasses.asdict(config)) != logged_config:
         print("replay: warning: the code's BrainConfig differs from the one logged; replaying with the code's")
     reference = Reference.from_mission(mission)
     try:

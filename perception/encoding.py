@@ -239,8 +239,9 @@ def _finite_rows(points: np.ndarray) -> np.ndarray:
     """points as (M, 3) float64 without its non-finite rows; ValueError if it is not (M, 3).
 
     Usually every row is finite (`preprocess` drops the others), and then the points come back as they
-    are. Otherwise the row mask goes column by column and np.compress gathers the rows: both several
-    times faster than `points[np.all(np.isfinite(points), axis=1)]`, with the same rows in the same order.
+    are. Otherwise the row mask goes column by column and np.compress gathers the rows, which is faster than
+    `points[np.all(np.isfinite(points), axis=1)]` (docs/BENCHMARKS.md, "Implementation choices"), with the
+    same rows in the same order.
     """
     points = np.asarray(points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:

@@ -196,7 +196,8 @@ def _level_voxels(
     """`preprocess`'s work on the points: (level points (M, 3) float32, finite rows, finite rows in range).
 
     points_sensor (N, 3) goes through p_level = a @ p + b, the range crop and the voxel filter in two
-    compiled passes around one numpy sort (numpy's sort is several times faster than numba's)."""
+    compiled passes around one numpy sort (numpy's is faster than numba's: docs/BENCHMARKS.md, "Implementation
+    choices")."""
     points = kernel_input(points_sensor)
     voxel_quanta = round(voxel_size_m / _QUANTUM_M)
     residual_bits = max(1, int(voxel_quanta - 1).bit_length())

@@ -57,8 +57,8 @@ negative gradient of a potential, read as a velocity (Khatib 1986, in velocity f
 - speed: the field brakes no harder than it pushes, which at 1.5 m/s is too late; so the command's
   norm is capped at max_speed * margin / slow_margin_m (full speed from 1 m of margin), and at no less
   than slow_min_mps (0.3 m/s, so that the vortex can still carry it round). Without the cap it crashed
-  in one of ten generated worlds (forest and mixed, seeds 1000-1004, default densities) and passed
-  another at 0.28 m of clearance, 3 cm from a crash (measured); with it, none.
+  in generated worlds (forest and mixed, seeds 1000-1004, default densities) and passed another within
+  centimetres of a crash; with it, none (docs/BENCHMARKS.md, "Baselines").
 
 Cost: one pass over the near points, a fraction of a millisecond beyond the perception. Known limits,
 which make it the floor of the comparison: it sees one instant and predicts nothing; a concave
@@ -106,8 +106,8 @@ top speed, plus the stopping look-ahead, plus soft_m), flattened to the horizont
 filtered again at obstacle_voxel_m (0.12 m; on integers, `perception.level.voxel_downsample`, so the set
 does not depend on the points' order): some tens to a few hundred points. The distances are brute force
 with numpy, K x (H / stride + 1) x N at once, as one matrix product (no KD-tree: scipy is not a
-dependency, and none is needed at this size). One step, perception included, takes 1 to 2 ms (p50) on
-the development machine; the Decision's timings report it (policy_ms: the solve, total_ms: the step).
+dependency, and none is needed at this size). The Decision's timings report a step's cost (policy_ms: the
+solve, total_ms: the step, perception included); docs/BENCHMARKS.md, "Baselines", has them measured.
 
 Known limits: the candidates are straight-line velocity targets, so a way that needs two turns within
 the horizon is found only step by step, by the receding horizon; it plans against one instant of the
@@ -127,7 +127,7 @@ import numpy as np
 
 from perception.heuristic import collision_heuristic
 from perception.level import voxel_downsample
-from policies.brain import BrainConfig, Decision, Observation, StepTimings, hold_decision, refuse_or_perceive
+from policies.brain import BrainConfig, Decision, Observation, StepTimings, refuse_or_perceive
 from policies.observations import clip_norm
 from policies.reference import Reference
 
@@ -297,8 +297,14 @@ class _Baseline:
         )
         # Decision.acting is typed with the learned agents' labels; a baseline reports its own name.
         acting = self.name
-        return Decision(
-            command.copy(), cfg.yaw_rad, acting, float(heuristic.value), "", level.dropped_nonfinite, age_s, timings
+        return Decision.commanded(
+            command.copy(),
+            cfg.yaw_rad,
+            acting,
+            timings=timings,
+            heuristic=float(heuristic.value),
+            dropped_points=level.dropped_nonfinite,
+            cloud_age_s=age_s,
         )
 
     @property
@@ -315,7 +321,7 @@ class _Baseline:
         """Brake to a hover: a zero velocity command (PX4 brakes within its acceleration limit)."""
         self._command = np.zeros(3)
         self._on_hold()
-        return hold_decision(reason, self.config.yaw_rad, (self._timer() - start) * 1e3, age_s)
+        return Decision.hold(reason, self.config.yaw_rad, (self._timer() - start) * 1e3, age_s)
 
 
 class PotentialFieldAgent(_Baseline):

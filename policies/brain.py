@@ -128,6 +128,9 @@ class Decision:
     governed: the deviation governor lowered the command's speed away from the reference
     (policies.governor). sectors_unknown: sectors of the scan that neither arrived nor were seen
     lately (perception.sectors): the guard braked towards them.
+
+    The decision core, the baselines and the harness build their decisions with the two constructors,
+    `commanded` and `hold`, which name every field: a new field gets a parameter in both.
     """
 
     velocity_ned: np.ndarray
@@ -141,6 +144,55 @@ class Decision:
     guarded: bool = False
     governed: bool = False
     sectors_unknown: int = 0
+
+    @classmethod
+    def commanded(
+        cls,
+        velocity_ned: np.ndarray,
+        yaw_rad: float,
+        acting: Acting,
+        *,
+        timings: StepTimings,
+        heuristic: float = math.nan,
+        dropped_points: int = 0,
+        cloud_age_s: float = math.nan,
+        guarded: bool = False,
+        governed: bool = False,
+        sectors_unknown: int = 0,
+    ) -> Decision:
+        """A command that `acting` produced (not a hold: no reason). The defaults: not computed (the
+        heuristic), nothing dropped, no cloud age, neither guarded nor governed, no sector unknown."""
+        return cls(
+            velocity_ned=velocity_ned,
+            yaw_rad=yaw_rad,
+            acting=acting,
+            heuristic=heuristic,
+            reason="",
+            dropped_points=dropped_points,
+            cloud_age_s=cloud_age_s,
+            timings=timings,
+            guarded=guarded,
+            governed=governed,
+            sectors_unknown=sectors_unknown,
+        )
+
+    @classmethod
+    def hold(cls, reason: str, yaw_rad: float, elapsed_ms: float, cloud_age_s: float = math.nan) -> Decision:
+        """Brake to a hover: a zero velocity command (PX4 brakes within its acceleration limit), and why;
+        elapsed_ms: the step's time (its timings' total_ms)."""
+        return cls(
+            velocity_ned=np.zeros(3),
+            yaw_rad=yaw_rad,
+            acting="hold",
+            heuristic=math.nan,
+            reason=reason,
+            dropped_points=0,
+            cloud_age_s=cloud_age_s,
+            timings=StepTimings(total_ms=elapsed_ms),
+            guarded=False,
+            governed=False,
+            sectors_unknown=0,
+        )
 
 
 @dataclass(frozen=True)
@@ -192,11 +244,10 @@ class BrainConfig:
     """The decision core's parameters.
 
     lookahead_w: the switch's horizon w, in control steps (0 with `naive`: the paper's eq. a_simple).
-    15 (0.6 s), chosen on the 200 validation worlds (seeds 3000-3099) with the 0.45 m switch cone:
-    naive switching and w = 5, 10 and 15 all reached 99.0 %, w = 25 99.5 % (one world more); hand-overs
-    per run fell from 17.0 (naive) to 7.8, 5.2, 3.8 and 2.8. w = 15 is the longest horizon whose steps
-    stay under the 3 ms p99 budget in flown worlds (2.8 ms; 3.6 ms at w = 25; docs/BENCHMARKS.md).
-    With the bare 0.25 m cone the horizon mattered far more (65 % naive, 92 % at w = 25, 60 worlds).
+    15 (0.6 s), chosen on the 200 validation worlds (seeds 3000-3099) with the 0.45 m switch cone: the
+    horizon changes the hand-overs per run far more than the success rate there, and w = 15 is the longest
+    horizon whose steps stay under the 3 ms p99 budget in flown worlds (the figures: docs/BENCHMARKS.md,
+    "The switch: look-ahead horizon w, and naive switching").
     naive_switch: switch on the current state only (the ablation baseline).
     stale_cloud_s: a cloud older than this makes the vehicle brake to a hover (DESIGN.md: 0.3 s).
     future_cloud_s: a cloud stamped more than this after the observation's time is refused as well (the
@@ -411,11 +462,6 @@ def rehearsal_clouds(dtype) -> list[Cloud]:
     return out
 
 
-def hold_decision(reason: str, yaw_rad: float, elapsed_ms: float, age_s: float = math.nan) -> Decision:
-    """Brake to a hover: a zero velocity command (PX4 brakes within its acceleration limit), and why."""
-    return Decision(np.zeros(3), yaw_rad, "hold", math.nan, reason, 0, age_s, StepTimings(total_ms=elapsed_ms))
-
-
 class Brain:
     """The dual-agent decision core for one mission's reference.
 
@@ -555,18 +601,17 @@ class Brain:
             policy_ms=(end - switched) * 1e3,
             total_ms=(end - start) * 1e3,
         )
-        return Decision(
+        return Decision.commanded(
             command.copy(),
             cfg.yaw_rad,
             acting,
-            float(heuristic.value),
-            "",
-            level.dropped_nonfinite,
-            age_s,
-            timings,
-            guarded,
-            governed,
-            len(filled.unknown),
+            timings=timings,
+            heuristic=float(heuristic.value),
+            dropped_points=level.dropped_nonfinite,
+            cloud_age_s=age_s,
+            guarded=guarded,
+            governed=governed,
+            sectors_unknown=len(filled.unknown),
         )
 
     def transit(self, obs: Observation, target_ned: np.ndarray, ground_z_ned: float | None = None) -> Decision:
@@ -609,18 +654,15 @@ class Brain:
         self._command = command
         self._last = "hold"  # the switch starts afresh: no policy has acted
         elapsed_ms = (self._timer() - start) * 1e3
-        return Decision(
+        return Decision.commanded(
             command.copy(),
             cfg.yaw_rad,
             "transit",
-            math.nan,
-            "",
-            level.dropped_nonfinite,
-            age_s,
-            StepTimings(perception_ms=elapsed_ms, total_ms=elapsed_ms),
-            guarded,
-            False,
-            len(filled.unknown),
+            timings=StepTimings(perception_ms=elapsed_ms, total_ms=elapsed_ms),
+            dropped_points=level.dropped_nonfinite,
+            cloud_age_s=age_s,
+            guarded=guarded,
+            sectors_unknown=len(filled.unknown),
         )
 
     def _lookahead_clear(self, obs: Observation, points_level: np.ndarray) -> bool:
@@ -673,7 +715,7 @@ class Brain:
         self._last = "hold"
         if self._guard_memory is not None and math.isfinite(t_s):
             self._guard_memory.sent(t_s, self._command)
-        return hold_decision(reason, self.config.yaw_rad, (self._timer() - start) * 1e3, age_s)
+        return Decision.hold(reason, self.config.yaw_rad, (self._timer() - start) * 1e3, age_s)
 
 
 class SingleAgent:
@@ -731,23 +773,21 @@ class SingleAgent:
         timings = StepTimings(
             perception_ms=(perceived - start) * 1e3, policy_ms=(end - perceived) * 1e3, total_ms=(end - start) * 1e3
         )
-        return Decision(
+        return Decision.commanded(
             command.copy(),
             cfg.yaw_rad,
             "single",
-            float(heuristic.value),
-            "",
-            level.dropped_nonfinite,
-            age_s,
-            timings,
-            guarded,
-            False,
-            len(filled.unknown),
+            timings=timings,
+            heuristic=float(heuristic.value),
+            dropped_points=level.dropped_nonfinite,
+            cloud_age_s=age_s,
+            guarded=guarded,
+            sectors_unknown=len(filled.unknown),
         )
 
     def _hold(self, reason: str, start: float, age_s: float = math.nan) -> Decision:
         self._command = np.zeros(3)
-        return hold_decision(reason, self.config.yaw_rad, (self._timer() - start) * 1e3, age_s)
+        return Decision.hold(reason, self.config.yaw_rad, (self._timer() - start) * 1e3, age_s)
 
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"

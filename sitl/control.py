@@ -464,7 +464,8 @@ def _matrix_to_quat(
 
 
 def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b of two 3-vectors (np.cross is ten times slower on one pair, and this runs at 250 Hz)."""
+    """a x b of two 3-vectors (np.cross is slower on one pair, and this runs at 250 Hz: docs/BENCHMARKS.md,
+    "Implementation choices")."""
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 

@@ -186,7 +186,7 @@ class LidarSimulator:
         range_m = self.measure_ranges(position_ned, quaternion_wxyz, t_s)
         returned = np.flatnonzero(np.isfinite(range_m))
         # direction * range in float64, rounded once to float32 (the multiply writes into the float32 array);
-        # take() gathers the rows much faster than a boolean mask does.
+        # take() gathers the rows faster than a boolean mask does (docs/BENCHMARKS.md, "Implementation choices").
         directions = self._directions_sensor.take(returned, axis=0)
         points = np.empty((len(returned), 3), dtype=np.float32)
         np.multiply(directions, range_m.take(returned)[:, None], out=points, casting="same_kind")

@@ -1,6 +1,6 @@
 """`dualtrack sitl MISSION`: the simulated vehicle in real time, over real UDP.
 
-One loop, one thread: physics at a fixed step, paced by the wall clock; MAVLink in and out (sitl/px4.py
+One loop, one thread: physics at a fixed step, paced by the wall clock; MAVLink in and out (sitl/px4/
 decides what to say); a LiDAR scan at the sensor's rate, sent as the cloud stream; and the ground-truth
 log. The simulation clock (seconds since start) is the clock of MAVLink's time_boot_ms and of the cloud's
 capture times, so the two streams agree.

@@ -1,6 +1,6 @@
 """The vehicle model interface of the SITL: one interface, two models (`simple` numpy, `jsbsim`).
 
-The PX4 emulation (sitl/px4.py) owns modes, arming and failsafes; it hands the model a `Setpoint` each
+The PX4 emulation (sitl/px4/) owns modes, arming and failsafes; it hands the model a `Setpoint` each
 step, as PX4's position controller receives a trajectory setpoint, and reads back a `VehicleState`.
 All vectors are PX4 local NED (metres, m/s); attitude is a body(FRD)-to-NED quaternion (w, x, y, z).
 """

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from flight.mission import COLLISION_CLEARANCE_M, Box, Cylinder, Hoop, Mesh, Mission, Sphere
-from perception.frames import enu_to_ned, yaw_matrix_ned
+from flight.mission import COLLISION_CLEARANCE_M, Box, Cylinder, Hoop, Mesh, Mission, Sphere, placed_mesh
+from perception.frames import yaw_matrix_ned
 
 GROUND_Z_M = 0.0
 
@@ -79,15 +79,10 @@ def obstacle_mesh(
     elif isinstance(spec, Mesh):
         if mission is None:
             raise ValueError("a mesh obstacle needs its mission, to find the file")
-        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-            mesh = o3d.io.read_triangle_mesh(str(mission.mesh_path(spec)))
-        vertices = np.asarray(mesh.vertices) * spec.scale
-        triangles = np.asarray(mesh.triangles)
-        if spec.file_frame == "ENU":
-            vertices = enu_to_ned(vertices)
-            triangles = triangles[:, ::-1]  # the ENU -> NED swap mirrors; keep the normals outward
-        vertices = vertices @ yaw_matrix_ned(spec.yaw_rad).T
+        vertices, triangles = placed_mesh(spec, mission)  # scaled, in NED, yawed and already at its centre
         mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices), o3d.utility.Vector3iVector(triangles))
+        mesh.compute_vertex_normals()
+        return mesh
     else:  # pragma: no cover - the schema admits no other kind
         raise TypeError(f"unknown obstacle {spec!r}")
     mesh.translate(center)
@@ -238,7 +233,8 @@ class World:
         height = GROUND_Z_M - origins[2] if origins.ndim == 1 else None
         if height is not None and height >= 0.0:
             # One origin on or above the ground: exactly the rays with d_z > 0 reach it, at t >= 0. Only
-            # those are computed (gathered with take(): ufuncs with a where= mask are slower than all rays).
+            # those are computed (gathered with take(): a ufunc with a where= mask is slower over all rays;
+            # docs/BENCHMARKS.md, "Implementation choices").
             down = np.flatnonzero(dz > 0.0)
             t_ground = height / dz.take(down)
             np.minimum(hit.take(down), t_ground, out=t_ground)

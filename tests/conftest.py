@@ -15,6 +15,12 @@ BROKEN_DIR = Path(__file__).parent / "data" / "broken"
 DUALTRACK = Path(sys.executable).parent / "dualtrack"  # the installed console script
 
 
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "slow: a slow integration test (minutes: a fresh install, a whole flight); `make test` runs it"
+    )
+
+
 @pytest.fixture
 def write_mission(tmp_path):
     """Write mission YAML text (dedented) to a file in tmp_path and return its path."""

@@ -22,7 +22,7 @@ import sys
 
 import pytest
 
-from flight.flightlog import read_events, read_ticks
+from flight.log.reader import read_events, read_ticks
 from flight.mission import load_mission
 from perception import jit as kernels
 from policies.brain import load_agent

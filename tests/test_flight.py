@@ -26,9 +26,8 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from flight.cloud_wire import encode_scan
-from flight.flightlog import (
-    TOPICS,
-    FlightLog,
+from flight.link import VehicleClock
+from flight.log.reader import (
     LogReadError,
     read_clouds,
     read_events,
@@ -36,7 +35,8 @@ from flight.flightlog import (
     read_log,
     read_ticks,
 )
-from flight.link import VehicleClock
+from flight.log.schemas import TOPICS
+from flight.log.writer import FlightLog
 from flight.loop import FixedRateTicker
 from flight.mission import load_mission
 from perception.cloud import Cloud, SensorMount
@@ -64,14 +64,27 @@ def models(tmp_path_factory) -> Path:
 
 
 class FlightProcess:
-    """`python flight/main.py ...` as a subprocess; its output goes to a file (a pipe could fill up)."""
+    """`python -m flight ...` as a subprocess; its output goes to a file (a pipe could fill up). `python` (this
+    interpreter unless given) runs it in `cwd` (the repository unless given) with `env` (this process's unless
+    given); models None: no --models, the policies it ships with."""
 
-    def __init__(self, tmp_path: Path, mavlink_port: int, cloud_port: int, models: Path, *extra: str, mission=None):
+    def __init__(
+        self,
+        tmp_path: Path,
+        mavlink_port: int,
+        cloud_port: int,
+        models: Path | None,
+        *extra: str,
+        mission=None,
+        python: str | Path = sys.executable,
+        cwd: Path = REPO,
+        env: dict[str, str] | None = None,
+    ):
         self.log_dir = tmp_path / "flight"
         self.out_path = tmp_path / "flight_output.txt"
         self._out = open(self.out_path, "w")  # noqa: SIM115
         cmd = [
-            sys.executable,
+            str(python),
             "-m",
             "flight",
             "--mission",
@@ -82,13 +95,12 @@ class FlightProcess:
             f"udpin://127.0.0.1:{cloud_port}",
             "--log",
             str(self.log_dir),
-            "--models",
-            str(models),
+            *(() if models is None else ("--models", str(models))),
             *(() if "--insecure-cloud" in extra else ("--cloud-key-file", write_cloud_key(tmp_path))),
             *extra,
         ]
         self.started = time.monotonic()
-        self.proc = subprocess.Popen(cmd, cwd=REPO, stdout=self._out, stderr=subprocess.STDOUT, text=True)
+        self.proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=self._out, stderr=subprocess.STDOUT, text=True)
 
     @property
     def output(self) -> str:

@@ -21,7 +21,7 @@ import sys
 import time
 
 from flight.cloud_rx import OTHERS_PAUSE_S, OTHERS_READ_BUDGET
-from flight.flightlog import read_ticks
+from flight.log.reader import read_ticks
 from flight.mavlink_gate import FOREIGN_READ_BUDGET, READ_PAUSE_S
 from tests.conftest import REPO
 from tests.sitl_support.harness import CLOUD_KEY

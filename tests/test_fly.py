@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-from flight.flightlog import read_log
+from flight.log.reader import read_log
 from policies.observations import ObservationConfig
 from policies.training.export import export_actor
 from sitl.harness.metrics import RUN_KEYS
@@ -135,7 +135,7 @@ def test_a_perturbed_model_diverges(flown, perturbed):
     assert result.returncode == 1, result.stdout + result.stderr
     text = result.stdout
     # The climb's Brain.transit steps fly no policy and agree; the first tracking step is the first to differ.
-    from flight.flightlog import read_flight_log
+    from flight.log.reader import read_flight_log
 
     first_tracking = next(i for i, s in enumerate(read_flight_log(out)) if s.transit_target_ned is None)
     assert first_tracking > 0

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flight.flightlog import read_events
 from flight.landing import LandingConfig, LandingMap
+from flight.log.reader import read_events
 from policies.observations import ObservationConfig
 from tests.conftest import DUALTRACK, REPO
 from tests.policy_standins import standin_policies

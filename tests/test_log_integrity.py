@@ -3,7 +3,7 @@ or crafted flight.mcap is refused with exit status 1 (2 for what is not a log at
 embedded mission, which the mission loader refuses), one bounded line on stderr, never a traceback, never
 "every step agrees"; nothing a file says makes replay read without bound or wait.
 
-The log: a real one, written by the flight process's logger (flight.flightlog.FlightLog) from a real
+The log: a real one, written by the flight process's logger (flight.log.writer.FlightLog) from a real
 Brain (the analytic stand-in policies of tests/policy_standins.py) stepping 88 times on a kinematic
 vehicle along curriculum_trt_lines with synthetic clouds, flushed into several chunks as a flight is;
 written once per module, in process (a second or two, no SITL needed: the same bytes a flight writes).
@@ -29,17 +29,16 @@ from hypothesis import strategies as st
 from mcap.opcode import Opcode
 from mcap.writer import CompressionType, Writer
 
-from flight import flightlog
-from flight.flightlog import (
-    LOG_FORMAT,
-    METADATA_NAME,
-    FlightLog,
+from flight.log import reader
+from flight.log.reader import (
     LogIntegrityError,
     LogReadError,
     LogTruncatedError,
     read_flight_log,
     read_log,
 )
+from flight.log.schemas import LOG_FORMAT, METADATA_NAME
+from flight.log.writer import FlightLog
 from tests.conftest import DUALTRACK, MISSIONS_DIR, REPO
 
 MISSION_FILE = MISSIONS_DIR / "curriculum_trt_lines.yaml"
@@ -224,8 +223,9 @@ def test_flipped_bytes_in_a_chunk_exit_1_naming_the_chunk(tmp_path, good_bytes):
 def test_a_chunk_whose_content_does_not_match_its_crc_is_refused(tmp_path, good_bytes):
     """A chunk re-compressed with one byte changed: zstd is happy, the CRC is not."""
     import zstandard
+    from mcap.records import Chunk
 
-    from flight.flightlog import Chunk, _parse
+    from flight.log.reader import _parse
 
     data = bytearray(good_bytes)
     target = chunk_offsets(good_bytes)[2]
@@ -266,7 +266,7 @@ def test_a_decompression_bomb_is_refused(tmp_path, good):
     a declared size under it does not let it expand beyond (nothing is decompressed past what is declared)."""
     import zstandard
 
-    from flight.flightlog import MAX_CHUNK_BYTES, _decompress
+    from flight.log.reader import MAX_CHUNK_BYTES, _decompress
 
     bomb = zstandard.ZstdCompressor(level=19).compressobj()
     payload = bomb.compress(b"\0" * (64 << 20)) + bomb.flush()  # 64 MiB of zeros in a few kilobytes
@@ -290,7 +290,7 @@ def test_a_decompression_bomb_is_refused(tmp_path, good):
     data = path.read_bytes()
     target = chunk_offsets(data)[0]
     (length,) = struct.unpack_from("<Q", data, target + 1)
-    from flight.flightlog import _parse
+    from flight.log.reader import _parse
 
     chunk = _parse(Opcode.CHUNK, data[target + 9 : target + 9 + length], "test")
     for declared, words in ((1 << 30, "over the cap"), (1 << 20, "holds more")):
@@ -644,7 +644,7 @@ def test_fuzzed_logs_read_whole_and_identical_or_raise_the_integrity_error(good_
             partial = read_log(path)
             assert partial.complete != partial.truncated  # never a partial result presented as whole
             if partial.truncated:
-                prefix = flightlog.steps_from_log(partial)
+                prefix = reader.steps_from_log(partial)
                 assert _same_steps(prefix, good_steps[: len(prefix)])
         except LogReadError:
             pass
@@ -661,13 +661,13 @@ def test_the_reader_reads_no_more_than_the_file_holds(tmp_path, good_bytes, monk
     """Every record's length field set to huge values, one record at a time: the reader never asks for
     more bytes than the file has (nothing is allocated for what a field claims)."""
     reads: list[int] = []
-    real = flightlog._read_exactly
+    real = reader._read_exactly
 
     def spy(f, n):
         reads.append(n)
         return real(f, n)
 
-    monkeypatch.setattr(flightlog, "_read_exactly", spy)
+    monkeypatch.setattr(reader, "_read_exactly", spy)
     for at, _, _ in records(good_bytes)[:40]:
         for value in (2**64 - 1, 2**40, len(good_bytes)):
             data = bytearray(good_bytes)

@@ -7,13 +7,14 @@ PolicyModel.load gave onnxruntime; no file is opened again by its path. The log 
 
 Decoded JSON (the red team's 47 KB log that took 9.4 GB: one zstd chunk of 4 messages of `[{},{},...]`, 120 MB
 each; a 2.6 KB log with one 20 MB such message peaked at 706 MB): read_log refuses them before decoding, in
-bounded memory, in seconds (flight/flightlog.py, MAX_MESSAGE_JSON_BYTES, MAX_JSON_CONTAINERS,
+bounded memory, in seconds (flight/log/reader.py, MAX_MESSAGE_JSON_BYTES, MAX_JSON_CONTAINERS,
 MAX_DECODED_JSON_BYTES).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import os
 import shutil
@@ -29,14 +30,10 @@ import pytest
 from mcap.opcode import Opcode
 from mcap.writer import CompressionType, Writer
 
-from flight import flightlog
-from flight.flightlog import (
-    T_INPUT,
-    FlightLog,
-    LogIntegrityError,
-    read_flight_log,
-    read_log,
-)
+from flight.log import reader
+from flight.log.reader import LogIntegrityError, read_flight_log, read_log
+from flight.log.schemas import T_INPUT
+from flight.log.writer import FlightLog
 from tests.conftest import MISSIONS_DIR
 
 MISSION_FILE = MISSIONS_DIR / "curriculum_trt_lines.yaml"
@@ -119,7 +116,7 @@ def test_the_attached_policies_are_the_bytes_that_were_loaded_even_if_the_files_
     for kind, data in loaded.items():
         policy = getattr(brain, kind)
         assert policy.model_bytes == data
-        assert policy.model_sha256 == flightlog.hashlib.sha256(data).hexdigest()
+        assert policy.model_sha256 == hashlib.sha256(data).hexdigest()
     swap_for_link(models / "trt.onnx", secret)  # after loading, before the log is written
     (models / "cva.onnx").write_bytes(loaded["trt"])  # another valid policy in its place
     meta = {"models": {"trt": str(models / "trt.onnx"), "cva": str(models / "cva.onnx")}}
@@ -128,7 +125,7 @@ def test_the_attached_policies_are_the_bytes_that_were_loaded_even_if_the_files_
     read = read_log(tmp_path / "run")
     for kind, data in loaded.items():
         assert read.attachments[f"models/{kind}.onnx"] == data
-        assert read.models[kind]["sha256"] == flightlog.hashlib.sha256(data).hexdigest()
+        assert read.models[kind]["sha256"] == hashlib.sha256(data).hexdigest()
     no_secret_in(tmp_path / "run" / "flight.mcap")
     out = tmp_path / "replayed"
     out.mkdir()
@@ -287,7 +284,7 @@ def test_a_chunk_under_its_cap_of_messages_of_empty_objects_is_refused_at_the_fi
 def test_the_decoded_budget_bounds_messages_under_the_caps(tmp_path, monkeypatch):
     """Messages of many values each (`[0,0,...]`, one container), every one under the caps: the read stops
     where their estimated decoded size passes MAX_DECODED_JSON_BYTES (16 MB here)."""
-    monkeypatch.setattr(flightlog, "MAX_DECODED_JSON_BYTES", 16 << 20)
+    monkeypatch.setattr(reader, "MAX_DECODED_JSON_BYTES", 16 << 20)
     path = _log_with_chunk(tmp_path / "values.mcap", [(200_000, b"0,")] * 20)  # 100k values: 12.8 MB each
     with pytest.raises(LogIntegrityError, match="would decode to more than"):
         read_log(path)

@@ -144,7 +144,7 @@ def test_five_obstacles_at_20_percent_cloud_loss_reaches_its_goal_and_replays(tm
     assert metrics["success"] is True and metrics["collided"] is False
     summary = next(line for line in (out / "flight_output.txt").read_text().splitlines() if "cloud stream:" in line)
     assert "sectors missing" in summary and " 0 with" not in summary  # the loss was there, and reported
-    from flight.flightlog import read_events
+    from flight.log.reader import read_events
 
     # The sector memory's path (scans with coverage) compiled nothing in flight either.
     assert not [e for e in read_events(out / "flight.mcap") if e["event"] == "compiled_in_flight"]

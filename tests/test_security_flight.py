@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -27,10 +28,13 @@ from tests.test_flight import FlightProcess, read_events
 MISSION = "five_obstacles"
 
 
-def start_signed_flight(tmp_path, cleanup, mission_name: str = MISSION):
-    """The SITL (simple) and the flight process with the shipped policies, as `dualtrack fly` flies them:
-    MAVLink signed with a new key, the cloud stream signed with the harness's key (CLOUD_KEY, which
-    FlightProcess hands to the flight process). (sitl, flight, mission file)."""
+def start_signed_flight(
+    tmp_path, cleanup, mission_name: str = MISSION, models: Path | None = REPO / "policies" / "models", **process
+):
+    """The SITL (simple) and the flight process with the shipped policies (`models`; None: those the flight
+    process's install ships), as `dualtrack fly` flies them: MAVLink signed with a new key, the cloud stream
+    signed with the harness's key (CLOUD_KEY, which FlightProcess hands to the flight process). `process`:
+    FlightProcess's python, cwd, env. (sitl, flight, mission file)."""
     mavlink_key = new_key()
     mavlink_key_file = write_key_file(tmp_path / "mavlink.key", mavlink_key)
     sitl = start_sitl(mission_name, "simple", mavlink_key=mavlink_key)
@@ -40,10 +44,11 @@ def start_signed_flight(tmp_path, cleanup, mission_name: str = MISSION):
         tmp_path,
         sitl.mavlink_port,
         sitl.cloud_port,
-        REPO / "policies" / "models",  # the shipped policies
+        models,
         "--mavlink-key-file",
         str(mavlink_key_file),
         mission=mission_file,
+        **process,
     )
     cleanup.append(flight)
     return sitl, flight, mission_file

@@ -130,7 +130,7 @@ def _check_models(mission, models_dir: str | None) -> None:
 
 
 def _out_dir(args: argparse.Namespace, mission) -> Path:
-    from flight.flightlog import FLIGHT_FILE
+    from flight.log.schemas import FLIGHT_FILE
 
     if args.out:
         out = Path(args.out)
@@ -384,7 +384,8 @@ class FlightResult:
 
 def evaluate(mission, out: Path, seed: int) -> FlightResult:
     """The metrics of a flown run from DIR/sitl (ground truth) and DIR/flight.mcap (the flight log)."""
-    from flight.flightlog import T_DECISION, T_EVENTS, T_TELEMETRY, LogReadError, read_log
+    from flight.log.reader import LogReadError, read_log
+    from flight.log.schemas import T_DECISION, T_EVENTS, T_TELEMETRY
     from sitl.harness.metrics import compute_metrics
     from sitl.truth_log import read_truth
 

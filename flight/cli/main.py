@@ -128,15 +128,32 @@ def _summary(mission, world, reference) -> str:
 def build_parser() -> argparse.ArgumentParser:
     parser = StrictParser(prog="dualtrack", description="Dual-agent trajectory tracking through clutter, over PX4.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=StrictParser)
+    for add in (_add_show, _add_check, _add_keygen, _add_sitl, _add_fly, _add_replay, _add_bench):
+        add(sub)
 
+    from policies.training.train_cli import add_train_parser  # light: torch loads only when training starts
+
+    add_train_parser(sub)
+    return parser
+
+
+def _add_show(sub: argparse._SubParsersAction) -> None:
+    """`dualtrack show MISSION`: draw a mission."""
     show = sub.add_parser("show", help="draw a mission: top and side views of its obstacles and reference")
     show.add_argument("mission", help="mission file (YAML)")
     show.add_argument("--out", help="PNG to write (default runs/show/NAME.png)")
     show.set_defaults(func=_cmd_show)
 
+
+def _add_check(sub: argparse._SubParsersAction) -> None:
+    """`dualtrack check MISSION...`: validate mission files."""
     check = sub.add_parser("check", help="validate mission files and print a summary of each")
     check.add_argument("missions", nargs="+", help="mission files (YAML)")
     check.set_defaults(func=_cmd_check)
+
+
+def _add_keygen(sub: argparse._SubParsersAction) -> None:
+    """`dualtrack keygen PATH`: a new key file."""
     keygen = sub.add_parser(
         "keygen",
         help="write a new 32-byte key (the MAVLink signing key or the cloud stream's) to a new file only its owner "
@@ -144,6 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     keygen.add_argument("path", help="the key file to create (never overwritten)")
     keygen.set_defaults(func=_cmd_keygen)
+
+
+def _add_sitl(sub: argparse._SubParsersAction) -> None:
+    """`dualtrack sitl MISSION`: the simulated vehicle, over MAVLink."""
     sitl = sub.add_parser("sitl", help="the simulated PX4 vehicle, in real time, over MAVLink (until stopped)")
     sitl.add_argument("mission", help="mission file (YAML): the world, the start and the sensor")
     sitl.add_argument("--mavlink", default="udpout://127.0.0.1:14540", help="MAVLink address (default %(default)s)")
@@ -167,6 +188,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sitl_faults(sitl)
     sitl.set_defaults(func=_cmd_sitl)
 
+
+def _add_fly(sub: argparse._SubParsersAction) -> None:
+    """`dualtrack fly MISSION`: a mission flown end to end."""
     fly = sub.add_parser(
         "fly", help="fly a mission end to end: the SITL and the flight process over MAVLink; log, plot, metrics"
     )
@@ -179,6 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_sitl_faults(fly)
     fly.set_defaults(func=_cmd_fly)
 
+
+def _add_replay(sub: argparse._SubParsersAction) -> None:
+    """`dualtrack replay LOG`: the decision core re-run on a flight log."""
     replay = sub.add_parser(
         "replay", help="re-run the decision core on a flight log's inputs; fail on any change of behaviour"
     )
@@ -193,6 +220,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     replay.set_defaults(func=_cmd_replay)
 
+
+def _add_bench(sub: argparse._SubParsersAction) -> None:
+    """`dualtrack bench`: many missions and agents in one process."""
     bench = sub.add_parser(
         "bench", help="fly agents on many missions in one process, faster than real time, and report metrics"
     )
@@ -228,11 +258,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     bench.set_defaults(func=_cmd_bench)
-
-    from policies.training.train_cli import add_train_parser  # light: torch loads only when training starts
-
-    add_train_parser(sub)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

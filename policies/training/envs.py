@@ -12,11 +12,11 @@ through truncation.
 
 Each vehicle is the SITL's `simple` model (sitl.dynamics_simple) under a velocity setpoint, stepped at the
 0.04 s control period (sub-stepped at model_substep_s). Observations come from policies.observations, the
-cloud from the flight LiDAR model (sitl.lidar, all 21,600 rays: a scan costs about 2.5 ms, cheap enough)
-through the flight perception code (perception.level.preprocess, perception.encoding); the LiDAR scans
-at its 10 Hz and each step sees the latest scan, motion-compensated to now, as in flight. Per episode
-the vehicle's response (time constant) and the sensor noise (range noise, dropout) are drawn at random
-so that the policies also fly the JSBSim vehicle.
+cloud from the flight LiDAR model (sitl.lidar, all 21,600 rays) through the flight perception code
+(perception.level.preprocess, perception.encoding); the LiDAR scans at its 10 Hz and each step sees the
+latest scan, motion-compensated to now, as in flight. Per episode the vehicle's response (time constant)
+and the sensor noise (range noise, dropout) are drawn at random so that the policies also fly the JSBSim
+vehicle.
 
 Curricula (the paper's "Simulation setup"):
 - trt stage 1: straight lines in random directions from (0, 0, -2) in an empty world; stage 2: the
@@ -77,23 +77,22 @@ class RewardConfig:
     lm_cap_m: l_m is the true clearance to the nearest obstacle surface, capped at the LiDAR's 4 m range.
     cva_form: "paper" is r_2 as printed; "progress" (the default) keeps its terms and weights but makes
     the goal term the progress towards the goal, a5 (|e_g|(t-1) - |e_g|(t)) / (1 m/s x period), and keeps
-    only the penalising parts of l_m and c: a6 min(l_m - lm_safe_m, 0) + a7 min(c, 0). Measured: with the
-    paper's form, per-step rewards of -72..+17 make both ending the episode early (a crash costs a9 = 300,
-    less than 50 steps far from the goal) and loitering in open space (l_m and c are positive) worth more
-    than reaching the goal; after 130k transitions 15 % of episodes crashed and only 27 % reached the goal
-    (runs/train/cva, observation v1). Progress is a potential-based term, so it does not move the optimum.
+    only the penalising parts of l_m and c: a6 min(l_m - lm_safe_m, 0) + a7 min(c, 0). With the paper's
+    form, per-step rewards of -72..+17 make both ending the episode early (a crash costs a9 = 300, less
+    than 50 steps far from the goal) and loitering in open space (l_m and c are positive) worth more than
+    reaching the goal, and a policy trained on it did so (docs/BENCHMARKS.md, "Training: the reward's
+    forms"). Progress is a potential-based term, so it does not move the optimum.
     lm_safe_m: the clearance from which l_m no longer penalises (progress form).
     goal_bonus: the terminal goal reward is goal_bonus x a8 in the progress form.
     beyond_goal_m: None (the default), or, in the progress form, c(t) sees only the points within
     |e_g| + this of the vehicle: an obstacle behind the goal is not in the way to it. The reason to try
     it: in stage 1 (goal box +-1 m, two obstacles in it) most headings towards the goal are in a region
-    whatever lies beyond the goal, and a7 c = -27 |v| there outweighs the progress (8 |v|); after 100k
-    transitions the default policy reached the goal in 0-8 % of held-out episodes, with 0 % collisions.
-    NOT yet measured to help.
+    whatever lies beyond the goal, and a7 c = -27 |v| there outweighs the progress (8 |v|), and the
+    default policy rarely reached the goal (docs/BENCHMARKS.md, "Training: the reward's forms"). NOT yet
+    measured to help.
     step_penalty: subtracted from every step's reward in the progress form (0 by default). Progress sums
-    to the distance covered whatever the speed, so only the discount rewards arriving soon; measured: the
-    default policy after 160k transitions approached a goal in empty space at ~0.1 m/s and stopped 0.6 m
-    short of it within the 10 s episode.
+    to the distance covered whatever the speed, so only the discount rewards arriving soon, and without it
+    the default policy crept towards the goal (docs/BENCHMARKS.md, "Training: the reward's forms").
     """
 
     alpha_1: float = 2.0
@@ -407,7 +406,10 @@ class DualtrackVecEnv:
     def _step_one(
         self, ep: _Episode, action: np.ndarray, rng: np.random.Generator
     ) -> tuple[np.ndarray, float, bool, bool, dict]:
-        cfg, rw = self.config, self.config.reward
+        """One control period of one vehicle: the command through its delay, the model, the measured
+        velocity and the observation, the kind's reward (`_trt_reward`, `_cva_reward`, `_single_reward`)
+        and, when the episode ends, its statistics."""
+        rw = self.config.reward
         ep.cmd_ned = apply_action(ep.cmd_ned, action, self.obs_config)
         ep.pending_cmds.append(ep.cmd_ned)
         ep.model.step(self.obs_config.period_s, Setpoint(velocity_ned=ep.pending_cmds.pop(0)), True)
@@ -417,68 +419,15 @@ class DualtrackVecEnv:
         p = ep.model.state.position_ned
         obs, level = self._observe(ep)
 
-        clip = (lambda x: min(x, rw.error_clip_m)) if rw.error_clip_m is not None else (lambda x: x)
         e_m = float(np.linalg.norm(p - ep.reference.position(ep.t_s)))
         eg_m = float(np.linalg.norm(p - ep.goal_ned))
         following = e_m**2 <= rw.following_eps_m2
-        terminated = False
-        collided = False
-        reached = False
         if self.kind == "trt":
-            m = self.obs_config.lookahead_steps * self.obs_config.lookahead_step_s
-            d_m = float(ep.reference.distance_to_window(p, ep.t_s, ep.t_s + m))
-            # eq. R(t): +alpha_4 while following, r_1 otherwise
-            r = (
-                rw.alpha_4
-                if following
-                else -rw.alpha_1 * clip(e_m) ** 2 - rw.alpha_2 * clip(eg_m) ** 2 - rw.alpha_3 * clip(d_m)
-            )
+            r, terminated, collided, reached = self._trt_reward(ep, p, e_m, eg_m, following), False, False, False
+        elif self.kind == "cva":
+            r, terminated, collided, reached = self._cva_reward(ep, p, eg_m, level)
         else:
-            clearance_m = float(ep.world.clearance(p, ep.t_s)) if ep.world.has_obstacles else math.inf
-            ep.min_clearance_m = min(ep.min_clearance_m, clearance_m)
-            l_m = min(clearance_m, rw.lm_cap_m)
-            collided = clearance_m < cfg.collision_m or -p[2] < cfg.min_height_m
-            if self.kind == "cva":
-                points = level.points
-                if rw.cva_form == "progress" and rw.beyond_goal_m is not None:  # beyond the goal: not in the way
-                    reach_m = eg_m + rw.beyond_goal_m
-                    points = points[np.einsum("ij,ij->i", points, points) <= reach_m * reach_m]
-                c = collision_heuristic(points, ep.velocity_meas_ned, self._heuristic).value
-                reached = eg_m <= cfg.goal_radius_m
-                prev_eg_m = eg_m if ep.goal_error_m is None else ep.goal_error_m
-                ep.goal_error_m = eg_m
-                if rw.cva_form == "paper":
-                    if collided:
-                        r = -rw.alpha_9
-                    elif reached:
-                        r = rw.alpha_8
-                    else:  # eq. r_2
-                        r = -rw.alpha_5 * clip(eg_m) ** 2 + rw.alpha_6 * l_m + rw.alpha_7 * c
-                elif collided:
-                    r = -rw.alpha_9
-                else:  # r_2 with progress towards the goal (see RewardConfig)
-                    progress = (prev_eg_m - eg_m) / self.obs_config.period_s  # m/s, 1 m/s -> 1
-                    r = rw.alpha_5 * progress + rw.alpha_6 * min(l_m - rw.lm_safe_m, 0.0) + rw.alpha_7 * min(c, 0.0)
-                    r -= rw.step_penalty
-                    if reached:
-                        r += rw.goal_bonus * rw.alpha_8
-                terminated = collided or reached
-            else:
-                m = self.obs_config.lookahead_steps * self.obs_config.lookahead_step_s
-                d_m = float(ep.reference.distance_to_window(p, ep.t_s, ep.t_s + m))
-                reached = eg_m <= cfg.goal_radius_m and ep.t_s >= ep.reference.duration_s
-                if collided:
-                    r = -rw.alpha_16
-                elif following:
-                    r = rw.alpha_15
-                else:  # eq. r_3
-                    r = (
-                        -rw.alpha_11 * clip(e_m) ** 2
-                        - rw.alpha_12 * clip(eg_m) ** 2
-                        - rw.alpha_13 * clip(d_m)
-                        + rw.alpha_14 * l_m
-                    )
-                terminated = collided or reached
+            r, terminated, collided, reached = self._single_reward(ep, p, e_m, eg_m, following)
         r *= rw.scale
         ep.ret += r
         ep.sum_error_m += e_m
@@ -486,25 +435,105 @@ class DualtrackVecEnv:
         if following and ep.joined_step is None:
             ep.joined_step = ep.steps
         truncated = (not terminated) and ep.steps >= ep.max_steps
-        stats = {}
-        if terminated or truncated:
-            stats = {
-                "return": ep.ret,
-                "length": ep.steps,
-                "stage": ep.stage,
-                "mean_error_m": ep.sum_error_m / ep.steps,
-                "following_fraction": ep.following_steps / ep.steps,
-                # following share from the first step it followed on (trt stage 2 must first join)
-                "following_after_join": (
-                    ep.following_steps / (ep.steps - ep.joined_step + 1) if ep.joined_step is not None else 0.0
-                ),
-                "joined_s": None if ep.joined_step is None else ep.joined_step * self.obs_config.period_s,
-                "final_goal_error_m": eg_m,
-                "collided": bool(collided),
-                "reached": bool(reached or (self.kind == "trt" and eg_m <= 0.3)),
-                "min_clearance_m": ep.min_clearance_m,
-            }
+        stats = self._episode_stats(ep, eg_m, collided, reached) if terminated or truncated else {}
         return obs, float(r), bool(terminated), bool(truncated), stats
+
+    def _clip(self, x: float) -> float:
+        """A distance term of the reward, clipped to RewardConfig.error_clip_m (None: not clipped)."""
+        clip_m = self.config.reward.error_clip_m
+        return min(x, clip_m) if clip_m is not None else x
+
+    def _window_distance(self, ep: _Episode, p: np.ndarray) -> float:
+        """d(t): the distance from p to the reference's look-ahead window from now."""
+        m = self.obs_config.lookahead_steps * self.obs_config.lookahead_step_s
+        return float(ep.reference.distance_to_window(p, ep.t_s, ep.t_s + m))
+
+    def _trt_reward(self, ep: _Episode, p: np.ndarray, e_m: float, eg_m: float, following: bool) -> float:
+        """pi_trt's R(t), unscaled: +alpha_4 while following, r_1 otherwise."""
+        rw, clip = self.config.reward, self._clip
+        d_m = self._window_distance(ep, p)
+        if following:
+            return rw.alpha_4
+        return -rw.alpha_1 * clip(e_m) ** 2 - rw.alpha_2 * clip(eg_m) ** 2 - rw.alpha_3 * clip(d_m)
+
+    def _obstacle_terms(self, ep: _Episode, p: np.ndarray) -> tuple[float, bool]:
+        """l_m (the true clearance, capped at lm_cap_m; the episode's smallest clearance updated) and
+        whether the vehicle collided (closer than collision_m to an obstacle, or below min_height_m)."""
+        cfg = self.config
+        clearance_m = float(ep.world.clearance(p, ep.t_s)) if ep.world.has_obstacles else math.inf
+        ep.min_clearance_m = min(ep.min_clearance_m, clearance_m)
+        l_m = min(clearance_m, cfg.reward.lm_cap_m)
+        collided = clearance_m < cfg.collision_m or -p[2] < cfg.min_height_m
+        return l_m, collided
+
+    def _cva_reward(self, ep: _Episode, p: np.ndarray, eg_m: float, level) -> tuple[float, bool, bool, bool]:
+        """pi_cva's reward, unscaled, in RewardConfig.cva_form; (reward, terminated, collided, reached)."""
+        cfg, rw, clip = self.config, self.config.reward, self._clip
+        l_m, collided = self._obstacle_terms(ep, p)
+        points = level.points
+        if rw.cva_form == "progress" and rw.beyond_goal_m is not None:  # beyond the goal: not in the way
+            reach_m = eg_m + rw.beyond_goal_m
+            points = points[np.einsum("ij,ij->i", points, points) <= reach_m * reach_m]
+        c = collision_heuristic(points, ep.velocity_meas_ned, self._heuristic).value
+        reached = eg_m <= cfg.goal_radius_m
+        prev_eg_m = eg_m if ep.goal_error_m is None else ep.goal_error_m
+        ep.goal_error_m = eg_m
+        if rw.cva_form == "paper":
+            if collided:
+                r = -rw.alpha_9
+            elif reached:
+                r = rw.alpha_8
+            else:  # eq. r_2
+                r = -rw.alpha_5 * clip(eg_m) ** 2 + rw.alpha_6 * l_m + rw.alpha_7 * c
+        elif collided:
+            r = -rw.alpha_9
+        else:  # r_2 with progress towards the goal (see RewardConfig)
+            progress = (prev_eg_m - eg_m) / self.obs_config.period_s  # m/s, 1 m/s -> 1
+            r = rw.alpha_5 * progress + rw.alpha_6 * min(l_m - rw.lm_safe_m, 0.0) + rw.alpha_7 * min(c, 0.0)
+            r -= rw.step_penalty
+            if reached:
+                r += rw.goal_bonus * rw.alpha_8
+        return r, collided or reached, collided, reached
+
+    def _single_reward(
+        self, ep: _Episode, p: np.ndarray, e_m: float, eg_m: float, following: bool
+    ) -> tuple[float, bool, bool, bool]:
+        """The single agent's reward, unscaled; (reward, terminated, collided, reached)."""
+        cfg, rw, clip = self.config, self.config.reward, self._clip
+        l_m, collided = self._obstacle_terms(ep, p)
+        d_m = self._window_distance(ep, p)
+        reached = eg_m <= cfg.goal_radius_m and ep.t_s >= ep.reference.duration_s
+        if collided:
+            r = -rw.alpha_16
+        elif following:
+            r = rw.alpha_15
+        else:  # eq. r_3
+            r = (
+                -rw.alpha_11 * clip(e_m) ** 2
+                - rw.alpha_12 * clip(eg_m) ** 2
+                - rw.alpha_13 * clip(d_m)
+                + rw.alpha_14 * l_m
+            )
+        return r, collided or reached, collided, reached
+
+    def _episode_stats(self, ep: _Episode, eg_m: float, collided: bool, reached: bool) -> dict:
+        """The statistics of an episode that ended at this step (info["episodes"])."""
+        return {
+            "return": ep.ret,
+            "length": ep.steps,
+            "stage": ep.stage,
+            "mean_error_m": ep.sum_error_m / ep.steps,
+            "following_fraction": ep.following_steps / ep.steps,
+            # following share from the first step it followed on (trt stage 2 must first join)
+            "following_after_join": (
+                ep.following_steps / (ep.steps - ep.joined_step + 1) if ep.joined_step is not None else 0.0
+            ),
+            "joined_s": None if ep.joined_step is None else ep.joined_step * self.obs_config.period_s,
+            "final_goal_error_m": eg_m,
+            "collided": bool(collided),
+            "reached": bool(reached or (self.kind == "trt" and eg_m <= 0.3)),
+            "min_clearance_m": ep.min_clearance_m,
+        }
 
     # ---- tasks -----------------------------------------------------------------------------------------
 

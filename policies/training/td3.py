@@ -190,16 +190,7 @@ def train(
 
     obs_dim = env_cfg.observation.obs_dim(env_cfg.kind)
     act_dim = 3
-    actor = Actor(obs_dim, act_dim, cfg.hidden_sizes)
-    qf1, qf2 = QNetwork(obs_dim, act_dim, cfg.hidden_sizes), QNetwork(obs_dim, act_dim, cfg.hidden_sizes)
-    actor_target = Actor(obs_dim, act_dim, cfg.hidden_sizes)
-    qf1_target = QNetwork(obs_dim, act_dim, cfg.hidden_sizes)
-    qf2_target = QNetwork(obs_dim, act_dim, cfg.hidden_sizes)
-    actor_target.load_state_dict(actor.state_dict())
-    qf1_target.load_state_dict(qf1.state_dict())
-    qf2_target.load_state_dict(qf2.state_dict())
-    q_optimizer = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=cfg.learning_rate)
-    actor_optimizer = torch.optim.Adam(actor.parameters(), lr=cfg.learning_rate)
+    nets = _Networks.build(cfg, obs_dim, act_dim)
     rb = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim)
 
     meta = {"td3": config_to_dict(cfg), "env": config_to_dict(env_cfg), "kind": env_cfg.kind}
@@ -207,164 +198,221 @@ def train(
     ckpt_path = out / "checkpoint.pt"
     if cfg.init_from is not None and not resume:
         ck = init_checkpoint if init_checkpoint is not None else check_init_from(cfg.init_from, env_cfg)
-        for net, key in zip(
-            (actor, qf1, qf2, actor_target, qf1_target, qf2_target),
-            ("actor", "qf1", "qf2", "actor_target", "qf1_target", "qf2_target"),
-            strict=True,
-        ):
-            net.load_state_dict(ck[key])
+        nets.load(ck, _NETWORK_KEYS)
         print(f"networks from {cfg.init_from}; replay buffer, optimisers and counters fresh", flush=True)
     if resume:
-        if not ckpt_path.exists():
-            raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
-        ck = torch.load(ckpt_path, weights_only=False)
-        # fields added to the observation config since (with their defaults) do not make it another layout
-        if ck["meta"]["kind"] != env_cfg.kind or _obs_config_from_meta(ck["meta"]) != env_cfg.observation:
-            raise ValueError(f"--resume: {ckpt_path} was trained for another kind or observation layout")
-        for net, key in (
-            (actor, "actor"),
-            (qf1, "qf1"),
-            (qf2, "qf2"),
-            (actor_target, "actor_target"),
-            (qf1_target, "qf1_target"),
-            (qf2_target, "qf2_target"),
-            (q_optimizer, "q_optimizer"),
-            (actor_optimizer, "actor_optimizer"),
-        ):
-            net.load_state_dict(ck[key])
-        rb.restore(ck["replay"])
-        state.update(ck["state"])
-        rng.bit_generator.state = ck["rng"]["numpy_generator"]
-        random.setstate(ck["rng"]["python"])
-        torch.set_rng_state(ck["rng"]["torch"])
-        print(f"resumed from {ckpt_path} at step {state['step']}", flush=True)
+        _resume(ckpt_path, env_cfg, nets, rb, state, rng)
     (out / "config.json").write_text(json.dumps(meta, indent=2))
 
-    def save_checkpoint() -> None:
-        ck = {
-            "meta": meta,
-            "actor": actor.state_dict(),
-            "qf1": qf1.state_dict(),
-            "qf2": qf2.state_dict(),
-            "actor_target": actor_target.state_dict(),
-            "qf1_target": qf1_target.state_dict(),
-            "qf2_target": qf2_target.state_dict(),
-            "q_optimizer": q_optimizer.state_dict(),
-            "actor_optimizer": actor_optimizer.state_dict(),
-            "replay": rb.recent(cfg.checkpoint_buffer),
-            "state": dict(state),
-            "rng": {
-                "numpy_generator": rng.bit_generator.state,
-                "python": random.getstate(),
-                "torch": torch.get_rng_state(),
-            },
-        }
-        tmp = ckpt_path.with_suffix(".tmp")
-        torch.save(ck, tmp)
-        os.replace(tmp, ckpt_path)  # atomic: a crash mid-write never leaves a broken checkpoint
-
-    def act_deterministic(obs: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return actor(torch.from_numpy(np.asarray(obs, np.float32))).numpy()
-
-    env = DualtrackVecEnv(env_cfg, seed=cfg.seed)
-    env.set_stage(stage_at(state["step"], cfg.stage_starts, env_cfg.kind))
-    obs, _ = env.reset(seed=cfg.seed + 7919 * state["step"])
-    episodes_csv = _CsvLog(out / "episodes.csv")
-    eval_csv = _CsvLog(out / "eval.csv")
-    update_debt = 0.0
-    t0 = time.perf_counter() - state["wall_s"]
-    next_ckpt = (state["step"] // cfg.checkpoint_every + 1) * cfg.checkpoint_every
-    next_eval = (state["step"] // cfg.eval_every + 1) * cfg.eval_every
-    next_log = (state["step"] // cfg.log_every + 1) * cfg.log_every
-    recent_returns: list[float] = []
-    recent_errors: list[float] = []
-    losses = {"qf_loss": float("nan"), "actor_loss": float("nan")}
-    bar = _Bar(cfg.total_timesteps, state["step"], enabled=progress)
-
+    run = _Run(cfg, env_cfg, out, nets, rb, rng, state, meta, act_dim, progress)
     if cfg.demo_transitions > 0 and state["step"] == 0:
-        _fill_with_demonstrations(cfg, env_cfg, rb, episodes_csv)
-
+        _fill_with_demonstrations(cfg, env_cfg, rb, run.episodes_csv)
     while state["step"] < cfg.total_timesteps:
-        stage = stage_at(state["step"], cfg.stage_starts, env_cfg.kind)
-        if stage != env.stage:
-            env.set_stage(stage)
+        run.transition()
+    return run.finish()
+
+
+# The networks a checkpoint holds, and with them the optimisers (a fine-tune loads the networks only).
+_NETWORK_KEYS = ("actor", "qf1", "qf2", "actor_target", "qf1_target", "qf2_target")
+_CHECKPOINT_KEYS = (*_NETWORK_KEYS, "q_optimizer", "actor_optimizer")
+
+
+@dataclass
+class _Networks:
+    """The actor, the twin critics, their targets and the two optimisers of one training run."""
+
+    actor: Actor
+    qf1: QNetwork
+    qf2: QNetwork
+    actor_target: Actor
+    qf1_target: QNetwork
+    qf2_target: QNetwork
+    q_optimizer: torch.optim.Optimizer
+    actor_optimizer: torch.optim.Optimizer
+
+    @classmethod
+    def build(cls, cfg: TD3Config, obs_dim: int, act_dim: int) -> _Networks:
+        """Fresh networks (in this order: torch's RNG draws their initial weights), the targets copies of them."""
+        actor = Actor(obs_dim, act_dim, cfg.hidden_sizes)
+        qf1, qf2 = QNetwork(obs_dim, act_dim, cfg.hidden_sizes), QNetwork(obs_dim, act_dim, cfg.hidden_sizes)
+        actor_target = Actor(obs_dim, act_dim, cfg.hidden_sizes)
+        qf1_target = QNetwork(obs_dim, act_dim, cfg.hidden_sizes)
+        qf2_target = QNetwork(obs_dim, act_dim, cfg.hidden_sizes)
+        actor_target.load_state_dict(actor.state_dict())
+        qf1_target.load_state_dict(qf1.state_dict())
+        qf2_target.load_state_dict(qf2.state_dict())
+        q_optimizer = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=cfg.learning_rate)
+        actor_optimizer = torch.optim.Adam(actor.parameters(), lr=cfg.learning_rate)
+        return cls(actor, qf1, qf2, actor_target, qf1_target, qf2_target, q_optimizer, actor_optimizer)
+
+    def load(self, ck: dict, keys: tuple[str, ...]) -> None:
+        """Load the state dicts of a checkpoint's `keys` (names of this class's fields)."""
+        for key in keys:
+            getattr(self, key).load_state_dict(ck[key])
+
+    def state_dicts(self) -> dict:
+        """Every network's and optimiser's state dict, under its checkpoint key."""
+        return {key: getattr(self, key).state_dict() for key in _CHECKPOINT_KEYS}
+
+
+def _resume(ckpt_path: Path, env_cfg: EnvConfig, nets: _Networks, rb: ReplayBuffer, state: dict, rng) -> None:
+    """Continue the run of ckpt_path: its networks, optimisers, replay buffer, counters and RNGs."""
+    if not ckpt_path.exists():
+        raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
+    ck = torch.load(ckpt_path, weights_only=False)
+    # fields added to the observation config since (with their defaults) do not make it another layout
+    if ck["meta"]["kind"] != env_cfg.kind or _obs_config_from_meta(ck["meta"]) != env_cfg.observation:
+        raise ValueError(f"--resume: {ckpt_path} was trained for another kind or observation layout")
+    nets.load(ck, _CHECKPOINT_KEYS)
+    rb.restore(ck["replay"])
+    state.update(ck["state"])
+    rng.bit_generator.state = ck["rng"]["numpy_generator"]
+    random.setstate(ck["rng"]["python"])
+    torch.set_rng_state(ck["rng"]["torch"])
+    print(f"resumed from {ckpt_path} at step {state['step']}", flush=True)
+
+
+def _save_checkpoint(
+    path: Path, meta: dict, nets: _Networks, rb: ReplayBuffer, buffer_n: int, state: dict, rng
+) -> None:
+    """checkpoint.pt: everything `_resume` reads, with the buffer's last buffer_n transitions."""
+    ck = {
+        "meta": meta,
+        **nets.state_dicts(),
+        "replay": rb.recent(buffer_n),
+        "state": dict(state),
+        "rng": {
+            "numpy_generator": rng.bit_generator.state,
+            "python": random.getstate(),
+            "torch": torch.get_rng_state(),
+        },
+    }
+    tmp = path.with_suffix(".tmp")
+    torch.save(ck, tmp)
+    os.replace(tmp, path)  # atomic: a crash mid-write never leaves a broken checkpoint
+
+
+class _Run:
+    """The training loop of one `train` call: the environments, the logs and the counters between
+    transitions. Each `transition` steps every vehicle once, then learns, logs, evaluates and checkpoints
+    when due."""
+
+    def __init__(self, cfg, env_cfg, out, nets, rb, rng, state, meta, act_dim, progress):
+        self.cfg, self.env_cfg, self.out, self.nets, self.rb, self.rng = cfg, env_cfg, out, nets, rb, rng
+        self.state, self.meta, self.act_dim = state, meta, act_dim
+        self.env = DualtrackVecEnv(env_cfg, seed=cfg.seed)
+        self.env.set_stage(stage_at(state["step"], cfg.stage_starts, env_cfg.kind))
+        self.obs, _ = self.env.reset(seed=cfg.seed + 7919 * state["step"])
+        self.episodes_csv = _CsvLog(out / "episodes.csv")
+        self.eval_csv = _CsvLog(out / "eval.csv")
+        self.update_debt = 0.0
+        self.t0 = time.perf_counter() - state["wall_s"]
+        self.next_ckpt = (state["step"] // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+        self.next_eval = (state["step"] // cfg.eval_every + 1) * cfg.eval_every
+        self.next_log = (state["step"] // cfg.log_every + 1) * cfg.log_every
+        self.recent_returns: list[float] = []
+        self.recent_errors: list[float] = []
+        self.losses = {"qf_loss": float("nan"), "actor_loss": float("nan")}
+        self.bar = _Bar(cfg.total_timesteps, state["step"], enabled=progress)
+
+    def act_deterministic(self, obs: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return self.nets.actor(torch.from_numpy(np.asarray(obs, np.float32))).numpy()
+
+    def transition(self) -> None:
+        """One step of every vehicle, then the updates, the log line, the evaluation and the checkpoint due."""
+        cfg, state = self.cfg, self.state
+        stage = stage_at(state["step"], cfg.stage_starts, self.env_cfg.kind)
+        if stage != self.env.stage:
+            self.env.set_stage(stage)
             print(f"step {state['step']}: curriculum stage {stage}", flush=True)
-        # -- act: uniform random at first, then the actor plus Gaussian exploration noise
+        self._collect()
+        self._learn()
+        state["wall_s"] = time.perf_counter() - self.t0
+        self.bar.update(state["step"])
+        if state["step"] >= self.next_log:
+            self.next_log += cfg.log_every
+            self._print_progress(stage)
+        if state["step"] >= self.next_eval:
+            self.next_eval += cfg.eval_every
+            self._evaluate(stage)
+        if state["step"] >= self.next_ckpt or state["step"] >= cfg.total_timesteps:
+            self.next_ckpt += cfg.checkpoint_every
+            self._checkpoint()
+
+    def finish(self) -> dict:
+        """The last checkpoint, progress.json and curves; the final progress summary."""
+        self.bar.close()
+        self._checkpoint()
+        return json.loads((self.out / "progress.json").read_text())
+
+    def _collect(self) -> None:
+        """Act (uniform random at first, then the actor plus Gaussian exploration noise), step, store."""
+        cfg, state, env = self.cfg, self.state, self.env
         if state["step"] < cfg.learning_starts and cfg.init_from is None:
-            actions = rng.uniform(-1.0, 1.0, (env.num_envs, act_dim)).astype(np.float32)
+            actions = self.rng.uniform(-1.0, 1.0, (env.num_envs, self.act_dim)).astype(np.float32)
         else:
-            actions = act_deterministic(obs)
-            actions = np.clip(actions + rng.normal(0.0, cfg.exploration_noise, actions.shape), -1.0, 1.0)
+            actions = self.act_deterministic(self.obs)
+            actions = np.clip(actions + self.rng.normal(0.0, cfg.exploration_noise, actions.shape), -1.0, 1.0)
         next_obs, rewards, terminated, truncated, info = env.step(actions)
         # the real next observation of a finished episode is final_obs, and only termination cuts the bootstrap
-        rb.add(obs, actions, rewards, info["final_obs"], terminated.astype(np.float32))
-        obs = next_obs
+        self.rb.add(self.obs, actions, rewards, info["final_obs"], terminated.astype(np.float32))
+        self.obs = next_obs
         state["step"] += env.num_envs
         for ep in info["episodes"]:
             state["episodes"] += 1
-            recent_returns.append(ep["return"])
-            recent_errors.append(ep["mean_error_m"])
-            episodes_csv.write({"step": state["step"], "wall_s": round(time.perf_counter() - t0, 2), **ep})
+            self.recent_returns.append(ep["return"])
+            self.recent_errors.append(ep["mean_error_m"])
+            self.episodes_csv.write({"step": state["step"], "wall_s": round(time.perf_counter() - self.t0, 2), **ep})
 
-        # -- learn
-        if state["step"] >= cfg.learning_starts:
-            update_debt += env.num_envs * cfg.updates_per_transition
-            while update_debt >= 1.0:
-                update_debt -= 1.0
-                losses.update(
-                    _update(
-                        cfg,
-                        rb,
-                        rng,
-                        actor,
-                        qf1,
-                        qf2,
-                        actor_target,
-                        qf1_target,
-                        qf2_target,
-                        q_optimizer,
-                        actor_optimizer,
-                        state,
-                    )
-                )
+    def _learn(self) -> None:
+        """updates_per_transition gradient steps per transition collected, once learning has started."""
+        cfg = self.cfg
+        if self.state["step"] < cfg.learning_starts:
+            return
+        self.update_debt += self.env.num_envs * cfg.updates_per_transition
+        while self.update_debt >= 1.0:
+            self.update_debt -= 1.0
+            self.losses.update(_update(cfg, self.rb, self.rng, self.nets, self.state))
 
-        state["wall_s"] = time.perf_counter() - t0
-        bar.update(state["step"])
-        if state["step"] >= next_log:
-            next_log += cfg.log_every
-            sps = state["step"] / max(state["wall_s"], 1e-9)
-            print(
-                f"step {state['step']} stage {stage} episodes {state['episodes']} "
-                f"return(last 20) {np.mean(recent_returns[-20:]) if recent_returns else float('nan'):.2f} "
-                f"|e|(last 20) {np.mean(recent_errors[-20:]) if recent_errors else float('nan'):.3f} m "
-                f"qf_loss {losses['qf_loss']:.4f} actor_loss {losses['actor_loss']:.4f} "
-                f"{sps:.0f} transitions/s, {state['updates'] / max(state['wall_s'], 1e-9):.0f} updates/s",
-                flush=True,
-            )
-        if state["step"] >= next_eval:
-            next_eval += cfg.eval_every
-            eval_cfg = dataclasses.replace(env_cfg, stage=stage)
-            summary, _ = evaluate(act_deterministic, eval_cfg, cfg.eval_episodes, cfg.eval_seed, stage)
-            eval_csv.write({"step": state["step"], "wall_s": round(state["wall_s"], 1), "stage": stage, **summary})
-            print(f"eval step {state['step']} stage {stage}: {json.dumps(summary)}", flush=True)
-            if stage == n_stages(env_cfg.kind) and _better(summary, state["best_eval"]):
-                state["best_eval"] = {"step": state["step"], **summary}
-                _save_best(out / "best.pt", meta, actor, state)
-        if state["step"] >= next_ckpt or state["step"] >= cfg.total_timesteps:
-            next_ckpt += cfg.checkpoint_every
-            save_checkpoint()
-            _write_progress(out, state, recent_returns, recent_errors)
-            plot_curves(out)
-    bar.close()
-    save_checkpoint()
-    _write_progress(out, state, recent_returns, recent_errors)
-    plot_curves(out)
-    return json.loads((out / "progress.json").read_text())
+    def _print_progress(self, stage: int) -> None:
+        state, returns, errors = self.state, self.recent_returns, self.recent_errors
+        sps = state["step"] / max(state["wall_s"], 1e-9)
+        print(
+            f"step {state['step']} stage {stage} episodes {state['episodes']} "
+            f"return(last 20) {np.mean(returns[-20:]) if returns else float('nan'):.2f} "
+            f"|e|(last 20) {np.mean(errors[-20:]) if errors else float('nan'):.3f} m "
+            f"qf_loss {self.losses['qf_loss']:.4f} actor_loss {self.losses['actor_loss']:.4f} "
+            f"{sps:.0f} transitions/s, {state['updates'] / max(state['wall_s'], 1e-9):.0f} updates/s",
+            flush=True,
+        )
+
+    def _evaluate(self, stage: int) -> None:
+        """A held-out evaluation in the current stage; best.pt when it is the best of the last stage."""
+        cfg, state = self.cfg, self.state
+        eval_cfg = dataclasses.replace(self.env_cfg, stage=stage)
+        summary, _ = evaluate(self.act_deterministic, eval_cfg, cfg.eval_episodes, cfg.eval_seed, stage)
+        self.eval_csv.write({"step": state["step"], "wall_s": round(state["wall_s"], 1), "stage": stage, **summary})
+        print(f"eval step {state['step']} stage {stage}: {json.dumps(summary)}", flush=True)
+        if stage == n_stages(self.env_cfg.kind) and _better(summary, state["best_eval"]):
+            state["best_eval"] = {"step": state["step"], **summary}
+            _save_best(self.out / "best.pt", self.meta, self.nets.actor, state)
+
+    def _checkpoint(self) -> None:
+        """checkpoint.pt, progress.json and curves.png."""
+        out, state = self.out, self.state
+        _save_checkpoint(
+            out / "checkpoint.pt", self.meta, self.nets, self.rb, self.cfg.checkpoint_buffer, state, self.rng
+        )
+        _write_progress(out, state, self.recent_returns, self.recent_errors)
+        plot_curves(out)
 
 
-def _update(cfg, rb, rng, actor, qf1, qf2, actor_target, qf1_target, qf2_target, q_opt, actor_opt, state) -> dict:
+def _update(cfg: TD3Config, rb: ReplayBuffer, rng, nets: _Networks, state: dict) -> dict:
     """One TD3 gradient step on a sampled batch; the actor and targets every policy_frequency steps."""
+    actor, qf1, qf2 = nets.actor, nets.qf1, nets.qf2
+    actor_target, qf1_target, qf2_target = nets.actor_target, nets.qf1_target, nets.qf2_target
+    q_opt, actor_opt = nets.q_optimizer, nets.actor_optimizer
     obs, act, rew, next_obs, done = rb.sample(rng, cfg.batch_size)
     with torch.no_grad():
         # target policy smoothing: clipped Gaussian noise on the target action

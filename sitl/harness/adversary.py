@@ -29,7 +29,6 @@ from policies.brain import (
     StepTimings,
     apply_guard,
     clip_norm,
-    hold_decision,
     new_guard_memory,
     refuse_or_perceive,
     warm_up,
@@ -67,7 +66,7 @@ class AdversaryAgent:
         cfg = self.config
         reason, age_s, level = refuse_or_perceive(obs, cfg)
         if level is None:
-            return hold_decision(reason, cfg.yaw_rad, 0.0, age_s)
+            return Decision.hold(reason, cfg.yaw_rad, 0.0, age_s)
         points = np.asarray(level.points, dtype=float)
         points = points[np.all(np.isfinite(points), axis=1)]
         ranges = np.linalg.norm(points, axis=1) if points.shape[0] else np.zeros(0)
@@ -97,8 +96,14 @@ class AdversaryAgent:
         command, guarded = apply_guard(self._memory, obs, command, velocity, level.points, cfg.max_speed_mps)
         self.steps += 1
         self.guarded_steps += int(guarded)
-        return Decision(
-            command.copy(), cfg.yaw_rad, self.name, math.nan, "", level.dropped_nonfinite, age_s, StepTimings(), guarded
+        return Decision.commanded(
+            command.copy(),
+            cfg.yaw_rad,
+            self.name,
+            timings=StepTimings(),
+            dropped_points=level.dropped_nonfinite,
+            cloud_age_s=age_s,
+            guarded=guarded,
         )
 
     def _heading(self, speed: float) -> np.ndarray:

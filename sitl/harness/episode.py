@@ -7,9 +7,10 @@ vehicle was spawned, the clock of the cloud's capture times and of `Observation.
 
 1. Spawn: at rest on the ground (z = 0) below `mission.start`, plus a seeded horizontal jitter of at most
    `start_jitter_m` (for repeats with `--seeds N`), heading north (yaw 0).
-2. Take-off: a position setpoint at `mission.start` (the model's position loop, as PX4's take-off flies
-   it) until the vehicle is within 0.15 m of the start and slower than 0.2 m/s. That moment is
-   `start_time_s`; the reference clock runs from it (t_ref = t - start_time_s).
+2. Take-off (the phase "climb"): a position setpoint at `mission.start` (the model's position loop, as
+   PX4's take-off flies it) until the vehicle has arrived (flight.phases: within 0.15 m of the start and
+   slower than 0.2 m/s, the flight loop's test). That moment is `start_time_s`; the reference clock runs
+   from it (t_ref = t - start_time_s), and the first control step comes at that same instant.
 3. Control: every `control_period_s` the agent gets an `Observation` built from the model's TRUE state
    (an ideal estimator, as the SITL reports it) and the latest complete LiDAR scan, and its Decision's
    `velocity_ned` and `yaw_rad` become the model's `Setpoint` for the next period. The model is
@@ -21,12 +22,14 @@ agent is handed the most recent scan whose capture time is <= now. The schedule 
 too, so that the first control step already has a fresh cloud; a scan's rays are cast only when it is
 handed to an agent (the world answers at the scan's own time, so this is the scan the SITL would send).
 
-The episode ends:
-- "goal": a sub-step sample within `mission.goal_radius_m` of the last reference point, after the start;
+The phases, their order and their tests are flight.phases' (`MissionPhases`, the flight loop's too); the
+bench has no hold at the goal: reaching it ends the episode. The episode ends:
+- "goal": a sub-step sample within `mission.goal_radius_m` of the last reference point, from the start
+  on (the sample that arrived at the start included);
 - "collision": a sub-step sample with `World.clearance` < 0.25 m (a crash, as the SITL reports one),
-  climb included;
-- "timeout": t - start_time_s > `mission.timeout_s`, or the take-off never reached the start (within
-  `TAKEOFF_LIMIT_S` plus 2 s per metre of climb);
+  climb included; at the same sample as the goal, the collision counts;
+- "timeout": at a control step, t - start_time_s > `mission.timeout_s`, or the take-off never reached
+  the start (within flight.phases.CLIMB_LIMIT_S plus 2 s per metre of climb);
 - "wall_limit": the optional `max_wall_s` guard of wall-clock seconds ran out (only then is a result not
   a function of its inputs).
 
@@ -49,6 +52,7 @@ from typing import Literal, Protocol, runtime_checkable
 import numpy as np
 
 from flight.mission import COLLISION_CLEARANCE_M, Mission
+from flight.phases import MissionPhases
 from perception.cloud import Cloud
 from perception.frames import wrap_pi
 from policies.brain import Decision, Observation, StepTimings
@@ -62,10 +66,7 @@ from sitl.world import World
 EndReason = Literal["goal", "collision", "timeout", "wall_limit"]
 
 MODEL_DT_S = {"simple": 0.01, "jsbsim": 0.004}  # the models' own steps (100 Hz and 250 Hz, as the SITL)
-ARRIVAL_DISTANCE_M = 0.15  # take-off done: within this of the start ...
-ARRIVAL_SPEED_MPS = 0.2  # ... and slower than this
-TAKEOFF_LIMIT_S = 30.0  # the take-off gives up after this plus 2 s per metre from home to the start
-_TIME_EPS_S = 1e-9
+_TIME_EPS_S = 1e-9  # the LiDAR schedule's slack for a clock that is a sum of steps (n x dt)
 
 
 @runtime_checkable
@@ -156,7 +157,7 @@ class ReferenceFollower:
         speed = float(np.linalg.norm(command))
         if speed > self.max_speed_mps:
             command = command * (self.max_speed_mps / speed)
-        return Decision(command, self.yaw_rad, "trt", math.nan, timings=StepTimings())
+        return Decision.commanded(command, self.yaw_rad, "trt", timings=StepTimings())
 
 
 def derive_seeds(seed: int) -> tuple[int, int]:
@@ -197,6 +198,25 @@ def fly(
     agent_name: the metrics' `agent` (default: the agent's `name` attribute, else "dual", the Brain).
     world: a prebuilt World of this mission (building one costs time; it holds no state between queries).
     """
+    dt_s, substeps = _model_steps(fdm, control_period_s)
+    if not (start_jitter_m >= 0.0 and math.isfinite(start_jitter_m)):
+        raise ValueError(f"start_jitter_m must be a finite number >= 0, got {start_jitter_m}")
+    name = agent_name or getattr(agent, "name", None) or "dual"
+    wall_start = time.perf_counter()
+
+    world = world if world is not None else World.from_mission(mission)
+    reference = Reference.from_mission(mission)
+    lidar = LidarSimulator(world, LidarConfig.from_mission(mission), seed=derive_seeds(seed)[1])
+    model = make_model(fdm)
+    home = spawn_position(mission, seed, start_jitter_m)
+    episode = _Episode(mission, agent, world, lidar, model, home, dt_s, substeps)
+    episode.run(wall_start, max_wall_s)
+    wall_s = time.perf_counter() - wall_start
+    return episode.result(reference, name, seed, fdm, control_period_s, wall_s)
+
+
+def _model_steps(fdm: str, control_period_s: float) -> tuple[float, int]:
+    """(the model's step, s; model steps per control period), or ValueError."""
     if fdm not in MODEL_DT_S:
         raise ValueError(f"unknown vehicle model {fdm!r}; expected one of {', '.join(FDMS)}")
     dt_s = MODEL_DT_S[fdm]
@@ -205,179 +225,187 @@ def fly(
         raise ValueError(
             f"control_period_s must be a whole number of {fdm} model steps ({dt_s} s), got {control_period_s}"
         )
-    if not (start_jitter_m >= 0.0 and math.isfinite(start_jitter_m)):
-        raise ValueError(f"start_jitter_m must be a finite number >= 0, got {start_jitter_m}")
-    name = agent_name or getattr(agent, "name", None) or "dual"
-    wall_start = time.perf_counter()
+    return dt_s, substeps
 
-    world = world if world is not None else World.from_mission(mission)
-    reference = Reference.from_mission(mission)
-    lidar_config = LidarConfig.from_mission(mission)
-    lidar = LidarSimulator(world, lidar_config, seed=derive_seeds(seed)[1])
-    model = make_model(fdm)
-    home = spawn_position(mission, seed, start_jitter_m)
-    state = model.reset(home, 0.0)
-    agent.reset()
 
-    start = mission.start_ned
-    goal = mission.goal_ned
-    goal_radius = mission.goal_radius_m
-    check_collisions = world.has_obstacles
-    takeoff_limit_s = TAKEOFF_LIMIT_S + 2.0 * float(np.linalg.norm(start - home))
-    scan_period_s = lidar_config.period_s
+class _Episode:
+    """One episode while it flies: the model, the LiDAR's schedule, the samples and the step records, on
+    the phases of flight.phases (the flight loop's): the climb a sub-step at a time, then control steps."""
 
-    # Dense samples (every sub-step) and per-step records.
-    times = [0.0]
-    positions = [state.position_ned.copy()]
-    velocities = [state.velocity_ned.copy()]
-    quaternions = [state.quaternion_wxyz.copy()]
-    step_times: list[float] = []
-    step_positions: list[np.ndarray] = []
-    policy: list[str] = []
-    commands: list[np.ndarray] = []
-    heuristic: list[float] = []
-    step_ms: list[float] = []
+    def __init__(self, mission, agent, world, lidar, model, home, dt_s: float, substeps: int):
+        self.mission, self.agent, self.world, self.lidar, self.model = mission, agent, world, lidar, model
+        self.dt_s, self.substeps = dt_s, substeps
+        self.state: VehicleState = model.reset(home, 0.0)
+        agent.reset()
+        # The bench's phases: no hold at the goal (reaching it ends the episode), straight to the start.
+        self.phases = MissionPhases(mission, home, 0.0)
+        self.check_collisions = world.has_obstacles
+        self.scan_period_s = lidar.config.period_s
 
-    n = 0  # sub-steps flown; the world clock is n * dt_s (an integer count: no drift)
-    next_scan = 0  # index of the next scheduled scan, at next_scan * scan_period_s
-    scans = 0
-    cloud: Cloud | None = None
-    crashed = False
-    start_time: float | None = None
-    end_reason: EndReason | None = None
-    setpoint = Setpoint(position_ned=start.copy(), yaw_rad=0.0)
-    if check_collisions and float(world.clearance(state.position_ned, 0.0)) < COLLISION_CLEARANCE_M:
-        crashed, end_reason = True, "collision"
+        # Dense samples (every sub-step) and per-step records.
+        self.times = [0.0]
+        self.positions = [self.state.position_ned.copy()]
+        self.velocities = [self.state.velocity_ned.copy()]
+        self.quaternions = [self.state.quaternion_wxyz.copy()]
+        self.step_times: list[float] = []
+        self.step_positions: list[np.ndarray] = []
+        self.policy: list[str] = []
+        self.commands: list[np.ndarray] = []
+        self.heuristic: list[float] = []
+        self.step_ms: list[float] = []
 
-    # A scan is due at each slot of the schedule; its pose and time are kept, and its rays are cast
-    # when an agent is next handed the cloud (the world answers for any time, so this is the same scan
-    # as casting it at once). Scans that no agent sees, during the take-off, are never cast.
-    pending: tuple[np.ndarray, np.ndarray, float, int] | None = None
+        self.n = 0  # sub-steps flown; the world clock is n * dt_s (an integer count: no drift)
+        self.next_scan = 0  # index of the next scheduled scan, at next_scan * scan_period_s
+        self.scans = 0
+        self.cloud: Cloud | None = None
+        # A scan is due at each slot of the schedule; its pose and time are kept, and its rays are cast
+        # when an agent is next handed the cloud (the world answers for any time, so this is the same scan
+        # as casting it at once). Scans that no agent sees, during the climb, are never cast.
+        self.pending: tuple[np.ndarray, np.ndarray, float, int] | None = None
+        self.crashed = False
+        self.end_reason: EndReason | None = None
+        self.setpoint = Setpoint(position_ned=self.phases.start_ned.copy(), yaw_rad=0.0)
+        if self.check_collisions and float(world.clearance(self.state.position_ned, 0.0)) < COLLISION_CLEARANCE_M:
+            self.crashed, self.end_reason = True, "collision"
+        self._scan_if_due(self.state, 0.0)
 
-    def scan_if_due(s: VehicleState, t_s: float) -> None:
-        nonlocal next_scan, pending
-        if t_s + _TIME_EPS_S >= next_scan * scan_period_s:
-            pending = (s.position_ned.copy(), s.quaternion_wxyz.copy(), t_s, next_scan)
-            while next_scan * scan_period_s <= t_s + _TIME_EPS_S:  # skip slots a long period passed over
-                next_scan += 1
-
-    def latest_cloud() -> Cloud | None:
-        nonlocal pending, cloud, scans
-        if pending is not None:
-            position, quaternion, t_s, scan_id = pending
-            cloud = lidar.scan(position, quaternion, t_s, scan_id=scan_id)
-            scans += 1
-            pending = None
-        return cloud
-
-    scan_if_due(state, 0.0)
-    while end_reason is None:
-        t_now = n * dt_s
-        if max_wall_s is not None and time.perf_counter() - wall_start > max_wall_s:
-            end_reason = "wall_limit"
-            break
-        if start_time is None:
-            # Take-off: one sub-step at a time until the vehicle has arrived at the start.
-            if (
-                float(np.linalg.norm(state.position_ned - start)) <= ARRIVAL_DISTANCE_M
-                and float(np.linalg.norm(state.velocity_ned)) < ARRIVAL_SPEED_MPS
-            ):
-                start_time = t_now
-                continue
-            if t_now > takeoff_limit_s:
-                end_reason = "timeout"
+    def run(self, wall_start: float, max_wall_s: float | None) -> None:
+        """Fly until the episode ends (end_reason)."""
+        while self.end_reason is None:
+            t_now = self.n * self.dt_s
+            if max_wall_s is not None and time.perf_counter() - wall_start > max_wall_s:
+                self.end_reason = "wall_limit"
                 break
-            block = 1
-        else:
-            if t_now - start_time > mission.timeout_s + _TIME_EPS_S:
-                end_reason = "timeout"
-                break
-            observation = Observation(
-                t_s=t_now,
-                reference_time_s=t_now - start_time,
-                position_ned=state.position_ned.copy(),
-                velocity_ned=state.velocity_ned.copy(),
-                quaternion_wxyz=state.quaternion_wxyz.copy(),
-                cloud=latest_cloud(),
-            )
-            decision = agent.step(observation)
-            command = np.asarray(decision.velocity_ned, dtype=float).reshape(3).copy()
-            yaw = float(decision.yaw_rad)
-            setpoint = Setpoint(velocity_ned=command, yaw_rad=wrap_pi(yaw) if math.isfinite(yaw) else None)
-            step_times.append(t_now)
-            step_positions.append(observation.position_ned)
-            policy.append(str(decision.acting))
-            commands.append(command)
-            heuristic.append(float(decision.heuristic))
-            step_ms.append(float(decision.timings.total_ms))
-            block = substeps
+            block = self._climb(t_now) if self.phases.phase == "climb" else self._control_step(t_now)
+            if block:
+                self._fly(block)
 
-        # Fly `block` sub-steps, then check the new samples for a crash and the goal, in order.
-        first = len(times)
+    def _climb(self, t_now: float) -> int:
+        """The climb (a position setpoint at the start, as PX4's take-off): the sub-steps to fly, 0 when the
+        vehicle has arrived (the first control step comes at this same instant) or the climb timed out."""
+        state = self.state
+        update = self.phases.climb(t_now, t_now, state.position_ned, state.velocity_ned)
+        if update.end is not None:
+            self.end_reason = update.end
+            return 0
+        if update.phase == "track":
+            if self.phases.within_goal(state.position_ned[None, :])[0]:  # arrived within the goal radius
+                self.end_reason = self.phases.goal_reached(t_now).end
+            return 0
+        return 1
+
+    def _control_step(self, t_now: float) -> int:
+        """One control step: the timeout, else the agent's decision becomes the setpoint; the sub-steps to
+        fly. The goal is not asked here: every sample after the start was tested as it was flown."""
+        update = self.phases.track(t_now, t_now, None)
+        if update.end is not None:
+            self.end_reason = update.end
+            return 0
+        state = self.state
+        observation = Observation(
+            t_s=t_now,
+            reference_time_s=self.phases.reference_time(t_now),
+            position_ned=state.position_ned.copy(),
+            velocity_ned=state.velocity_ned.copy(),
+            quaternion_wxyz=state.quaternion_wxyz.copy(),
+            cloud=self._latest_cloud(),
+        )
+        decision = self.agent.step(observation)
+        command = np.asarray(decision.velocity_ned, dtype=float).reshape(3).copy()
+        yaw = float(decision.yaw_rad)
+        self.setpoint = Setpoint(velocity_ned=command, yaw_rad=wrap_pi(yaw) if math.isfinite(yaw) else None)
+        self.step_times.append(t_now)
+        self.step_positions.append(observation.position_ned)
+        self.policy.append(str(decision.acting))
+        self.commands.append(command)
+        self.heuristic.append(float(decision.heuristic))
+        self.step_ms.append(float(decision.timings.total_ms))
+        return self.substeps
+
+    def _fly(self, block: int) -> None:
+        """Fly `block` sub-steps, then check the new samples for a crash and the goal, in order."""
+        first = len(self.times)
         for _ in range(block):
-            state = model.step(dt_s, setpoint, True)
-            n += 1
-            t_s = n * dt_s
-            times.append(t_s)
-            positions.append(state.position_ned.copy())
-            velocities.append(state.velocity_ned.copy())
-            quaternions.append(state.quaternion_wxyz.copy())
-            scan_if_due(state, t_s)
-        new_p = np.asarray(positions[first:])
-        new_t = np.asarray(times[first:])
+            self.state = self.model.step(self.dt_s, self.setpoint, True)
+            self.n += 1
+            t_s = self.n * self.dt_s
+            self.times.append(t_s)
+            self.positions.append(self.state.position_ned.copy())
+            self.velocities.append(self.state.velocity_ned.copy())
+            self.quaternions.append(self.state.quaternion_wxyz.copy())
+            self._scan_if_due(self.state, t_s)
+        new_p = np.asarray(self.positions[first:])
+        new_t = np.asarray(self.times[first:])
         hit = np.zeros(len(new_p), dtype=bool)
-        if check_collisions:
-            hit = world.clearance(new_p, new_t) < COLLISION_CLEARANCE_M
+        if self.check_collisions:
+            hit = self.world.clearance(new_p, new_t) < COLLISION_CLEARANCE_M
         at_goal = np.zeros(len(new_p), dtype=bool)
-        if start_time is not None:
-            at_goal = np.linalg.norm(new_p - goal, axis=1) <= goal_radius
+        if self.phases.phase == "track":
+            at_goal = self.phases.within_goal(new_p)
         if hit.any() or at_goal.any():
             i_hit = int(np.argmax(hit)) if hit.any() else len(new_p)
             i_goal = int(np.argmax(at_goal)) if at_goal.any() else len(new_p)
-            last = min(i_hit, i_goal)
-            cut = first + last + 1
-            del times[cut:], positions[cut:], velocities[cut:], quaternions[cut:]
+            cut = first + min(i_hit, i_goal) + 1
+            del self.times[cut:], self.positions[cut:], self.velocities[cut:], self.quaternions[cut:]
             if i_hit <= i_goal:
-                crashed, end_reason = True, "collision"
+                self.crashed, self.end_reason = True, "collision"
             else:
-                end_reason = "goal"
+                self.end_reason = self.phases.goal_reached(float(new_t[i_goal])).end
 
-    wall_s = time.perf_counter() - wall_start
-    times_arr = np.asarray(times, dtype=float)
-    positions_arr = np.asarray(positions, dtype=float).reshape(-1, 3)
-    metrics = compute_metrics(
-        mission,
-        times_arr,
-        positions_arr,
-        start_time_s=start_time if start_time is not None else math.inf,
-        world=world,
-        reference=reference,
-        policy=policy,
-        step_ms=step_ms,
-        crashed=crashed,
-        agent=name,
-        seed=seed,
-    )
-    return EpisodeResult(
-        mission=mission.name,
-        agent=name,
-        seed=int(seed),
-        fdm=fdm,
-        control_period_s=float(control_period_s),
-        times_s=times_arr,
-        positions_ned=positions_arr,
-        velocities_ned=np.asarray(velocities, dtype=float).reshape(-1, 3),
-        quaternions_wxyz=np.asarray(quaternions, dtype=float).reshape(-1, 4),
-        step_times_s=np.asarray(step_times, dtype=float),
-        step_positions_ned=np.asarray(step_positions, dtype=float).reshape(-1, 3),
-        policy=tuple(policy),
-        commands_ned=np.asarray(commands, dtype=float).reshape(-1, 3),
-        heuristic=np.asarray(heuristic, dtype=float),
-        step_ms=np.asarray(step_ms, dtype=float),
-        start_time_s=start_time,
-        end_reason=end_reason,
-        end_time_s=float(times_arr[-1]),
-        scans=scans,
-        wall_s=wall_s,
-        metrics=metrics,
-    )
+    def _scan_if_due(self, s: VehicleState, t_s: float) -> None:
+        if t_s + _TIME_EPS_S >= self.next_scan * self.scan_period_s:
+            self.pending = (s.position_ned.copy(), s.quaternion_wxyz.copy(), t_s, self.next_scan)
+            while self.next_scan * self.scan_period_s <= t_s + _TIME_EPS_S:  # skip slots a long period passed over
+                self.next_scan += 1
+
+    def _latest_cloud(self) -> Cloud | None:
+        if self.pending is not None:
+            position, quaternion, t_s, scan_id = self.pending
+            self.cloud = self.lidar.scan(position, quaternion, t_s, scan_id=scan_id)
+            self.scans += 1
+            self.pending = None
+        return self.cloud
+
+    def result(
+        self, reference: Reference, name: str, seed: int, fdm: str, control_period_s: float, wall_s: float
+    ) -> EpisodeResult:
+        """The flown episode, its metrics computed."""
+        times_arr = np.asarray(self.times, dtype=float)
+        positions_arr = np.asarray(self.positions, dtype=float).reshape(-1, 3)
+        start_time = self.phases.reference_t0_s
+        metrics = compute_metrics(
+            self.mission,
+            times_arr,
+            positions_arr,
+            start_time_s=start_time if start_time is not None else math.inf,
+            world=self.world,
+            reference=reference,
+            policy=self.policy,
+            step_ms=self.step_ms,
+            crashed=self.crashed,
+            agent=name,
+            seed=seed,
+        )
+        return EpisodeResult(
+            mission=self.mission.name,
+            agent=name,
+            seed=int(seed),
+            fdm=fdm,
+            control_period_s=float(control_period_s),
+            times_s=times_arr,
+            positions_ned=positions_arr,
+            velocities_ned=np.asarray(self.velocities, dtype=float).reshape(-1, 3),
+            quaternions_wxyz=np.asarray(self.quaternions, dtype=float).reshape(-1, 4),
+            step_times_s=np.asarray(self.step_times, dtype=float),
+            step_positions_ned=np.asarray(self.step_positions, dtype=float).reshape(-1, 3),
+            policy=tuple(self.policy),
+            commands_ned=np.asarray(self.commands, dtype=float).reshape(-1, 3),
+            heuristic=np.asarray(self.heuristic, dtype=float),
+            step_ms=np.asarray(self.step_ms, dtype=float),
+            start_time_s=start_time,
+            end_reason=self.end_reason,
+            end_time_s=float(times_arr[-1]),
+            scans=self.scans,
+            wall_s=wall_s,
+            metrics=metrics,
+        )

@@ -279,7 +279,37 @@ def write_report(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paper = paper_table() if paper is None else paper
-    lines = [
+    lines = _report_header(result)
+    verdicts: list[bool] = []  # per paper scenario flown by the dual agent: reached, and M_dev below the paper's
+    summary_at = len(lines)
+    for item in result.missions:
+        tracks = {a: result.tracks[(item.name, a)] for a in result.agents if (item.name, a) in result.tracks}
+        if _has_figure(result, item, generated_figures):
+            plot_tracks(item.mission, tracks, out_dir / f"{item.name}.png")
+        if item.generated:
+            continue
+        section, verdict = _mission_section(result, item, paper)
+        lines += section
+        if verdict is not None:
+            verdicts.append(verdict)
+    if verdicts:
+        lines[summary_at:summary_at] = [
+            "",
+            f"**The paper's scenarios**: the dual agent reached the goal in every run with a mean M_dev below "
+            f"the paper's dual agent in {sum(verdicts)} of the {len(verdicts)} flown.",
+        ]
+    generated = [m for m in result.missions if m.generated]
+    if generated:
+        lines += _generated_section(result, generated, generated_figures)
+    lines += _paper_step_time(paper)
+    path = out_dir / "results.md"
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def _report_header(result: BenchResult) -> list[str]:
+    """results.md's title, what was flown and the realtime factor."""
+    return [
         "# Bench results",
         "",
         f"Agents {', '.join(result.agents)}; {result.seeds} seed{'s' if result.seeds > 1 else ''} per mission and "
@@ -297,64 +327,62 @@ def write_report(
         "Columns are means over the seeds of all runs, successful or not (success: n of N). Metrics as in "
         "docs/DESIGN.md; the step time is the decision core's, raw cloud in, setpoint out.",
     ]
-    verdicts: list[bool] = []  # per paper scenario flown by the dual agent: reached, and M_dev below the paper's
-    summary_at = len(lines)
-    for item in result.missions:
-        tracks = {a: result.tracks[(item.name, a)] for a in result.agents if (item.name, a) in result.tracks}
-        if _has_figure(result, item, generated_figures):
-            plot_tracks(item.mission, tracks, out_dir / f"{item.name}.png")
-        if item.generated:
-            continue
-        scenario = (paper.get(item.name) or {}) if item.name in PAPER_SCENARIOS else None
-        about = f"`{item.source}`" + (f": {item.mission.description}" if item.mission.description else "")
-        lines += ["", f"## {item.name}", "", about, "", mission_table(result, item.name, scenario)]
-        if scenario is not None:
-            failed = " The paper's optimisation baseline failed this scenario." if scenario.get("sota") is None else ""
-            lines += [
-                "",
-                "The paper's rows: its table gives L_traj, T_exec and M_dev for its dual agent and its "
-                f'"SOTA" optimisation baseline ("paper: optim") only; "-": not given (it has no single-agent '
-                f"row).{failed}",
-            ]
-            verdict = paper_verdict(result, item.name, scenario)
-            if verdict is not None:
-                lines += ["", verdict[0]]
-                verdicts.append(verdict[1])
-        lines += ["", f"![{item.name}]({item.name}.png)"]
-    if verdicts:
-        lines[summary_at:summary_at] = [
-            "",
-            f"**The paper's scenarios**: the dual agent reached the goal in every run with a mean M_dev below "
-            f"the paper's dual agent in {sum(verdicts)} of the {len(verdicts)} flown.",
-        ]
-    generated = [m for m in result.missions if m.generated]
-    if generated:
-        lines += ["", f"## Generated worlds ({len(generated)})", "", generated_summary(result), ""]
+
+
+def _mission_section(result: BenchResult, item: BenchMission, paper: dict) -> tuple[list[str], bool | None]:
+    """A mission file's section (its table, the paper's rows and verdict for a paper scenario, its figure),
+    and the verdict (None: not a paper scenario, or none given)."""
+    scenario = (paper.get(item.name) or {}) if item.name in PAPER_SCENARIOS else None
+    about = f"`{item.source}`" + (f": {item.mission.description}" if item.mission.description else "")
+    lines = ["", f"## {item.name}", "", about, "", mission_table(result, item.name, scenario)]
+    verdict_ok = None
+    if scenario is not None:
+        failed = " The paper's optimisation baseline failed this scenario." if scenario.get("sota") is None else ""
         lines += [
-            "Stuck: timed out, neither at the goal nor collided. M_dev and T_exec: means over the successful runs.",
+            "",
+            "The paper's rows: its table gives L_traj, T_exec and M_dev for its dual agent and its "
+            f'"SOTA" optimisation baseline ("paper: optim") only; "-": not given (it has no single-agent '
+            f"row).{failed}",
+        ]
+        verdict = paper_verdict(result, item.name, scenario)
+        if verdict is not None:
+            lines += ["", verdict[0]]
+            verdict_ok = verdict[1]
+    lines += ["", f"![{item.name}]({item.name}.png)"]
+    return lines, verdict_ok
+
+
+def _generated_section(result: BenchResult, generated: list[BenchMission], generated_figures: str) -> list[str]:
+    """The generated worlds' section: the summary per agent, the paired comparison, a line per world."""
+    lines = ["", f"## Generated worlds ({len(generated)})", "", generated_summary(result), ""]
+    lines += [
+        "Stuck: timed out, neither at the goal nor collided. M_dev and T_exec: means over the successful runs.",
+        "",
+    ]
+    comparison = generated_comparison(result)
+    if comparison:
+        lines += [
+            comparison,
+            "",
+            "Every agent flew the same worlds with the same seeds, so the runs pair up: only the pairs "
+            "that one agent flew to the goal and the other did not tell which is ahead. p is the chance "
+            "of at least that many such wins for the first agent if both were equally good (small: it "
+            "is ahead beyond chance). Overlapping confidence intervals of the two rates above do not "
+            "mean the difference is chance: that criterion ignores the pairing.",
             "",
         ]
-        comparison = generated_comparison(result)
-        if comparison:
-            lines += [
-                comparison,
-                "",
-                "Every agent flew the same worlds with the same seeds, so the runs pair up: only the pairs "
-                "that one agent flew to the goal and the other did not tell which is ahead. p is the chance "
-                "of at least that many such wins for the first agent if both were equally good (small: it "
-                "is ahead beyond chance). Overlapping confidence intervals of the two rates above do not "
-                "mean the difference is chance: that criterion ignores the pairing.",
-                "",
-            ]
-        lines += [generated_worlds_table(result, generated_figures)]
+    lines += [generated_worlds_table(result, generated_figures)]
+    return lines
+
+
+def _paper_step_time(paper: dict) -> list[str]:
+    """The paper's compute time per step, when its table gives one."""
     step = paper.get("compute_time_per_step_s") or {}
-    if step:
-        lines += [
-            "",
-            "The paper reports a compute time per step of "
-            + ", ".join(f"{v * 1e3:g} ms ({'optim' if k == 'sota' else k})" for k, v in step.items())
-            + " (one number each, not percentiles).",
-        ]
-    path = out_dir / "results.md"
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    return path
+    if not step:
+        return []
+    return [
+        "",
+        "The paper reports a compute time per step of "
+        + ", ".join(f"{v * 1e3:g} ms ({'optim' if k == 'sota' else k})" for k, v in step.items())
+        + " (one number each, not percentiles).",
+    ]

@@ -24,7 +24,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
-from flight.flightlog import read_events, read_ticks  # noqa: E402
+from flight.log.reader import read_events, read_ticks  # noqa: E402
 from tests.benchmarks.soak import cpu_model  # noqa: E402
 
 BIN = Path(sys.executable).parent / "dualtrack"

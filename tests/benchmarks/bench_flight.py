@@ -26,7 +26,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
-from flight.flightlog import read_log  # noqa: E402
+from flight.log.reader import read_log  # noqa: E402
 
 PAPER = ("five_obstacles", "nine_obstacles", "random_obstacles", "warehouse", "drone_race", "dynamic_obstacle")
 BIN = Path(sys.executable).parent / "dualtrack"

@@ -17,7 +17,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
-from flight.flightlog import read_log  # noqa: E402
+from flight.log.reader import read_log  # noqa: E402
 
 
 def main() -> int:

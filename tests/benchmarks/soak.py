@@ -36,7 +36,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
-from flight.flightlog import read_events  # noqa: E402
+from flight.log.reader import read_events  # noqa: E402
 
 MATRICES: dict[str, list[tuple[str, list[str]]]] = {
     "loss": [(f"cloud loss {p:g} %", ["--cloud-loss", str(p / 100)]) for p in (0, 5, 10, 20, 30)],

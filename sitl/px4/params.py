@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from sitl.vehicle import Limits
+
 REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
 INT32 = mavlink.MAV_PARAM_TYPE_INT32
 
@@ -139,3 +141,18 @@ def wire_to_int(wire: float, wire_type: int = INT32) -> int:
         mavlink.MAV_PARAM_TYPE_UINT32: "<I",
     }.get(wire_type, "<i")
     return struct.unpack(fmt, raw)[0]
+
+
+def vehicle_limits(params: ParamTable) -> Limits:
+    """The limits the vehicle model obeys, from the MPC_* parameters (PX4's multicopter position control)."""
+    p = params
+    return Limits(
+        xy_vel_max_mps=p["MPC_XY_VEL_MAX"],
+        z_vel_max_up_mps=p["MPC_Z_VEL_MAX_UP"],
+        z_vel_max_dn_mps=p["MPC_Z_VEL_MAX_DN"],
+        acc_hor_mps2=p["MPC_ACC_HOR"],
+        acc_up_mps2=p["MPC_ACC_UP_MAX"],
+        acc_down_mps2=p["MPC_ACC_DOWN_MAX"],
+        tilt_max_rad=math.radians(p["MPC_TILTMAX_AIR"]),
+        yaw_rate_max_rad_s=math.radians(p["MPC_YAWRAUTO_MAX"]),
+    )

@@ -1,0 +1,392 @@
+"""The flight process's logger: `FlightLog` writes DIR/flight.mcap (the format: flight/log/__init__.py) as
+the flight happens, with its provenance (the mission's text, the policies' bytes, the package versions,
+the git revision, the settings).
+
+Crash safety: the chunk in progress is written out (`Writer.flush`, which finishes the chunk and flushes
+the stream) at every event and at least every FLUSH_INTERVAL_S of ticks, so a killed process loses at most
+that much; its file has no summary section (no footer), which `read_log` (flight/log/reader.py) and
+Foxglove read sequentially (or `mcap recover` rewrites with an index).
+
+The interface (open, log_tick, log_event, close) is all the flight process uses. `log_event` may be called
+from any thread (the stall watchdog's).
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import json
+import math
+import os
+import subprocess
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from flight.log.scene import mission_scene
+from flight.log.schemas import (
+    CHANNELS,
+    ENU_FRAME,
+    FLIGHT_FILE,
+    FOXGLOVE_FLOAT32,
+    IDENTITY_POSE,
+    LIDAR_FRAME,
+    LOG_FORMAT,
+    METADATA_NAME,
+    NED_FRAME,
+    POINT_DTYPE,
+    T_DECISION,
+    T_EVENTS,
+    T_INPUT,
+    T_POINTS,
+    T_POSE,
+    T_SCENE,
+    T_TELEMETRY,
+    T_TF,
+    T_TIMING,
+    dumps,
+    foxglove_pose,
+    foxglove_schemas,
+    foxglove_time,
+    own_schemas,
+    vec,
+)
+from perception.cloud import Cloud
+from perception.frames import quat_multiply
+from policies.brain import Decision, Observation
+
+FLUSH_INTERVAL_S = 0.2  # a killed process loses at most this much of ticks (events are flushed at once)
+CHUNK_SIZE_BYTES = 1024 * 1024
+
+
+# ---------------------------------------------------------------------------------------------------
+# Provenance
+
+
+def git_revision() -> str:
+    """`git rev-parse HEAD` of the repository this code runs from, or "unknown"."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parents[2],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 and out.stdout.strip() else "unknown"
+
+
+def package_versions() -> dict[str, str | None]:
+    import platform
+    from importlib.metadata import PackageNotFoundError, version
+
+    out: dict[str, str | None] = {"python": platform.python_version()}
+    for name in ("dualtrack", "numpy", "onnxruntime", "open3d-cpu", "open3d", "mavsdk", "pymavlink", "mcap"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# Writing
+
+
+LOG_FILE_MODE = 0o640  # owner read-write, group read, others nothing (the umask may take more away)
+
+
+def _create_log_file(path: Path):
+    """A new file at path, opened for writing, created with LOG_FILE_MODE before a byte is written:
+    exclusively (FileExistsError if anything is there, a symlink included: it is never followed)."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    try:
+        fd = os.open(path, flags, LOG_FILE_MODE)
+    except FileExistsError:
+        raise FileExistsError(f"{path} already exists; give --log a new folder") from None
+    return os.fdopen(fd, "wb")
+
+
+class FlightLog:
+    """One flight's log, DIR/flight.mcap. Use `FlightLog.open(folder, meta)`; then `log_tick` once per
+    control tick, `log_event` for anything else, and `close()` at the end (which writes the summary
+    section; skipping it loses at most FLUSH_INTERVAL_S of ticks)."""
+
+    def __init__(self, path: Path, meta: dict, mission=None, models: dict | None = None):
+        self.path = path
+        self.folder = path.parent
+        self._lock = threading.Lock()
+        self._t0 = time.monotonic()
+        self._file = _create_log_file(path)
+        # enable_data_crcs: DataEnd's CRC covers the whole data section (the header and the metadata too,
+        # which have no CRC of their own); a reader of older logs (CRC 0) skips the check.
+        self._writer = Writer(
+            self._file, chunk_size=CHUNK_SIZE_BYTES, compression=CompressionType.ZSTD, enable_data_crcs=True
+        )
+        self._writer.start(profile="", library=f"dualtrack {LOG_FORMAT}")
+        self._channels: dict[str, int] = {}
+        schemas = {**foxglove_schemas(), **own_schemas()}
+        for topic, schema_name in CHANNELS:
+            sid = self._writer.register_schema(schema_name, "jsonschema", dumps(schemas[schema_name]))
+            self._channels[topic] = self._writer.register_channel(topic, "json", sid)
+        self._last_ns = 0
+        self._last_flush = time.monotonic()
+        self._last_points_cloud: Cloud | None = None  # the last cloud written to /lidar/points
+        self._last_input_cloud: Cloud | None = None  # the last cloud written to /brain/input
+        self.ticks = 0
+        self.closed = False
+        self._write_provenance(meta, mission, models)
+        ns = self._now_ns()
+        enu_from_ned = {
+            "timestamp": foxglove_time(ns),
+            "parent_frame_id": ENU_FRAME,
+            "child_frame_id": NED_FRAME,
+            "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
+            "rotation": {"x": math.sqrt(0.5), "y": math.sqrt(0.5), "z": 0.0, "w": 0.0},  # x_ned -> y_enu, z -> -z
+        }
+        self._add(T_TF, {"transforms": [enu_from_ned]}, ns)
+        if mission is not None:
+            self._add(T_SCENE, mission_scene(mission, ns), ns)
+        self._flush()
+
+    @classmethod
+    def open(cls, folder: str | Path, meta: dict, mission=None, brain=None, models: dict | None = None) -> FlightLog:
+        """Create the folder (it may exist, but must not already hold a flight log) and the log file (mode
+        LOG_FILE_MODE, created exclusively: never an existing file, never through a link).
+
+        mission: the Mission (for /scene, and its `source_text`, the exact text load_mission validated, for
+        the metadata's mission_yaml); when not given, the one in meta["mission_file"] is loaded here, once.
+        brain: the loaded Brain, whose policies (`brain.trt`, `brain.cva`: PolicyModel) are attached as the
+        bytes they were loaded from; or models: {kind: PolicyModel}. No file is read again by its path, so
+        that what the log holds is what was validated and flown, whatever the paths point to by now."""
+        path = Path(folder)
+        path.mkdir(mode=0o750, parents=True, exist_ok=True)
+        if (path / FLIGHT_FILE).exists():
+            raise FileExistsError(f"{path / FLIGHT_FILE} already exists; give --log a new folder")
+        if mission is None and meta.get("mission_file"):
+            from flight.mission import load_mission
+
+            mission = load_mission(meta["mission_file"])
+        loaded = dict(models or {})
+        for kind in ("trt", "cva", "single"):
+            model = getattr(brain, kind, None)
+            if kind not in loaded and model is not None and hasattr(model, "model_bytes"):
+                loaded[kind] = model
+        return cls(path / FLIGHT_FILE, meta, mission, loaded)
+
+    # ---- low level (callers hold the lock, or are the constructor) ----------------------------------
+
+    def _now_ns(self) -> int:
+        ns = max(time.time_ns(), self._last_ns)  # log times never go backwards
+        self._last_ns = ns
+        return ns
+
+    def _add(self, topic: str, message: dict, ns: int) -> None:
+        self._writer.add_message(self._channels[topic], log_time=ns, data=dumps(message), publish_time=ns)
+
+    def _flush(self) -> None:
+        self._writer.flush()
+        self._last_flush = time.monotonic()
+
+    def _write_provenance(self, meta: dict, mission, loaded: dict | None) -> None:
+        """The "dualtrack" metadata record and the policies' attachments, from what was validated and loaded
+        (Mission.source_text, PolicyModel.model_bytes), never from a file read again by its path: a path
+        swapped since (a symlink to a key) changes nothing here. A policy meta names that was not given
+        loaded is recorded without bytes or hash ("error"); a Mission without its text logs none."""
+        models: dict[str, dict] = {}
+        loaded = loaded or {}
+        for kind in dict.fromkeys([*(meta.get("models") or {}), *loaded]):
+            model = loaded.get(kind)
+            data = getattr(model, "model_bytes", None)
+            if not isinstance(data, bytes) or not data:
+                file = (meta.get("models") or {}).get(kind, "")
+                error = "the loaded policy was not given to the log"
+                models[kind] = {"file": str(file), "sha256": None, "error": error}
+                continue
+            name = f"models/{kind}.onnx"
+            models[kind] = {
+                "file": os.path.abspath(model.path),
+                "sha256": hashlib.sha256(data).hexdigest(),
+                "attachment": name,
+            }
+            self._writer.add_attachment(time.time_ns(), time.time_ns(), name, "application/octet-stream", data)
+        mission_file = meta.get("mission_file")
+        mission_text = getattr(mission, "source_text", None) or ""
+        record = {
+            "format": LOG_FORMAT,
+            "mission_name": str(getattr(mission, "name", meta.get("mission", ""))),
+            "mission_file": str(mission_file or ""),
+            "mission_yaml": mission_text,
+            "models_json": json.dumps(models),
+            "versions_json": json.dumps(package_versions()),
+            "git_revision": git_revision(),
+            "meta_json": dumps(meta).decode("utf-8"),
+        }
+        self._writer.add_metadata(METADATA_NAME, record)
+
+    # ---- the interface ---------------------------------------------------------------------------
+
+    def log_tick(
+        self,
+        observation: Observation,
+        decision: Decision | None,
+        timing: Any,
+        command: dict | None = None,
+        **fields: Any,
+    ) -> None:
+        """One control tick. `decision` is None when the Brain was not stepped (climb, goal hold, a hold the
+        flight process imposed); `timing` is a loop.TickTiming (any dataclass with to_dict() works);
+        `command` is what was sent ({"kind": "velocity" | "position" | "none", "ned": [...], "yaw_rad": ...});
+        `fields` are added as they are (phase, brain, watchdog states). fields["brain"] "reset+..." (step,
+        transit) marks a step that reset the Brain first."""
+        obs = observation
+        cloud = obs.cloud
+        state = {
+            "t_s": float(obs.t_s),
+            "reference_time_s": float(obs.reference_time_s),
+            "position_ned": vec(obs.position_ned),
+            "velocity_ned": vec(obs.velocity_ned),
+            "quaternion_wxyz": vec(obs.quaternion_wxyz),
+            "link_round_trip_s": float(obs.link_round_trip_s),
+        }
+        summary = None
+        if cloud is not None:
+            summary = {
+                "scan_id": int(cloud.scan_id),
+                "capture_time_s": float(cloud.capture_time_s),
+                "points": int(len(cloud.points_sensor)),
+            }
+        timing_dict = timing.to_dict() if hasattr(timing, "to_dict") else timing
+        with self._lock:
+            if self.closed:
+                return
+            tick = self.ticks
+            ns = self._now_ns()
+            pose_ok = np.all(np.isfinite(state["position_ned"])) and np.all(np.isfinite(state["quaternion_wxyz"]))
+            if pose_ok:
+                pose = foxglove_pose(state["position_ned"], state["quaternion_wxyz"])
+                self._add(T_POSE, {"timestamp": foxglove_time(ns), "frame_id": NED_FRAME, "pose": pose}, ns)
+            self._add(
+                T_TELEMETRY,
+                {"tick": tick, **state, "cloud": summary, **fields, "command": command},
+                ns,
+            )
+            self._add(T_TIMING, {"tick": tick, **(timing_dict or {})}, ns)
+            if cloud is not None and cloud is not self._last_points_cloud:
+                self._add(T_POINTS, self._point_cloud(cloud, obs, bool(pose_ok), ns), ns)
+                self._last_points_cloud = cloud
+            if decision is not None:
+                reset_before = str(fields.get("brain") or "").startswith("reset+")
+                brain_input = self._brain_input(tick, obs, state, reset_before)
+                brain_input["transit"] = fields.get("transit")
+                self._add(T_INPUT, brain_input, ns)
+                self._add(T_DECISION, {"tick": tick, "t_s": state["t_s"], **_decision_dict(decision)}, ns)
+            self.ticks += 1
+            if time.monotonic() - self._last_flush >= FLUSH_INTERVAL_S:
+                self._flush()
+
+    def log_event(self, name: str, /, **fields: Any) -> None:
+        """One event: `name` and its fields, stamped with seconds since the log was opened (monotonic).
+        Written out at once (with whatever ticks were pending)."""
+        record = {"t_s": round(time.monotonic() - self._t0, 4), "event": name, **fields}
+        with self._lock:
+            if self.closed:
+                return
+            self._add(T_EVENTS, record, self._now_ns())
+            self._flush()
+
+    def close(self) -> None:
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            self._writer.finish()
+            self._file.close()
+
+    # ---- messages --------------------------------------------------------------------------------
+
+    @staticmethod
+    def _points(cloud: Cloud) -> np.ndarray:
+        return np.ascontiguousarray(cloud.points_sensor, dtype=POINT_DTYPE).reshape(-1, 3)
+
+    def _point_cloud(self, cloud: Cloud, obs: Observation, pose_ok: bool, ns: int) -> dict:
+        """foxglove.PointCloud: the raw points in the sensor frame; its pose is the sensor's in NED at this
+        tick (the vehicle's estimate composed with the mount), or the "lidar" frame itself without one."""
+        m = cloud.mount
+        if pose_ok:
+            r = _quat_to_matrix(obs.quaternion_wxyz)
+            position = np.asarray(obs.position_ned, dtype=float) + r @ np.asarray(m.translation_m, dtype=float)
+            q = quat_multiply(np.asarray(obs.quaternion_wxyz, dtype=float), np.asarray(m.quaternion_wxyz, dtype=float))
+            frame, pose = NED_FRAME, foxglove_pose(position, q / np.linalg.norm(q))
+        else:
+            frame, pose = LIDAR_FRAME, IDENTITY_POSE
+        return {
+            "timestamp": foxglove_time(ns),
+            "frame_id": frame,
+            "pose": pose,
+            "point_stride": 12,
+            "fields": [
+                {"name": "x", "offset": 0, "type": FOXGLOVE_FLOAT32},
+                {"name": "y", "offset": 4, "type": FOXGLOVE_FLOAT32},
+                {"name": "z", "offset": 8, "type": FOXGLOVE_FLOAT32},
+            ],
+            "data": base64.b64encode(self._points(cloud).tobytes()).decode("ascii"),
+        }
+
+    def _brain_input(self, tick: int, obs: Observation, state: dict, reset_before: bool) -> dict:
+        cloud = obs.cloud
+        cloud_in = None
+        if cloud is not None:
+            same = cloud is self._last_input_cloud
+            cloud_in = {
+                "scan_id": int(cloud.scan_id),
+                "capture_time_s": float(cloud.capture_time_s),
+                "mount": {
+                    "translation_m": [float(v) for v in cloud.mount.translation_m],
+                    "quaternion_wxyz": [float(v) for v in cloud.mount.quaternion_wxyz],
+                },
+                "points": int(len(cloud.points_sensor)),
+                "points_f32le_b64": None if same else base64.b64encode(self._points(cloud).tobytes()).decode("ascii"),
+                "same_points": same,
+                # Which sectors arrived (perception.cloud.Coverage; null: a whole scan with no sectors).
+                "sector_count": None if cloud.coverage is None else int(cloud.coverage.sector_count),
+                "sectors_missing": None if cloud.coverage is None else [int(i) for i in cloud.coverage.missing],
+            }
+            self._last_input_cloud = cloud
+        return {"tick": tick, "reset_before": reset_before, **state, "cloud": cloud_in}
+
+
+def _quat_to_matrix(q) -> np.ndarray:
+    from perception.frames import quat_wxyz_to_matrix
+
+    return quat_wxyz_to_matrix(q)
+
+
+def _decision_dict(d: Decision) -> dict:
+    t = d.timings
+    return {
+        "velocity_ned": vec(d.velocity_ned),
+        "yaw_rad": float(d.yaw_rad),
+        "acting": d.acting,
+        "heuristic": float(d.heuristic),
+        "reason": d.reason,
+        "dropped_points": int(d.dropped_points),
+        "cloud_age_s": float(d.cloud_age_s),
+        "timings_ms": {
+            "perception": t.perception_ms,
+            "switch": t.switch_ms,
+            "policy": t.policy_ms,
+            "total": t.total_ms,
+            "cpu": t.cpu_ms,
+        },
+        "guarded": bool(d.guarded),
+        "governed": bool(d.governed),
+        "sectors_unknown": int(d.sectors_unknown),
+    }
