@@ -10,7 +10,8 @@ layout, the reassembly rules and the counters are documented in docs/cloud-strea
 below are the source of truth.
 
 Why sectors: UDP loses datagrams. In version 1 a scan was split in point order and one lost datagram
-of its ~185 cost the whole scan: at 10 % loss 96 % of the scans were dropped and the vehicle held. Real
+of its ~185 cost the whole scan, and at 10 % loss almost every scan was dropped and the vehicle held
+(docs/BENCHMARKS.md, "Partial scans"). Real
 LiDAR drivers lose columns, not scans. In version 2 the scan's azimuth (sensor frame) is cut into
 `sector_count` equal sectors and every datagram carries the points of one sector (a sector with more
 points than fit is sent in several parts), with the sector's span, so a lost datagram costs that

@@ -1,8 +1,8 @@
-"""`python flight/main.py --mission M`: the flight process. It connects to PX4 through MAVSDK (native asyncio
+"""`python -m flight --mission M`: the flight process. It connects to PX4 through MAVSDK (native asyncio
 API), listens for the LiDAR cloud stream, and flies the mission's reference with the dual-agent Brain in
 offboard velocity mode at 25 Hz.
 
-    python flight/main.py --mission missions/five_obstacles.yaml
+    python -m flight --mission missions/five_obstacles.yaml
         [--mavlink udpin://127.0.0.1:14540] [--cloud udpin://127.0.0.1:15000]
         [--log runs/flights/<timestamp>] [--config FILE] [--models DIR]
 
@@ -991,3 +991,10 @@ def run_and_exit(argv: list[str] | None = None) -> None:
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(status)
+
+
+if __name__ == "__main__":
+    if __package__ in (None, ""):  # `python flight/main.py`: flight/ would be on sys.path, not the repository
+        print("flight/main.py: run the flight process as `python -m flight`", file=sys.stderr)
+        sys.exit(EXIT_BAD_INPUT)
+    run_and_exit()  # python -m flight.main

@@ -229,10 +229,9 @@ def _response_step(velocity, command, gain, max_change_mps, out):
 # The switch's collision cone, metres: a heading is in S_col when it brings the vehicle's centre within
 # this of a point. The bare collision distance (0.25 m) puts the trigger too late: after pi_cva hands
 # back, pi_trt grazes past the edge of a cone on a path that curves into it, and by the time the heading
-# enters the cone the 2 m/s^2 a policy may command cannot pull the vehicle out (10 of the 12 collisions
-# on the 200 test worlds at 0.25 m). Chosen on 200 validation worlds (seeds 3000-3099, used neither in
-# training nor for the figures): success 90 % at 0.25 m (first 60 worlds), 99.0 % at 0.35 and 0.40 m,
-# 99.5 % at 0.45 m, all with w = 25 (docs/BENCHMARKS.md, "The switch's collision cone").
+# enters the cone the 2 m/s^2 a policy may command cannot pull the vehicle out (most of the collisions at
+# 0.25 m were so). Chosen on 200 validation worlds (seeds 3000-3099, used neither in training nor for the
+# figures), the cones' success rates in docs/BENCHMARKS.md, "The switch's collision cone".
 SWITCH_RADIUS_M = 0.45
 SWITCH_HEURISTIC = HeuristicConfig(vehicle_radius_m=SWITCH_RADIUS_M)
 # After how many rollout states the look-ahead tests the new ones for S_col (and the last, w).

@@ -25,8 +25,8 @@ Per new scan (`Tracker.update`):
    the threshold for a track to start moving (once moving, min_speed_mps alone keeps it so: a mover
    the vehicle nears turns the line of sight fast). A cluster whose extent jumps (two obstacles
    merging in the top view, one coming out from behind another) restarts its track's fit. Without
-   these, static worlds showed "moving" tracks in 12-40 % of the steps, at up to 1.1 m/s; with them,
-   in 1-25 % (docs/BENCHMARKS.md). A static cluster taken for a mover only makes the guard stop
+   these, static worlds showed far more "moving" tracks (docs/BENCHMARKS.md, "The safety envelope on
+   the PX4-like vehicle"). A static cluster taken for a mover only makes the guard stop
    short of where it would have gone: it costs time, not safety.
 
 Pure and deterministic: it reads the clouds, positions and capture times it is handed, nothing else.

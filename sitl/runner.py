@@ -45,7 +45,8 @@ RX_BYTES_PER_TICK = 64 * 1024
 RX_SECONDS_PER_TICK = 0.001
 RX_BATCH = 16  # datagrams read from the socket at a time, between looks at the clock
 # The MAVLink socket's receive buffer: room for thousands of legitimate messages, yet small enough that a
-# flood's backlog drains in well under a second once it stops (4 MiB took seconds).
+# flood's backlog drains in well under a second once it stops (4 MiB took seconds: docs/BENCHMARKS.md,
+# "Implementation choices").
 MAVLINK_RECEIVE_BUFFER_BYTES = 256 * 1024
 # udpin: at most this many peers (who get telemetry); a full list takes a newcomer only in place of a peer
 # silent for PEER_SILENCE_S; a peer is admitted only by a valid (with a key: validly signed) message.

@@ -1,5 +1,5 @@
 """The flight role's install (issue 18): a fresh venv with only `pip install '<checkout>[flight]'` in it, as a
-companion computer installs (deploy/README.md). It has none of the simulator's or training's packages
+companion computer installs (docs/companion.md). It has none of the simulator's or training's packages
 (Open3D, JSBSim, matplotlib, torch), its `python -m flight --warm-up` fills its own numba cache, its wheel
 ships the policies, and its flight process (the installed copy, run outside the repository, with the
 policies it ships) flies missions/five_obstacles.yaml against this venv's SITL (simple vehicle) to the goal

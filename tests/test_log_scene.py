@@ -24,6 +24,32 @@ def _meta(entity: dict) -> dict[str, str]:
     return {kv["key"]: kv["value"] for kv in entity["metadata"]}
 
 
+def _rows(a: np.ndarray) -> np.ndarray:
+    """The rows of a (N, 3) in lexicographic order, rounded to 1e-6 m (Open3D reads OBJ floats as float32)."""
+    a = np.round(np.asarray(a, dtype=float), 6)
+    return a[np.lexsort(a.T[::-1])]
+
+
+def test_a_mesh_is_placed_where_the_mission_says():
+    """An independent placement: the OBJ's own `v` lines, ENU to NED by hand (N = y, E = x, D = -z), scaled
+    and moved to the centre (yaw 0 in the warehouse), against placed_mesh (which reads through Open3D)."""
+    pytest.importorskip("open3d")
+    mission = load_mission(WAREHOUSE)
+    meshes = [o for o in mission.obstacles if o.kind == "mesh"]
+    assert len(meshes) == 6
+    for obstacle in meshes:
+        assert obstacle.file_frame == "ENU" and obstacle.yaw_rad == 0.0
+        lines = mission.mesh_path(obstacle).read_text().splitlines()
+        raw = np.array([[float(x) for x in line.split()[1:4]] for line in lines if line.startswith("v ")])
+        expected = np.stack([raw[:, 1], raw[:, 0], -raw[:, 2]], axis=1) * obstacle.scale + obstacle.center
+        vertices, triangles = placed_mesh(obstacle, mission)
+        assert vertices.shape == raw.shape and triangles.max() < len(vertices)
+        np.testing.assert_allclose(_rows(vertices), _rows(expected), atol=2e-6)
+        # the rack stands on the ground (D = 0 at its foot) and rises 4.5 m, 1 m deep and 6 m long
+        np.testing.assert_allclose(vertices.max(axis=0) - vertices.min(axis=0), [1.0, 6.0, 4.5], atol=1e-6)
+        assert abs(vertices[:, 2].max()) < 1e-9
+
+
 def test_the_scene_draws_a_mesh_where_the_world_places_it():
     world_module = pytest.importorskip("sitl.world")  # the simulator's install (Open3D)
     mission = load_mission(WAREHOUSE)

@@ -8,7 +8,7 @@ processes, over real MAVLink and the real cloud stream on loopback, then the met
 2. Two free UDP ports P1 (MAVLink) and P2 (cloud). The SITL starts first:
    `dualtrack sitl MISSION --fdm F --mavlink udpout://127.0.0.1:P1 --cloud udpout://127.0.0.1:P2
    --log DIR/sitl --mavlink-key-file K1 --cloud-key-file K2 --seed N [faults]`, and once it runs, the
-   flight process: `python flight/main.py --mission MISSION --mavlink udpin://127.0.0.1:P1
+   flight process: `python -m flight --mission MISSION --mavlink udpin://127.0.0.1:P1
    --cloud udpin://127.0.0.1:P2 --log DIR --mavlink-key-file K1 --cloud-key-file K2 [--models M]`. K1 and
    K2 are a new MAVLink signing key and cloud key for this flight (flight/keys.py), in a temporary folder
    only this user can read, removed when the flight ends. Each child runs in a session of its own (a

@@ -9,7 +9,7 @@ td3:
   learning_starts: 5000
   updates_per_transition: 0.5    # one gradient step per 2 transitions: a single core is the budget
   exploration_noise: 0.1
-  hidden_sizes: [128, 128]       # 3.2 ms per update on one core here, 7.6 ms at 256 x 256
+  hidden_sizes: [128, 128]       # twice the updates/s of 256 x 256 (docs/BENCHMARKS.md, "Training throughput")
   torch_threads: 1
   checkpoint_every: 20000
   eval_every: 20000

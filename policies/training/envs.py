@@ -136,11 +136,11 @@ class EnvConfig:
     down) of the box of random starts around a point of the line (trt stage 2). stage1_mix: share of
     stage-1 episodes in stage 2. extra_time_s: a trt episode lasts the line's duration plus this.
     time_constant_s: range of the model's velocity time constant tau; command_delay_steps: range
-    (inclusive) of the control periods a command waits before the model gets it. Measured on the JSBSim
-    vehicle from hover, a 1 m/s velocity step reaches 63 % in 0.64 s and 10 % only after 0.2 s, about a
-    0.5 s lag behind a 0.14 s dead time; the simple model reaches 63 % in 0.32 s at tau = 0.15 s. The
-    ranges hold both. velocity_noise_mps: std of the noise
-    on the measured velocity. range_noise_m, dropout: ranges of the LiDAR's noise and dropout per episode.
+    (inclusive) of the control periods a command waits before the model gets it. The ranges hold both
+    vehicles' responses to a velocity step (the JSBSim vehicle's lag and dead time, the simple model's
+    tau: docs/BENCHMARKS.md, "Vehicle models" and "The safety envelope on the PX4-like vehicle").
+    velocity_noise_mps: std of the noise on the measured velocity. range_noise_m, dropout: ranges of the
+    LiDAR's noise and dropout per episode.
     cva_max_steps: the cva/single time limit in steps (the paper's 20 steps = 0.8 s cannot reach a goal
     4 m away at 1.5 m/s; 250 steps = 10 s can, with room to go around a cuboid). goal_radius_m: r_g.
     collision_m: training's collision distance (the paper's 0.35 m; flight counts 0.25 m); a vehicle

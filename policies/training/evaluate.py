@@ -17,6 +17,7 @@ import sys
 
 import numpy as np
 
+from flight.exit_codes import EXIT_BAD_INPUT, EXIT_OK
 from policies.observations import KINDS, ObservationConfig
 from policies.runtime import PolicyLoadError, PolicyModel
 from policies.training.envs import EnvConfig, evaluate
@@ -58,9 +59,9 @@ def main(argv: list[str] | None = None) -> int:
         result = evaluate_file(args.policy, args.kind, args.stage, args.episodes, args.seed, args.vehicle)
     except PolicyLoadError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     print(json.dumps(result, indent=2))
-    return 0
+    return EXIT_OK
 
 
 if __name__ == "__main__":

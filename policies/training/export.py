@@ -28,6 +28,7 @@ import numpy as np
 import onnx
 import torch
 
+from flight.exit_codes import EXIT_BAD_INPUT, EXIT_OK
 from policies.observations import ACT_DIM, KINDS, ObservationConfig
 
 META_PREFIX = "dualtrack."
@@ -125,10 +126,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if not Path(args.checkpoint).exists():
         print(f"error: no checkpoint {args.checkpoint}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     out = export_checkpoint(args.checkpoint, args.out)
     print(f"wrote {out}")
-    return 0
+    return EXIT_OK
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import onnx
 
+from flight.exit_codes import EXIT_BAD_INPUT, EXIT_OK
 from policies.training.export import META_PREFIX
 
 NAMES = {"trt": "pi_trt, the trajectory tracker", "cva": "pi_cva, the collision avoider", "single": "the single agent"}
@@ -122,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     onnx_path, run = Path(args.onnx), Path(args.run)
     if not onnx_path.exists() or not (run / "progress.json").exists():
         print(f"error: need {onnx_path} and {run / 'progress.json'}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     kind = _meta(onnx_path).get("kind", "?")
     text = card(onnx_path, run, Path(args.worlds) if args.worlds else None, args.status,
                 args.config or f"policies/configs/{kind}.yaml")  # fmt: skip
@@ -131,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     out = onnx_path.with_suffix(".md")
     out.write_text(text)
     print(f"wrote {out}")
-    return 0
+    return EXIT_OK
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flight.exit_codes import EXIT_BAD_INPUT, EXIT_OK
 from policies.brain import SWITCH_HEURISTIC, BrainConfig, with_governor, without_governor
 from policies.governor import GovernorConfig
 from policies.guard import GuardConfig
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
             "0 < --switch-radius < 5, 0 < --pass-radius < 5",
             file=sys.stderr,
         )
-        return 2
+        return EXIT_BAD_INPUT
     config = BrainConfig(
         lookahead_w=args.lookahead_w,
         naive_switch=args.switch == "naive",
@@ -162,14 +163,14 @@ def main(argv: list[str] | None = None) -> int:
         )
     except PolicyLoadError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     label = {"dual": f"dual ({'naive switch' if config.naive_switch else f'look-ahead w = {config.lookahead_w}'})"}
     print(table({label.get(a, a): s for a, s in summaries.items()}))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         out = {"args": vars(args), "summaries": summaries, "runs": records}
         Path(args.json).write_text(json.dumps(out, indent=1, allow_nan=True))
-    return 0
+    return EXIT_OK
 
 
 if __name__ == "__main__":

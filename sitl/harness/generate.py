@@ -51,6 +51,7 @@ from typing import Any
 
 import numpy as np
 
+from flight.exit_codes import EXIT_BAD_INPUT, EXIT_OK
 from flight.mission import Mission, Obstacle
 from policies.reference import Reference
 
@@ -64,7 +65,7 @@ GRID_M = 0.05  # resolution of the gap check
 MAX_TRIES = 200
 # The gap check's work per draw grows as the way's length x the width^2 (a disc of the width's cells for
 # every 0.1 m of the way), its grid as length x width: at most MAX_AREA_M2 (path length x width, m^2) and
-# a width of at most 20 m keep one draw near a second (250 m x 20 m: about 1 s on a shared core here).
+# a width of at most 20 m keep one draw near a second (docs/BENCHMARKS.md, "Implementation choices").
 MAX_AREA_M2 = 5_000.0
 DECIMALS = 4  # generated numbers are rounded to 0.1 mm, so that the YAML text is exact
 
@@ -568,13 +569,13 @@ def main(argv: list[str] | None = None) -> int:
         text = mission_to_yaml(generate_mission(args.spec))
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return EXIT_BAD_INPUT
     if args.out is None:
         sys.stdout.write(text)
     else:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(text, encoding="utf-8")
-    return 0
+    return EXIT_OK
 
 
 if __name__ == "__main__":

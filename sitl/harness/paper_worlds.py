@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from flight.exit_codes import EXIT_OK
 from perception.frames import enu_to_ned, heading_enu_to_ned
 
 REPO = Path(__file__).resolve().parents[2]
@@ -435,7 +436,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     for path in write_missions(Path(args.out)):
         print(f"wrote {path}")
-    return 0
+    return EXIT_OK
 
 
 if __name__ == "__main__":
