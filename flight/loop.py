@@ -71,6 +71,7 @@ from perception.level import preprocess
 from policies.brain import Brain, Decision, Observation
 
 CONTROL_PERIOD_S = 0.04  # DESIGN.md: 25 Hz
+CATCH_UP_PASSES = 3  # event-loop passes between the full collection and the first tick
 
 
 @dataclass(frozen=True)
@@ -366,7 +367,11 @@ class FlightLoop:
     async def run(self) -> Outcome:
         ticker = FixedRateTicker(self.period_s)
         collector = TickCollector(self.period_s)
-        collector.start()  # a full collection first (tenths of a second on a busy machine): before the watchdog
+        collector.start()  # a full collection first (it can take tenths of a second): before the watchdog
+        # The receivers catch up with what arrived during the collection (the event loop was blocked), so
+        # that the first tick does not see a cloud or a position that is old only because it is still queued.
+        for _ in range(CATCH_UP_PASSES):
+            await asyncio.sleep(0)
         self.watchdog.start()
         self.log.log_event("phase", phase=self.phase, target_ned=self.climb_target())
         try:
