@@ -30,7 +30,11 @@ from policies.reference import Reference
 from sitl.harness.episode import fly
 from tests.conftest import DUALTRACK, MISSIONS_DIR, REPO
 
-STEP_LIMIT_MS = 20.0
+# A step's processor time that only a compile reaches: one kernel signature takes most of a second to
+# compile (docs/BENCHMARKS.md, "The first flight after an install": 22 in 13-14 s; one in flight made a
+# 1.1 s step), while a step without one has been seen at up to 24 ms in full suite runs on this 2-core
+# machine (p99 9-16 ms: the SITL and the test process share the cores and their caches).
+STEP_LIMIT_MS = 100.0
 
 
 @pytest.mark.parametrize(
