@@ -233,7 +233,7 @@ class World:
         height = GROUND_Z_M - origins[2] if origins.ndim == 1 else None
         if height is not None and height >= 0.0:
             # One origin on or above the ground: exactly the rays with d_z > 0 reach it, at t >= 0. Only
-            # those are computed (gathered with take(): a ufunc with a where= mask is slower over all rays;
+            # those are computed (gathered with take(); against a ufunc with a where= mask over all rays:
             # docs/BENCHMARKS.md, "Implementation choices").
             down = np.flatnonzero(dz > 0.0)
             t_ground = height / dz.take(down)
