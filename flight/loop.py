@@ -312,7 +312,6 @@ class FlightLoop:
         self._interrupted = interrupted
         self._debug_stall_at_s = debug_stall_at_s
         self._debug_stall_s = debug_stall_s
-        self.start_ned = mission.start_ned
         self.goal_ned = mission.goal_ned
         self.yaw_rad = brain.config.yaw_rad
         self._arm_position = np.asarray(link.telemetry.position_ned, dtype=float).copy()
