@@ -52,6 +52,7 @@ MAVLINK_RECEIVE_BUFFER_BYTES = 256 * 1024
 # silent for PEER_SILENCE_S; a peer is admitted only by a valid (with a key: validly signed) message.
 MAX_PEERS = 8
 PEER_SILENCE_S = 5.0
+SCAN_TIMES_KEPT = 10_000  # scans whose send time is kept (about 17 min at 10 Hz)
 MAVLINK_MAGIC = (0xFD, 0xFE)  # MAVLink 2, MAVLink 1: a datagram that starts otherwise is garbage
 SIGNING_EPOCH_UNIX_S = 1_420_070_400  # 2015-01-01 00:00 UTC: MAVLink 2 signing timestamps count from it
 MAX_SIGNED_STREAMS = 64  # (link id, system, component) streams whose timestamps are kept
@@ -185,6 +186,9 @@ class Simulator:
         self.t_s = 0.0
         self._scan_id = 0
         self._next_scan_s = 0.0
+        # When each of the last scans went out (monotonic s): whether the sensor itself went quiet, when a
+        # flight saw a stale cloud (a loaded machine can starve the simulator as well as the flight).
+        self.scan_sent_monotonic_s: collections.deque[float] = collections.deque(maxlen=SCAN_TIMES_KEPT)
         self.truth = None
         if config.log_dir:
             meta = {
@@ -317,6 +321,7 @@ class Simulator:
         cloud = self.lidar.scan(s.position_ned, s.quaternion_wxyz, self.t_s, self._scan_id)
         for datagram in encode_scan(cloud, key=self.config.cloud_key):
             self.cloud_link.send(datagram)
+        self.scan_sent_monotonic_s.append(time.monotonic())
         self._scan_id += 1
 
     def _log(self) -> None:

@@ -33,6 +33,21 @@ QUIET_S = 2.0
 PERIOD_MS = 40.0
 
 
+# A stale cloud (older than 0.3 s, the Brain's stale_cloud_s) with scans every 0.1 s: the sensor sent no scan
+# for more than this before it, or the flight lost scans.
+SENSOR_QUIET_S = 0.15
+
+
+def sensor_silence_s(sent_monotonic_s, at_s: float, window_s: float = 1.0) -> float:
+    """The longest interval without a scan sent in the window_s before at_s (monotonic s), the time from the
+    last scan to at_s included."""
+    times = [t for t in sent_monotonic_s if at_s - window_s <= t <= at_s]
+    if not times:
+        return window_s
+    edges = [at_s - window_s, *times, at_s]
+    return max(b - a for a, b in zip(edges, edges[1:], strict=False))
+
+
 class Stopper:
     """A subprocess for the cleanup fixture: killed if it still runs."""
 
@@ -92,11 +107,23 @@ def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path
     cuts = [e["reason"] for e in events if e["event"] == "setpoint_stream_cut"]
     assert cuts == ["landing"], cuts  # the landing's own cut only: no stall cut
     assert not any(e["event"] == "mavlink_gate_error" for e in events)
-    watchdogs = [e.get("check") for e in events if e["event"] == "watchdog"]
-    assert watchdogs == [], watchdogs  # no stall, no stale telemetry, no stale cloud
-
     # It was a flood: at least 10k datagrams/s from one process, on both ports.
     ticks = list(read_ticks(flight.log_dir))
+
+    # No stall and no stale telemetry. A stale cloud only where the sensor itself went quiet: on two cores
+    # the flooder takes one, and the simulator (a thread of this process, casting the scans) can be starved
+    # as the flight is not; a hold then is the flight doing right. Where the simulator sent its scans on
+    # time, the flight must have had them.
+    watchdogs = [e.get("check") for e in events if e["event"] == "watchdog"]
+    assert set(watchdogs) <= {"cloud_stale", "cloud_fresh"}, watchdogs
+    for tick in ticks:
+        reason = (tick["decision"] or {}).get("reason", "")
+        if reason.startswith("stale cloud"):
+            gap = sensor_silence_s(sitl.sim.scan_sent_monotonic_s, tick["timing"]["deadline_s"])
+            assert gap > SENSOR_QUIET_S, (
+                f"tick {tick['tick']}: {reason}, yet the simulator's longest wait between two scans in the "
+                f"second before was {gap * 1e3:.0f} ms: the flight lost scans that were sent"
+            )
     during = [t for t in ticks if flood_start <= t["timing"]["deadline_s"] <= flood_end]
     final = next(e for e in events if e["event"] == "exit")
     gate, clouds = final["mavlink_gate"], final["cloud_stats"]
@@ -110,7 +137,9 @@ def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path
         f"({gate['foreign_heartbeats']} heartbeats), {gate['to_mavsdk']} frames to MAVSDK. Cloud: "
         f"{clouds['unauthenticated']} unauthenticated, {clouds['wrong_version']} wrong version, "
         f"{clouds['wrong_sender']} wrong sender, {clouds['stale_replays']} stale replays, "
-        f"{clouds['scans_completed']} scans completed. Loop during the "
+        f"{clouds['scans_completed']} scans completed; the simulator's longest wait between scans "
+        f"{sensor_silence_s(sitl.sim.scan_sent_monotonic_s, flood_end, flood_end - flood_start) * 1e3:.0f} ms. "
+        f"Loop during the "
         f"flood: {len(during)} ticks, {sum(t['timing']['skipped'] for t in during)} skipped, lateness p50 "
         f"{lateness[len(lateness) // 2]:.1f} ms max {lateness[-1]:.1f} ms, longest period {max(periods):.1f} ms"
     )
