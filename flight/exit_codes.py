@@ -4,6 +4,8 @@
     1  EXIT_FAILED     the job ran and failed: a mission that did not reach its goal, a replay that
                        diverged, a corrupted or truncated log
     2  EXIT_BAD_INPUT  bad input, nothing was started: a broken or hostile file, a bad option
+  130  EXIT_INTERRUPTED  stopped by Ctrl-C (SIGINT), the shell's 128 + 2; a bench or a sweep still writes
+                       what finished
 
 `StrictParser` is argparse with its usage errors mapped to EXIT_BAD_INPUT (argparse's own is also 2, but
 through sys.exit from deep inside; here it is the contract). The flight process and the command line parse
@@ -16,6 +18,7 @@ import argparse
 import sys
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_INTERRUPTED = 130
 
 
 class StrictParser(argparse.ArgumentParser):

@@ -53,6 +53,8 @@ MAVLINK_RECEIVE_BUFFER_BYTES = 256 * 1024
 MAX_PEERS = 8
 PEER_SILENCE_S = 5.0
 SCAN_TIMES_KEPT = 10_000  # scans whose send time is kept (about 17 min at 10 Hz)
+PAUSE_KEPT_S = 0.05  # the loop's pauses longer than this are kept (its passes take about a millisecond)
+PAUSES_KEPT = 1_000
 MAVLINK_MAGIC = (0xFD, 0xFE)  # MAVLink 2, MAVLink 1: a datagram that starts otherwise is garbage
 SIGNING_EPOCH_UNIX_S = 1_420_070_400  # 2015-01-01 00:00 UTC: MAVLink 2 signing timestamps count from it
 MAX_SIGNED_STREAMS = 64  # (link id, system, component) streams whose timestamps are kept
@@ -209,6 +211,9 @@ class Simulator:
         # the vehicle is silent (no MAVLink, no cloud) for that long.
         self.longest_pause_s = 0.0
         self.longest_pause_at_s = 0.0
+        # The loop's pauses longer than PAUSE_KEPT_S, (begin, end) monotonic s: when a flight beside it stalled
+        # too, the machine paused (a starved or descheduled VM), not the flight alone.
+        self.pauses_monotonic_s: collections.deque[tuple[float, float]] = collections.deque(maxlen=PAUSES_KEPT)
         self.warm_up_s = self._warm_up()
 
     def _warm_up(self) -> float:
@@ -345,9 +350,12 @@ class Simulator:
             while not self._stop.is_set():
                 if duration_s is not None and self.t_s >= duration_s:
                     break
-                wall = time.monotonic() - start
+                now = time.monotonic()
+                wall = now - start
                 if wall - last_wall > self.longest_pause_s:
                     self.longest_pause_s, self.longest_pause_at_s = wall - last_wall, self.t_s
+                if wall - last_wall > PAUSE_KEPT_S:
+                    self.pauses_monotonic_s.append((now - (wall - last_wall), now))
                 last_wall = wall
                 if self.t_s + self.dt_s <= wall:
                     self._new_tick()

@@ -9,7 +9,11 @@ receiver refused it.
 Real SITL (a thread of this process, signed MAVLink, the authenticated cloud stream), the real flight
 process (flight/main.py, a subprocess, the shipped policies), the flooder a third process. The bounds on
 the loop's timing are behaviour bounds with wide margins for a slow, shared two-core machine (where the
-flooder itself takes a whole core), not benchmarks: tests/benchmarks/floods.py measures.
+flooder itself takes a whole core), not benchmarks: tests/benchmarks/floods.py measures. The flooder runs 5
+nice levels below the flight process, the gap deploy/dualtrack-flight.service gives the flight process over
+the companion's other processes (Nice=-5). A flight that fails while the machine itself paused (the
+simulator's loop, in this process, held up at the same time as the flight's: a starved or descheduled
+virtual machine) is flown once more (tests/sitl_support/harness.py, `flown_again_if_the_machine_paused`).
 """
 
 from __future__ import annotations
@@ -24,8 +28,8 @@ from flight.cloud_rx import OTHERS_PAUSE_S, OTHERS_READ_BUDGET
 from flight.log.reader import read_ticks
 from flight.mavlink_gate import FOREIGN_READ_BUDGET, READ_PAUSE_S
 from tests.conftest import REPO
-from tests.sitl_support.harness import CLOUD_KEY
-from tests.test_security_flight import assert_flown_to_the_goal, start_signed_flight
+from tests.sitl_support.harness import CLOUD_KEY, flown_again_if_the_machine_paused
+from tests.test_security_flight import BELOW_THE_FLIGHT, assert_flown_to_the_goal, start_signed_flight
 
 MISSION = "five_obstacles"
 FLOOD_S = 4.0
@@ -68,7 +72,12 @@ def cpu_seconds(pid: int) -> float:
 
 
 def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path, cleanup):
+    flown_again_if_the_machine_paused(lambda folder, started: flood_flight(folder, cleanup, started), tmp_path)
+
+
+def flood_flight(tmp_path, cleanup, started: dict) -> None:
     sitl, flight, mission_file = start_signed_flight(tmp_path, cleanup, MISSION)
+    started.update(sitl=sitl, flight=flight)
     flight.wait_phase("track", 60.0)
     cpu0, quiet_start = cpu_seconds(flight.proc.pid), time.monotonic()
     time.sleep(QUIET_S)  # the flight process's own CPU, tracking, before the flood
@@ -76,6 +85,7 @@ def test_a_flood_on_both_ports_leaves_the_flight_and_its_loop_unchanged(tmp_path
 
     flooder = subprocess.Popen(
         [
+            *BELOW_THE_FLIGHT,
             sys.executable,
             "-m",
             "tests.sitl_support.flooder",

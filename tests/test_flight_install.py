@@ -38,7 +38,7 @@ PIP_TIMEOUT_S = 1800  # a cold pip cache downloads onnxruntime, numba, llvmlite,
 PYPROJECT = tomllib.loads((REPO / "pyproject.toml").read_text(encoding="utf-8"))
 SHIPPED_POLICIES = sorted((REPO / "policies" / "models").glob("*.onnx"))
 # What only the simulator and training bring; none of it may be importable in the flight install.
-NOT_IMPORTABLE = ("open3d", "jsbsim", "torch", "matplotlib")
+NOT_IMPORTABLE = ("open3d", "jsbsim", "torch", "matplotlib", "ray")
 
 
 def distribution_name(requirement: str) -> str:
@@ -49,11 +49,11 @@ def distribution_name(requirement: str) -> str:
 
 
 def not_in_the_flight_install() -> set[str]:
-    """The distributions of the [sim], [train] and [dev] extras that the base install does not list, and
+    """The distributions of the [sim], [train], [dev] and [cluster] extras that the base install does not list, and
     Open3D's other name: the flight install must have none of them."""
     extras = PYPROJECT["project"]["optional-dependencies"]
     base = {distribution_name(r) for r in PYPROJECT["project"]["dependencies"]}
-    others = {distribution_name(r) for role in ("sim", "train", "dev") for r in extras[role]}
+    others = {distribution_name(r) for role in ("sim", "train", "dev", "cluster") for r in extras[role]}
     return (others | {"open3d", "open3d-cpu", "jsbsim", "torch", "matplotlib"}) - base - {"dualtrack"}
 
 

@@ -6,8 +6,10 @@ process's ports for the whole flight. The flight must not change: the mission is
 no collision and no failsafe, and every forgery is counted as refused.
 
 Real SITL (a thread of this process), the real flight process (flight/main.py, a subprocess, the shipped
-policies), the forger a third process; signed MAVLink and an authenticated cloud stream, as `dualtrack
-fly` flies them.
+policies), the forger a third process (5 nice levels below the flight process, as on the companion:
+deploy/dualtrack-flight.service); signed MAVLink and an authenticated cloud stream, as `dualtrack fly` flies
+them. A flight that fails while the machine itself paused is flown once more
+(tests/sitl_support/harness.py, `flown_again_if_the_machine_paused`).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import numpy as np
 from flight.keys import new_key, write_key_file
 from flight.mission import load_mission
 from tests.conftest import MISSIONS_DIR, REPO
-from tests.sitl_support.harness import start_sitl
+from tests.sitl_support.harness import flown_again_if_the_machine_paused, start_sitl
 from tests.test_flight import FlightProcess, read_events
 
 MISSION = "five_obstacles"
@@ -69,11 +71,22 @@ def assert_flown_to_the_goal(sitl, flight, mission_file) -> list[dict]:
     return events
 
 
+# An attacker's command prefix: 5 nice levels below the flight process, as on the companion, where
+# deploy/dualtrack-flight.service runs the flight process at Nice=-5 and the other processes at 0.
+BELOW_THE_FLIGHT = ["nice", "-n", "5"]
+
+
 def test_forged_clouds_and_heartbeats_leave_the_flight_unchanged(tmp_path, cleanup):
+    flown_again_if_the_machine_paused(lambda folder, started: forged_flight(folder, cleanup, started), tmp_path)
+
+
+def forged_flight(tmp_path, cleanup, started: dict) -> None:
     sitl, flight, mission_file = start_signed_flight(tmp_path, cleanup)
+    started.update(sitl=sitl, flight=flight)
     flight.wait_event(lambda e: e["event"] == "cloud_listening", 30.0)
     forger = subprocess.run(
         [
+            *BELOW_THE_FLIGHT,
             sys.executable,
             "-m",
             "tests.sitl_support.forger",

@@ -1,6 +1,7 @@
 """`dualtrack bench`: the bench (sitl/harness/bench.py) from the command line, with its JSON and its report
 (sitl/harness/report.py). Exit status 0 when the bench ran, 2 on bad input (printed on stderr; nothing
-flown)."""
+flown), 1 when a worker failed (nothing written), 130 when it was interrupted (Ctrl-C: the workers are
+stopped, and the runs that finished are written, the JSON saying how many were planned)."""
 
 from __future__ import annotations
 
@@ -8,18 +9,20 @@ import argparse
 import sys
 from pathlib import Path
 
-from flight.exit_codes import EXIT_BAD_INPUT, EXIT_OK
+from flight.exit_codes import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
 from policies.brain import BrainConfig, without_governor
 from policies.runtime import PolicyLoadError
 from sitl.harness.bench import (
     AgentMaker,
     BenchInputError,
     collect_missions,
+    complete_missions,
     parse_agents,
     run_bench,
     summary_lines,
     write_json,
 )
+from sitl.harness.parallel import WorkerError, default_jobs, import_ray
 from sitl.harness.report import write_report
 from sitl.runner import FDMS
 
@@ -41,6 +44,7 @@ def bench_command(args: argparse.Namespace) -> int:
         if args.fdm not in FDMS:
             raise BenchInputError(f"--fdm must be one of {', '.join(FDMS)}, got {args.fdm!r}")
         _check_outputs(args)
+        jobs = _jobs(args)
         missions = collect_missions(args.missions, args.generate or [])
         base = None if getattr(args, "governor", True) else without_governor(BrainConfig())
         maker = AgentMaker(agents, args.models, missions[0].mission, base)
@@ -51,12 +55,57 @@ def bench_command(args: argparse.Namespace) -> int:
         print(f"dualtrack bench: error: cannot load a policy: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
-    result = run_bench(missions, agents, maker, fdm=args.fdm, seeds=args.seeds, progress=not args.no_progress)
+    try:
+        result = run_bench(
+            missions,
+            agents,
+            maker,
+            fdm=args.fdm,
+            seeds=args.seeds,
+            progress=not args.no_progress,
+            jobs=jobs,
+            ray_address=getattr(args, "ray", None),
+        )
+    except WorkerError as exc:
+        print(f"dualtrack bench: error: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    if result.interrupted:
+        print(
+            f"dualtrack bench: interrupted: {len(result.runs)} of {result.planned} runs finished; writing those",
+            file=sys.stderr,
+        )
+    if not result.runs:
+        return EXIT_INTERRUPTED
     for line in summary_lines(result):
         print(line)
     if args.json is not None:
         print(f"wrote {write_json(result, args.json)}")
     if args.report is not None:
         figures = getattr(args, "report_figures", "all")
-        print(f"wrote {write_report(result, args.report, generated_figures=figures)}")
-    return EXIT_OK
+        reported = complete_missions(result)
+        if not reported.missions:
+            print("dualtrack bench: no mission has all its runs finished: no report", file=sys.stderr)
+        else:
+            if result.interrupted:
+                print(f"the report holds the {len(reported.missions)} missions whose runs all finished")
+            print(f"wrote {write_report(reported, args.report, generated_figures=figures)}")
+    return EXIT_INTERRUPTED if result.interrupted else EXIT_OK
+
+
+def _jobs(args: argparse.Namespace) -> int:
+    """The worker processes (or a local Ray instance's CPUs) asked for; BenchInputError when it is not
+    usable."""
+    address = getattr(args, "ray", None)
+    jobs = getattr(args, "jobs", None)
+    if jobs is not None and jobs < 1:
+        raise BenchInputError(f"--jobs must be an integer >= 1, got {jobs}")
+    if address is not None:
+        if not address.strip():
+            raise BenchInputError("--ray is empty; expected local, auto or a head's HOST:PORT")
+        if jobs is not None and address != "local":
+            raise BenchInputError("--jobs sets the CPUs of a Ray instance started here (--ray local) only")
+        try:
+            import_ray()
+        except WorkerError as exc:
+            raise BenchInputError(str(exc)) from None
+    return jobs if jobs is not None else default_jobs()

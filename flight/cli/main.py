@@ -11,7 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from flight.exit_codes import EXIT_BAD_INPUT, EXIT_OK, StrictParser
+from flight.exit_codes import EXIT_BAD_INPUT, EXIT_INTERRUPTED, EXIT_OK, StrictParser
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
@@ -256,6 +256,19 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         help="fly the dual agent without the deviation governor and with pi_cva's rejoin point uncapped: the "
         "decision core as shipped before the governor (docs/RESULTS.md)",
     )
+    bench.add_argument(
+        "--jobs",
+        type=int,
+        metavar="N",
+        help="fly the runs on N local worker processes (default one per core; 1: in this process, one after "
+        "the other); with --ray local, the local Ray instance's CPUs",
+    )
+    bench.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="fly the runs as Ray tasks: local (a Ray instance started here, on 127.0.0.1), auto (the cluster "
+        "this machine is in) or a head's HOST:PORT / ray://HOST:PORT; needs the [cluster] extra (docs/cluster.md)",
+    )
     bench.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     bench.set_defaults(func=_cmd_bench)
 
@@ -270,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: invalid mission: {exc}", file=sys.stderr)  # one line (flight.mission)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

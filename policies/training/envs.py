@@ -238,6 +238,7 @@ class _Episode:
     stage: int = 1
     joined_step: int | None = None
     goal_error_m: float | None = None  # |e_g| after the previous step (the progress reward)
+    positions: list = field(default_factory=list)  # every step's position, for M_dev at the end
 
 
 class DualtrackVecEnv:
@@ -431,6 +432,7 @@ class DualtrackVecEnv:
         r *= rw.scale
         ep.ret += r
         ep.sum_error_m += e_m
+        ep.positions.append(p.copy())
         ep.following_steps += int(following)
         if following and ep.joined_step is None:
             ep.joined_step = ep.steps
@@ -533,6 +535,10 @@ class DualtrackVecEnv:
             "collided": bool(collided),
             "reached": bool(reached or (self.kind == "trt" and eg_m <= 0.3)),
             "min_clearance_m": ep.min_clearance_m,
+            # the bench's M_dev (sitl/harness/metrics.py): the largest distance from the whole reference path
+            "M_dev_m": float(
+                np.max(ep.reference.distance_to_window(np.array(ep.positions), 0.0, ep.reference.duration_s))
+            ),
         }
 
     # ---- tasks -----------------------------------------------------------------------------------------
@@ -630,9 +636,9 @@ def evaluate(act_fn, config: EnvConfig, episodes: int, seed: int, stage: int | N
     """Run a deterministic policy act_fn(obs (N, obs_dim)) -> actions (N, 3) for `episodes` episodes.
 
     Returns the summary (means over episodes: mean_error_m, following_fraction, success, collided,
-    return) and the per-episode statistics. success: trt, following over at least 80 % of the episode's
-    steps after it first joined (|e|^2 <= eps_K) and ending within 0.3 m of the goal; cva/single, the goal
-    reached without a collision."""
+    return, M_dev_m: each episode's largest distance from its whole reference path) and the per-episode
+    statistics. success: trt, following over at least 80 % of the episode's steps after it first joined
+    (|e|^2 <= eps_K) and ending within 0.3 m of the goal; cva/single, the goal reached without a collision."""
     env = DualtrackVecEnv(config, seed=seed)
     if stage is not None:
         env.set_stage(stage)
@@ -655,6 +661,7 @@ def evaluate(act_fn, config: EnvConfig, episodes: int, seed: int, stage: int | N
         "collided": float(np.mean([e["collided"] for e in done])),
         "return": float(np.mean([e["return"] for e in done])),
         "final_goal_error_m": float(np.mean([e["final_goal_error_m"] for e in done])),
+        "M_dev_m": float(np.mean([e["M_dev_m"] for e in done])),
     }
     return summary, done
 

@@ -25,6 +25,7 @@ import os
 import random
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -177,10 +178,13 @@ def train(
     resume: bool = False,
     progress: bool = True,
     init_checkpoint: dict | None = None,
+    on_checkpoint: Callable[[Path], None] | None = None,
 ) -> dict:
     """Train one policy; returns the final progress summary. Writes checkpoints and logs to out_dir.
-    init_checkpoint: cfg.init_from already loaded and checked (`check_init_from`), so that a caller
-    that checked it first does not load it twice; None: loaded here."""
+    The run ends with a held-out evaluation of the final actor (unless one was just made at the last
+    step): the summary's `last_eval`. init_checkpoint: cfg.init_from already loaded and checked
+    (`check_init_from`), so that a caller that checked it first does not load it twice; None: loaded here.
+    on_checkpoint(out_dir): called after each checkpoint is written (a sweep on Ray sends the folder home)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.torch_threads)
@@ -204,7 +208,7 @@ def train(
         _resume(ckpt_path, env_cfg, nets, rb, state, rng)
     (out / "config.json").write_text(json.dumps(meta, indent=2))
 
-    run = _Run(cfg, env_cfg, out, nets, rb, rng, state, meta, act_dim, progress)
+    run = _Run(cfg, env_cfg, out, nets, rb, rng, state, meta, act_dim, progress, on_checkpoint)
     if cfg.demo_transitions > 0 and state["step"] == 0:
         _fill_with_demonstrations(cfg, env_cfg, rb, run.episodes_csv)
     while state["step"] < cfg.total_timesteps:
@@ -297,9 +301,10 @@ class _Run:
     transitions. Each `transition` steps every vehicle once, then learns, logs, evaluates and checkpoints
     when due."""
 
-    def __init__(self, cfg, env_cfg, out, nets, rb, rng, state, meta, act_dim, progress):
+    def __init__(self, cfg, env_cfg, out, nets, rb, rng, state, meta, act_dim, progress, on_checkpoint=None):
         self.cfg, self.env_cfg, self.out, self.nets, self.rb, self.rng = cfg, env_cfg, out, nets, rb, rng
         self.state, self.meta, self.act_dim = state, meta, act_dim
+        self.on_checkpoint = on_checkpoint
         self.env = DualtrackVecEnv(env_cfg, seed=cfg.seed)
         self.env.set_stage(stage_at(state["step"], cfg.stage_starts, env_cfg.kind))
         self.obs, _ = self.env.reset(seed=cfg.seed + 7919 * state["step"])
@@ -341,8 +346,12 @@ class _Run:
             self._checkpoint()
 
     def finish(self) -> dict:
-        """The last checkpoint, progress.json and curves; the final progress summary."""
+        """The final actor's held-out evaluation (unless the last step had one), the last checkpoint,
+        progress.json and curves; the final progress summary."""
         self.bar.close()
+        last = self.state.get("last_eval")
+        if last is None or last["step"] != self.state["step"]:
+            self._evaluate(stage_at(self.state["step"], self.cfg.stage_starts, self.env_cfg.kind))
         self._checkpoint()
         return json.loads((self.out / "progress.json").read_text())
 
@@ -394,6 +403,7 @@ class _Run:
         summary, _ = evaluate(self.act_deterministic, eval_cfg, cfg.eval_episodes, cfg.eval_seed, stage)
         self.eval_csv.write({"step": state["step"], "wall_s": round(state["wall_s"], 1), "stage": stage, **summary})
         print(f"eval step {state['step']} stage {stage}: {json.dumps(summary)}", flush=True)
+        state["last_eval"] = {"step": state["step"], "stage": stage, **summary}
         if stage == n_stages(self.env_cfg.kind) and _better(summary, state["best_eval"]):
             state["best_eval"] = {"step": state["step"], **summary}
             _save_best(self.out / "best.pt", self.meta, self.nets.actor, state)
@@ -406,6 +416,8 @@ class _Run:
         )
         _write_progress(out, state, self.recent_returns, self.recent_errors)
         plot_curves(out)
+        if self.on_checkpoint is not None:
+            self.on_checkpoint(out)
 
 
 def _update(cfg: TD3Config, rb: ReplayBuffer, rng, nets: _Networks, state: dict) -> dict:

@@ -1,6 +1,7 @@
 """`dualtrack train trt|cva|single`: reproduce a shipped policy from its YAML configuration.
 
     dualtrack train trt [--config FILE] [--steps N] [--seed S] [--out DIR] [--resume]
+    dualtrack train trt --seeds 0,1,2 [--grid FILE] [--jobs N | --ray ADDRESS] ...   (a sweep: sweep.py)
     python -m policies.training.train_cli trt ...            (the same, without the dualtrack entry point)
 
 The configuration (default policies/configs/KIND.yaml) has two sections, `td3:` (policies.training.td3.TD3Config)
@@ -15,22 +16,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
-import types
-import typing
 from pathlib import Path
 
-import yaml
-
 from flight.exit_codes import EXIT_BAD_INPUT, EXIT_OK
+from policies.training.config import ConfigError, load_train_config
 
 # Light imports only: `dualtrack --help` must not wait for torch, Open3D or the simulator.
 KINDS = ("trt", "cva", "single")  # policies.observations.KINDS
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
-
-
-class ConfigError(ValueError):
-    """A training configuration that cannot be used; the message names the file and the key."""
 
 
 def add_train_parser(subparsers) -> argparse.ArgumentParser:
@@ -40,6 +34,18 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--config", help="YAML configuration (default policies/configs/KIND.yaml)")
     p.add_argument("--steps", type=int, help="environment transitions in all (overrides td3.total_timesteps)")
     p.add_argument("--seed", type=int, help="seed (overrides td3.seed)")
+    p.add_argument(
+        "--seeds", metavar="LIST", help="a sweep: train these seeds side by side, e.g. 0,1,2 (training/sweep.py)"
+    )
+    p.add_argument("--grid", metavar="FILE", help="a sweep over every combination of a grid file's values")
+    p.add_argument(
+        "--jobs", type=int, metavar="N", help="a sweep's local worker processes (default one per core, one per run)"
+    )
+    p.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        help="a sweep's runs as Ray tasks: local, auto or a head's HOST:PORT (the [cluster] extra; docs/cluster.md)",
+    )
     p.add_argument("--out", help="output folder (default runs/train/KIND)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -47,97 +53,22 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def load_train_config(path: str | Path, kind: str):
-    """(TD3Config, EnvConfig) from a YAML file; ConfigError naming the file and key on any problem."""
-    from policies.training.envs import EnvConfig
-    from policies.training.td3 import TD3Config
-
-    path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from exc
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
-    data = data or {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping with td3: and env:")
-    unknown = set(data) - {"td3", "env"}
-    if unknown:
-        raise ConfigError(f"{path}: unknown section(s) {sorted(unknown)}; expected td3, env")
-    td3 = _build(TD3Config, data.get("td3") or {}, f"{path}: td3")
-    env_data = dict(data.get("env") or {})
-    if env_data.get("kind", kind) != kind:
-        raise ConfigError(f"{path}: env.kind is {env_data['kind']!r} but the command trains {kind!r}")
-    env_data["kind"] = kind
-    env = _build(EnvConfig, env_data, f"{path}: env")
-    return td3, env
-
-
-def _build(cls, data, where: str):
-    """A frozen dataclass `cls` from a mapping, checking keys and types (nested dataclasses recurse)."""
-    from perception.encoding import EncodingConfig
-    from policies.observations import ObservationConfig
-    from policies.training.envs import RewardConfig
-
-    nested = {"reward": RewardConfig, "observation": ObservationConfig, "encoding": EncodingConfig}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for key, value in data.items():
-        if key not in fields:
-            raise ConfigError(f"{where}.{key}: unknown key; expected one of: {', '.join(fields)}")
-        if key in nested:
-            kwargs[key] = _build(nested[key], value, f"{where}.{key}")
-        else:
-            kwargs[key] = _coerce(value, hints[key], f"{where}.{key}")
-    try:
-        return cls(**kwargs)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{where}: {exc}") from exc
-
-
-def _coerce(value, hint, where: str):
-    origin = typing.get_origin(hint)
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(hint)
-        if value is None and type(None) in args:
-            return None
-        return _coerce(value, next(a for a in args if a is not type(None)), where)
-    if origin is tuple:
-        if not isinstance(value, list | tuple):
-            raise ConfigError(f"{where}: expected a list, got {value!r}")
-        args = typing.get_args(hint)
-        item = args[0] if args else float
-        if len(args) > 1 and args[1] is not Ellipsis and len(value) != len(args):
-            raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
-        return tuple(_coerce(v, item, where) for v in value)
-    if hint is bool:
-        if not isinstance(value, bool):
-            raise ConfigError(f"{where}: expected true or false, got {value!r}")
-        return value
-    if hint is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if hint is float:
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        return float(value)
-    if hint is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-        return value
-    return value
-
-
 def run_train(args: argparse.Namespace) -> int:
     """Run `train` from parsed arguments; 0 when done, 2 on a bad configuration or option."""
     from policies.training.td3 import train
 
     config_path = Path(args.config) if args.config else CONFIG_DIR / f"{args.kind}.yaml"
+    sweep = getattr(args, "seeds", None) is not None or getattr(args, "grid", None) is not None
+    if sweep:
+        if args.seed is not None:
+            print("error: --seed names one run; a sweep takes --seeds", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        from policies.training.sweep import sweep_command
+
+        return sweep_command(args, config_path)
+    if getattr(args, "jobs", None) is not None or getattr(args, "ray", None) is not None:
+        print("error: --jobs and --ray spread a sweep: give --seeds or --grid", file=sys.stderr)
+        return EXIT_BAD_INPUT
     try:
         td3, env = load_train_config(config_path, args.kind)
         if args.steps is not None:

@@ -3,6 +3,7 @@ metrics of DESIGN.md for every run.
 
     dualtrack bench MISSION_OR_DIR... [--agents dual,single,optim,apf] [--fdm simple|jsbsim] [--seeds N]
                     [--generate SPEC ...] [--json OUT] [--report DIR] [--models DIR] [--no-progress]
+                    [--jobs N] [--ray local|auto|ADDRESS]
 
 Missions: mission files, folders (every `*.yaml` directly inside, sorted by name; sub-folders such as
 `missions/data` are not read), and the generated worlds of each `--generate KIND:key=value,...`
@@ -19,6 +20,15 @@ shipped policies/models) via `policies.brain.load_agent`, "optim" and "apf" via
 `policies.baselines.make_baseline`; every agent runs under the mission's speed limit
 (`BrainConfig.max_speed_mps` = `vehicle.max_speed_mps`). Policy files are loaded once; each mission gets
 fresh agents on them (an ONNX session keeps no state between calls, and `fly` resets the agent).
+
+Where the runs fly: `--jobs N` local worker processes (default one per core, at most one per run; 1: in
+this process), or Ray tasks (`--ray`), through sitl.harness.parallel. A worker is warmed once (`BenchWorker`:
+the policy files loaded, every agent built, which compiles or loads the decision core's kernels) and flies
+any run it is given exactly as the serial bench would: a run depends only on its mission, agent, seed and
+vehicle model, so the results are the same, bit for bit, and in the same order, however they were spread
+(the timings aside). Missions travel with their mesh files' bytes and the policy files as bytes (nothing
+assumes a shared filesystem). Ctrl-C stops every worker; the runs that finished are written, in order, and
+the JSON then says so (`"interrupted": {"planned_runs": N, "finished_runs": K}`; exit status 130).
 
 Bad input is refused with exit status 2 before anything is flown: every mission is loaded and every
 generator spec built, and every policy file an agent needs is loaded and checked, first. A bench that
@@ -39,8 +49,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import itertools
 import json
 import math
+import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -50,16 +62,19 @@ import numpy as np
 
 from flight.mission import Mission, MissionError, Problem, load_mission
 from policies.baselines import make_baseline
-from policies.brain import Brain, BrainConfig, SingleAgent, load_agent
+from policies.brain import MODELS_DIR, Brain, BrainConfig, SingleAgent, load_agent
 from policies.reference import Reference
 from sitl.harness.episode import Agent, EpisodeResult, fly
 from sitl.harness.generate import format_spec, generate, parse_generate_spec
 from sitl.harness.metrics import AGENTS, RUN_KEYS
+from sitl.harness.parallel import MissionBundle, make_pool, scratch_folder
 from sitl.world import World
 
 START_JITTER_M = 0.1  # the start offset's largest radius when a mission is flown with several seeds, m
 TIMING_KEYS = ("step_ms_p50", "step_ms_p99")  # the runs' only keys that differ between identical benches
 POLICY_AGENTS = ("dual", "single")  # the agents that need policy files
+POLICY_FILES = {"dual": ("trt.onnx", "cva.onnx"), "single": ("single.onnx",)}  # in the models folder
+WORLDS_KEPT = 4  # Worlds a bench worker keeps built (its runs come mostly in mission order)
 
 
 class BenchInputError(ValueError):
@@ -130,6 +145,13 @@ class BenchResult:
     tracks: dict[tuple[str, str], FlownTrack] = field(default_factory=dict)
     wall_s: float = 0.0
     governor: bool = True  # the dual agent flew with the deviation governor (the default; `--no-governor`)
+    planned: int = 0  # runs the bench was to fly: more than len(runs) when it was interrupted
+    workers: str = "serial"  # where the runs were flown: "serial", "N processes", "ray ADDRESS (N CPUs)"
+
+    @property
+    def interrupted(self) -> bool:
+        """Whether the bench was stopped (Ctrl-C) before every run was flown: `runs` are those that finished."""
+        return len(self.runs) < self.planned
 
     @property
     def simulated_s(self) -> float:
@@ -144,10 +166,13 @@ class BenchResult:
     def to_json(self) -> dict:
         """`{"runs": [...], "extra": [...]}` (see the module docstring); strict JSON: non-finite numbers
         (which the metrics do not produce) would be written as null."""
-        return {
+        out = {
             "runs": [_finite(r.metrics) for r in self.runs],
             "extra": [_finite(r.extra()) for r in self.runs],
         }
+        if self.interrupted:  # only then: a complete bench's file is the same whatever flew it
+            out["interrupted"] = {"planned_runs": self.planned, "finished_runs": len(self.runs)}
+        return out
 
 
 def _finite(record: dict) -> dict:
@@ -295,6 +320,7 @@ class AgentMaker:
     ):
         self.agents = list(agents)
         self.base = base
+        self.models_dir = Path(models_dir) if models_dir is not None else MODELS_DIR
         reference = Reference.from_mission(probe)
         self._loaded = {
             name: load_agent(name, reference, models_dir, config_for(probe, base))
@@ -312,6 +338,99 @@ class AgentMaker:
             return SingleAgent(reference, loaded.policy, config)
         return make_baseline(name, reference, config)
 
+    def policy_files(self) -> tuple[tuple[str, bytes], ...]:
+        """The bytes of the policy files the agents need (file name, bytes), for workers elsewhere."""
+        names = [f for a in self.agents for f in POLICY_FILES.get(a, ())]
+        return tuple((name, (self.models_dir / name).read_bytes()) for name in names)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Workers: the same runs in other processes, or on other machines
+
+
+@dataclass(frozen=True)
+class BenchPayload:
+    """What a bench worker needs, as values and bytes (it may be on another machine): the missions with
+    their meshes, the agents, the policy files, the decision core's base configuration, the vehicle model
+    and the start jitter."""
+
+    missions: tuple[MissionBundle, ...]
+    agents: tuple[str, ...]
+    policy_files: tuple[tuple[str, bytes], ...]
+    base: BrainConfig | None
+    fdm: str
+    jitter_m: float
+
+
+@dataclass(frozen=True)
+class RunItem:
+    """One run of a bench: mission (an index into the payload's), agent and seed."""
+
+    mission: int
+    agent: str
+    seed: int
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """What a worker sends back of one run (a BenchRun but for what the caller knows: source, vehicle)."""
+
+    metrics: dict
+    end_reason: str
+    wall_s: float
+    flight_time_s: float
+    track: FlownTrack | None  # seed 0's, for the figures
+
+
+class BenchWorker:
+    """A warmed bench worker (sitl.harness.parallel): built once per process from a BenchPayload, with its
+    policy files written to a private folder and loaded, every agent built once on the first mission
+    (which compiles or loads the decision core's kernels) and that mission's World built; then `run`
+    flies one RunItem, exactly as the serial bench does (each run is seeded on its own)."""
+
+    def __init__(self, payload: BenchPayload):
+        self.payload = payload
+        folder = scratch_folder("dualtrack-bench-")
+        models = folder / "models"
+        models.mkdir()
+        for name, data in payload.policy_files:
+            (models / name).write_bytes(data)
+        self._folder = folder
+        self._missions: dict[int, Mission] = {}
+        self._worlds: dict[int, World] = {}
+        first = self.mission(0)
+        self.maker = AgentMaker(payload.agents, models, first, payload.base)
+        reference = Reference.from_mission(first)
+        for name in payload.agents:
+            self.maker.make(name, first, reference)
+        self.world(0)
+
+    def mission(self, index: int) -> Mission:
+        if index not in self._missions:
+            self._missions[index] = self.payload.missions[index].unpack(self._folder)
+        return self._missions[index]
+
+    def world(self, index: int) -> World:
+        if index not in self._worlds:
+            while len(self._worlds) >= WORLDS_KEPT:
+                self._worlds.pop(next(iter(self._worlds)))
+            self._worlds[index] = World.from_mission(self.mission(index))
+        return self._worlds[index]
+
+    def run(self, item: RunItem) -> RunOutcome:
+        mission = self.mission(item.mission)
+        agent = self.maker.make(item.agent, mission, Reference.from_mission(mission))
+        flown = fly(
+            mission,
+            agent,
+            self.payload.fdm,
+            item.seed,
+            start_jitter_m=self.payload.jitter_m,
+            agent_name=item.agent,
+            world=self.world(item.mission),
+        )
+        return _outcome(flown, item.seed)
+
 
 # ---------------------------------------------------------------------------------------------------
 # Flying
@@ -325,9 +444,15 @@ def _track(result: EpisodeResult) -> FlownTrack:
 
 @contextlib.contextmanager
 def _progress(enabled: bool, total: int) -> Iterator:
-    """A rich progress bar on stderr, one tick per run; yields advance(description), a no-op when disabled."""
+    """A rich progress bar on stderr, one tick per finished run (whichever worker flew it); yields
+    advance(description), a no-op when disabled. When stderr is not a terminal (a CI log, a pipe), a line
+    per finished run instead: `bench: K/N DESCRIPTION`."""
     if not enabled:
         yield lambda description: None
+        return
+    if not sys.stderr.isatty():
+        count = itertools.count(1)
+        yield lambda description: print(f"bench: {next(count)}/{total} {description}", file=sys.stderr, flush=True)
         return
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -343,6 +468,19 @@ def _progress(enabled: bool, total: int) -> Iterator:
         yield lambda description: bar.update(task, advance=1, description=description)
 
 
+def _outcome(flown: EpisodeResult, seed: int) -> RunOutcome:
+    metrics = flown.metrics.to_dict()
+    if tuple(metrics) != RUN_KEYS:  # the contract, in its order: never write another shape
+        raise RuntimeError(f"run metrics have keys {tuple(metrics)}, the contract is {RUN_KEYS}")
+    track = _track(flown) if seed == 0 else None
+    return RunOutcome(metrics, flown.end_reason, flown.wall_s, flown.flight_time_s, track)
+
+
+def bench_items(missions: Sequence[BenchMission], agents: Sequence[str], seeds: int) -> list[RunItem]:
+    """Every run of a bench, in the bench's order (missions, then agents, then seeds)."""
+    return [RunItem(m, a, s) for m in range(len(missions)) for a in agents for s in range(seeds)]
+
+
 def run_bench(
     missions: Sequence[BenchMission],
     agents: Sequence[str],
@@ -351,34 +489,99 @@ def run_bench(
     fdm: str = "simple",
     seeds: int = 1,
     progress: bool = False,
+    jobs: int = 1,
+    ray_address: str | None = None,
 ) -> BenchResult:
-    """Fly every mission with every agent, seeds 0 .. seeds - 1 (see the module docstring)."""
+    """Fly every mission with every agent, seeds 0 .. seeds - 1 (see the module docstring).
+
+    jobs = 1 and no ray_address: in this process, one run after the other. Otherwise the runs go to `jobs`
+    local worker processes, or to Ray (ray_address: "local", "auto" or a cluster's address; jobs is then a
+    local instance's CPUs), through sitl.harness.parallel; the result is the same, in the same order.
+    Ctrl-C (KeyboardInterrupt) stops the workers and returns the runs that finished, in order
+    (`BenchResult.interrupted`)."""
     if seeds < 1:
         raise ValueError(f"seeds must be >= 1, got {seeds}")
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
     jitter_m = START_JITTER_M if seeds > 1 else 0.0
     governor = (maker.base or BrainConfig()).governor is not None
     result = BenchResult(list(missions), list(agents), seeds, fdm, governor=governor)
+    items = bench_items(missions, agents, seeds)
+    result.planned = len(items)
     start = time.perf_counter()
-    with _progress(progress, len(missions) * len(agents) * seeds) as advance:
-        for item in missions:
-            mission = item.mission
-            world = World.from_mission(mission)
-            reference = Reference.from_mission(mission)
-            for name in agents:
-                agent = maker.make(name, mission, reference)
-                for seed in range(seeds):
-                    flown = fly(mission, agent, fdm, seed, start_jitter_m=jitter_m, agent_name=name, world=world)
-                    metrics = flown.metrics.to_dict()
-                    if tuple(metrics) != RUN_KEYS:  # the contract, in its order: never write another shape
-                        raise RuntimeError(f"run metrics have keys {tuple(metrics)}, the contract is {RUN_KEYS}")
-                    result.runs.append(
-                        BenchRun(metrics, flown.end_reason, item.source, fdm, flown.wall_s, flown.flight_time_s)
-                    )
-                    if seed == 0:
-                        result.tracks[(mission.name, name)] = _track(flown)
-                    advance(f"{mission.name} {name} seed {seed}: {flown.end_reason}")
+    with _progress(progress, len(items)) as advance:
+        try:
+            if jobs == 1 and ray_address is None:
+                _run_serial(result, maker, jitter_m, advance)
+            else:
+                _run_workers(result, maker, items, jitter_m, advance, jobs, ray_address)
+        except KeyboardInterrupt:  # the runs that finished are the result; the caller says it was cut short
+            pass
     result.wall_s = time.perf_counter() - start
     return result
+
+
+def _add_run(result: BenchResult, item: RunItem, outcome: RunOutcome) -> BenchRun:
+    bench_mission = result.missions[item.mission]
+    run = BenchRun(
+        outcome.metrics, outcome.end_reason, bench_mission.source, result.fdm, outcome.wall_s, outcome.flight_time_s
+    )
+    if outcome.track is not None:
+        result.tracks[(bench_mission.name, item.agent)] = outcome.track
+    return run
+
+
+def _run_serial(result: BenchResult, maker: AgentMaker, jitter_m: float, advance) -> None:
+    """In this process: each mission's World built once, each agent made once per mission."""
+    for m, item in enumerate(result.missions):
+        mission = item.mission
+        world = World.from_mission(mission)
+        reference = Reference.from_mission(mission)
+        for name in result.agents:
+            agent = maker.make(name, mission, reference)
+            for seed in range(result.seeds):
+                flown = fly(mission, agent, result.fdm, seed, start_jitter_m=jitter_m, agent_name=name, world=world)
+                result.runs.append(_add_run(result, RunItem(m, name, seed), _outcome(flown, seed)))
+                advance(f"{mission.name} {name} seed {seed}: {flown.end_reason}")
+
+
+def _run_workers(
+    result: BenchResult,
+    maker: AgentMaker,
+    items: list[RunItem],
+    jitter_m: float,
+    advance,
+    jobs: int,
+    ray_address: str | None,
+) -> None:
+    """On worker processes or Ray: the payload built once, the outcomes put back in the bench's order."""
+    payload = BenchPayload(
+        missions=tuple(MissionBundle.of(m.mission) for m in result.missions),
+        agents=tuple(result.agents),
+        policy_files=maker.policy_files(),
+        base=maker.base,
+        fdm=result.fdm,
+        jitter_m=jitter_m,
+    )
+    jobs = min(jobs, len(items))
+    # The longest runs first (by the reference's duration), so that no worker is left with a long run
+    # at the end while the others wait; the results go back into the bench's order.
+    duration = [Reference.from_mission(m.mission).duration_s for m in result.missions]
+    order = sorted(range(len(items)), key=lambda i: -duration[items[i].mission])
+    done: dict[int, RunOutcome] = {}
+    try:
+        with make_pool(BenchWorker, payload, jobs, ray_address) as pool:
+            result.workers = (
+                f"{pool.jobs} processes" if ray_address is None else f"ray {ray_address} ({pool.cpus} CPUs)"
+            )
+            for submitted, outcome in pool.map_unordered([items[i] for i in order]):
+                index = order[submitted]
+                item = items[index]
+                done[index] = outcome
+                mission = result.missions[item.mission].name
+                advance(f"{mission} {item.agent} seed {item.seed}: {outcome.end_reason}")
+    finally:  # in the bench's order, whatever finished (all of it, unless interrupted or failed)
+        result.runs.extend(_add_run(result, items[i], done[i]) for i in sorted(done))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -392,6 +595,8 @@ def summary_lines(result: BenchResult) -> list[str]:
     for item in result.missions:
         for name in result.agents:
             runs = [r for r in result.runs if r.metrics["mission"] == item.name and r.metrics["agent"] == name]
+            if not runs:  # an interrupted bench: none of these finished
+                continue
             ok = sum(r.metrics["success"] for r in runs)
             ends = ", ".join(f"{e} {n}" for e, n in _counts(r.end_reason for r in runs).items())
             mean = {k: _mean(r.metrics[k] for r in runs) for k in ("L_traj_m", "T_exec_s", "M_dev_m")}
@@ -403,6 +608,23 @@ def summary_lines(result: BenchResult) -> list[str]:
             )
     lines.append(realtime_line(result))
     return lines
+
+
+def complete_missions(result: BenchResult) -> BenchResult:
+    """The result restricted to the missions all of whose runs finished (the whole result when it was not
+    interrupted): what a report can compare agent against agent."""
+    if not result.interrupted:
+        return result
+    per_mission = len(result.agents) * result.seeds
+    counts = _counts(r.metrics["mission"] for r in result.runs)
+    keep = {m.name for m in result.missions if counts.get(m.name, 0) == per_mission}
+    return dataclasses.replace(
+        result,
+        missions=[m for m in result.missions if m.name in keep],
+        runs=[r for r in result.runs if r.metrics["mission"] in keep],
+        tracks={k: v for k, v in result.tracks.items() if k[0] in keep},
+        planned=len(keep) * per_mission,
+    )
 
 
 def realtime_line(result: BenchResult) -> str:

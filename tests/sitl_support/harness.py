@@ -156,3 +156,65 @@ class MavClient:
 
     def close(self) -> None:
         self.sock.close()
+
+
+# A flight loop's gap between two ticks' starts beyond this is a stall of the flight process (its period is
+# 40 ms; the stall watchdog cuts the setpoints at 200 ms).
+STALL_GAP_S = 0.15
+
+
+def machine_pause(sim, log_dir) -> str | None:
+    """Whether the flight process's stalls were the machine's: when every gap of over STALL_GAP_S between
+    two of the flight loop's ticks (their actual starts, from the flight log) overlaps a pause of the
+    simulator's loop (Simulator.pauses_monotonic_s: another process, here the test's own), both were held
+    up together (a starved or descheduled virtual machine), and a line saying so is returned. None when the
+    flight had no such gap, or one of them had no simulator pause beside it (then the flight stalled alone)."""
+    from flight.log.reader import read_ticks
+
+    starts = []
+    for tick in read_ticks(log_dir):
+        timing = tick["timing"]
+        lateness = timing.get("lateness_ms")
+        starts.append(timing["deadline_s"] + (lateness if isinstance(lateness, float) else 0.0) / 1e3)
+    gaps = [(a, b) for a, b in zip(starts, starts[1:], strict=False) if b - a > STALL_GAP_S]
+    pauses = list(sim.pauses_monotonic_s)
+    if not gaps:
+        return None
+    described = []
+    for a, b in gaps:
+        beside = [(p, q) for p, q in pauses if p < b and q > a]
+        if not beside:
+            return None
+        longest = max(q - p for p, q in beside)
+        described.append(
+            f"the flight loop's {(b - a) * 1e3:.0f} ms gap beside a {longest * 1e3:.0f} ms pause of the simulator"
+        )
+    return "; ".join(described)
+
+
+def flown_again_if_the_machine_paused(attempt, tmp_path) -> None:
+    """Run `attempt(folder, started)` (a test's flight and its assertions; it puts the RunningSitl and the
+    FlightProcess it starts in `started` as "sitl" and "flight") once; when it fails and `machine_pause`
+    finds the failed flight's stalls were the machine's, print why and fly it once more, in a new folder,
+    with the first simulator stopped. A second failure fails the test, as does a first one that the
+    machine does not explain."""
+    first = tmp_path / "first"
+    first.mkdir()
+    started: dict = {}
+    try:
+        attempt(first, started)
+        return
+    except AssertionError as failure:
+        if "sitl" not in started or "flight" not in started:
+            raise
+        pause = machine_pause(started["sitl"].sim, started["flight"].log_dir)
+        if pause is None:
+            raise
+        print(
+            f"\nfirst flight failed ({str(failure).splitlines()[0][:200]}) while the machine paused: {pause}; "
+            "flown again"
+        )
+    started["sitl"].stop()
+    second = tmp_path / "second"
+    second.mkdir()
+    attempt(second, {})

@@ -1,0 +1,320 @@
+"""Work spread over local worker processes or Ray tasks: the bench's runs (`dualtrack bench --jobs N`,
+`--ray ADDRESS|local|auto`) and the training sweeps (`dualtrack train KIND --seeds ...`).
+
+Two executors with one interface, `map_unordered(items)`: an iterator of `(index, result)` as the items
+finish, in whatever order they finish; the caller puts them back in order.
+
+- `ProcessPool(jobs, worker, payload)`: N processes started with `spawn` (nothing inherited from the
+  caller's threads: onnxruntime, Open3D and numba are safe to start fresh), each building its `worker`
+  from the payload once (a warmed worker: policies loaded, kernels compiled or loaded from numba's cache,
+  Worlds cached) and then taking items from a queue. The workers ignore SIGINT: on Ctrl-C the caller
+  stops them (`close(terminate=True)`). A worker that dies (killed, out of memory) fails the map with the
+  exit status, never a hang.
+- `RayPool(address, worker, payload)`: the same items as Ray tasks (`ray` is an optional dependency: the
+  `[cluster]` extra), on a Ray instance started here (`local`: on 127.0.0.1 only, stopped at the end) or
+  on a running cluster (`auto`, or the head's `HOST:PORT` / `ray://HOST:PORT`). The payload goes into
+  Ray's object store once, as bytes and plain values (no shared filesystem is assumed: mission meshes and
+  policy files travel inside it); each Ray worker process builds its worker from it once and keeps it for
+  the tasks that follow. The workers need dualtrack installed (docs/cluster.md).
+
+A worker is a class `cls(payload)` with a method `run(item) -> result`; payload, items and results must be
+picklable. `BenchMissionBundle` carries a mission with the bytes of its mesh files.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing
+import os
+import queue
+import signal
+import tempfile
+import threading
+import traceback
+import uuid
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from flight.mission import Mesh, Mission
+
+RAY_LOCAL_HOST = "127.0.0.1"  # a Ray instance started here listens on loopback only
+RAY_OBJECT_STORE_BYTES = 512 << 20  # a local instance's object store: payloads are small, results smaller
+RAY_NOT_INSTALLED = "ray is not installed: pip install 'dualtrack[cluster]' (docs/cluster.md)"
+POLL_S = 0.2  # how often a waiting map looks for dead workers
+
+
+class WorkerError(RuntimeError):
+    """An item failed in a worker (its traceback in the message), or a worker process died."""
+
+
+def default_jobs() -> int:
+    """One worker per core this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Missions that travel
+
+
+@dataclass(frozen=True)
+class MissionBundle:
+    """A mission with its mesh files' bytes: `mission` as validated (its mesh obstacles name files on the
+    machine that read it), `meshes` one (obstacle index, suffix, bytes) per mesh obstacle."""
+
+    mission: Mission
+    meshes: tuple[tuple[int, str, bytes], ...]
+
+    @classmethod
+    def of(cls, mission: Mission) -> MissionBundle:
+        """Read the mission's mesh files (their sizes were bounded when the mission was loaded)."""
+        meshes = tuple(
+            (i, Path(o.file).suffix.lower(), mission.mesh_path(o).read_bytes())
+            for i, o in enumerate(mission.obstacles)
+            if isinstance(o, Mesh)
+        )
+        return cls(mission, meshes)
+
+    def unpack(self, folder: Path) -> Mission:
+        """The mission on this machine: each mesh written into `folder` and the obstacle pointed at it."""
+        if not self.meshes:
+            return self.mission
+        obstacles = list(self.mission.obstacles)
+        for index, suffix, data in self.meshes:
+            path = folder / f"{self.mission.name}-obstacle-{index}{suffix}"
+            path.write_bytes(data)
+            obstacles[index] = obstacles[index].model_copy(update={"file": str(path)})
+        return self.mission.model_copy(update={"obstacles": obstacles, "base_dir": folder})
+
+
+def scratch_folder(prefix: str) -> Path:
+    """A private temporary folder of this process, removed at its exit."""
+    handle = tempfile.TemporaryDirectory(prefix=prefix)
+    _SCRATCH.append(handle)  # kept alive (and cleaned up) with the process
+    return Path(handle.name)
+
+
+_SCRATCH: list[tempfile.TemporaryDirectory] = []
+
+
+# ---------------------------------------------------------------------------------------------------
+# Local processes
+
+
+def _process_main(worker_cls, payload, tasks, results) -> None:
+    """A worker process: build the worker once, then run items until the None sentinel."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle: it stops us
+    try:
+        worker = worker_cls(payload)
+    except BaseException:  # reported to the caller, who fails the map
+        results.put(("init_error", -1, traceback.format_exc()))
+        return
+    while True:
+        item = tasks.get()
+        if item is None:
+            return
+        index, value = item
+        try:
+            results.put(("ok", index, worker.run(value)))
+        except BaseException:  # one item failed; the caller decides
+            results.put(("error", index, traceback.format_exc()))
+
+
+class ProcessPool:
+    """`jobs` local worker processes (see the module docstring). Use as a context manager, or close()."""
+
+    def __init__(self, jobs: int, worker_cls: type, payload: Any):
+        if jobs < 1:
+            raise ValueError(f"jobs must be >= 1, got {jobs}")
+        context = multiprocessing.get_context("spawn")
+        self._tasks = context.Queue()
+        self._results = context.Queue()
+        self._processes = [
+            context.Process(
+                target=_process_main,
+                args=(worker_cls, payload, self._tasks, self._results),
+                name=f"dualtrack-worker-{i}",
+                daemon=True,
+            )
+            for i in range(jobs)
+        ]
+        # Started with SIGINT ignored, which the children keep through their exec and start-up (Python leaves
+        # an ignored SIGINT ignored): a Ctrl-C while they import is the caller's too, not a traceback each.
+        main_thread = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main_thread else None
+        try:
+            for p in self._processes:
+                p.start()
+        finally:
+            if main_thread:
+                signal.signal(signal.SIGINT, previous)
+        self._closed = False
+
+    @property
+    def jobs(self) -> int:
+        return len(self._processes)
+
+    def map_unordered(self, items: Iterable[Any]) -> Iterator[tuple[int, Any]]:
+        """(index, result) of each item as it finishes. WorkerError when an item raised or a worker died."""
+        pending = 0
+        for index, item in enumerate(items):
+            self._tasks.put((index, item))
+            pending += 1
+        while pending:
+            try:
+                kind, index, value = self._results.get(timeout=POLL_S)
+            except queue.Empty:
+                dead = [p for p in self._processes if p.exitcode is not None]
+                if dead:
+                    codes = ", ".join(f"{p.name} exit status {p.exitcode}" for p in dead)
+                    raise WorkerError(f"a worker process died with {pending} items unfinished: {codes}") from None
+                continue
+            if kind != "ok":
+                where = "starting a worker" if kind == "init_error" else f"item {index}"
+                raise WorkerError(f"{where} failed in a worker process:\n{value}")
+            pending -= 1
+            yield index, value
+
+    def close(self, terminate: bool = False) -> None:
+        """Stop the workers: at once (terminate) or after the items queued (the sentinel)."""
+        if self._closed:
+            return
+        self._closed = True
+        if not terminate:
+            for _ in self._processes:
+                self._tasks.put(None)
+        for p in self._processes:
+            if terminate:
+                p.terminate()
+            p.join(timeout=None if not terminate else 5.0)
+            if p.is_alive():
+                p.kill()
+                p.join()
+        self._tasks.cancel_join_thread()
+        self._results.cancel_join_thread()
+        self._tasks.close()
+        self._results.close()
+
+    def __enter__(self) -> ProcessPool:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(terminate=exc_type is not None)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Ray
+
+
+def import_ray():
+    """The ray module, or WorkerError naming the extra to install."""
+    try:
+        import ray
+    except ImportError:
+        raise WorkerError(RAY_NOT_INSTALLED) from None
+    return ray
+
+
+_RAY_WORKERS: dict[str, Any] = {}  # in a Ray worker process: payload key -> the worker built from it
+
+
+def _ray_run(worker_cls, key: str, payload_box: list, index: int, item: Any) -> tuple[int, Any]:
+    """A Ray task: the worker of this payload (built at the first task this process runs), then the item.
+    payload_box: [ObjectRef], so that Ray does not fetch the payload for every task."""
+    worker = _RAY_WORKERS.get(key)
+    if worker is None:
+        ray = import_ray()
+        worker = worker_cls(ray.get(payload_box[0]))
+        _RAY_WORKERS.clear()  # one payload at a time: a finished bench's worlds are not kept
+        _RAY_WORKERS[key] = worker
+    return index, worker.run(item)
+
+
+class RayPool:
+    """The items as Ray tasks (see the module docstring). address: "local" (a new instance here, on
+    127.0.0.1, with `jobs` CPUs: default one per core), "auto" (the cluster this machine belongs to) or a
+    head's address. Use as a context manager, or close()."""
+
+    def __init__(self, address: str, worker_cls: type, payload: Any, jobs: int | None = None):
+        ray = import_ray()
+        self._ray = ray
+        self._worker_cls = worker_cls
+        self._refs: list = []
+        kwargs: dict[str, Any] = {"log_to_driver": False, "logging_level": "ERROR", "configure_logging": True}
+        if address == "local":
+            kwargs.update(
+                address="local",
+                num_cpus=jobs or default_jobs(),
+                include_dashboard=False,
+                object_store_memory=RAY_OBJECT_STORE_BYTES,
+                _node_ip_address=RAY_LOCAL_HOST,
+            )
+        else:
+            kwargs.update(address=address)
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")  # nothing leaves the machine
+        try:
+            ray.init(**kwargs)
+        except Exception as exc:  # ConnectionError, RuntimeError, ValueError: a bad or unreachable address
+            raise WorkerError(f"cannot start or join Ray at {address!r}: {exc}") from exc
+        self.address = address
+        self.cpus = int(ray.cluster_resources().get("CPU", 0))
+        self._key = uuid.uuid4().hex
+        self._payload_box = [ray.put(payload)]
+        self._task = ray.remote(num_cpus=1, max_retries=0)(_ray_run)
+        self._closed = False
+
+    @property
+    def jobs(self) -> int:
+        return self.cpus
+
+    def home_actor(self, cls: type, *args: Any):
+        """An actor `cls(*args)` on this machine (the node of the caller), for what must come home."""
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+
+        node = self._ray.get_runtime_context().get_node_id()
+        strategy = NodeAffinitySchedulingStrategy(node_id=node, soft=False)
+        return self._ray.remote(num_cpus=0)(cls).options(scheduling_strategy=strategy).remote(*args)
+
+    def map_unordered(self, items: Iterable[Any]) -> Iterator[tuple[int, Any]]:
+        """(index, result) of each item as it finishes. WorkerError when a task failed."""
+        ray = self._ray
+        self._refs = [
+            self._task.remote(self._worker_cls, self._key, self._payload_box, index, item)
+            for index, item in enumerate(items)
+        ]
+        waiting = list(self._refs)
+        while waiting:
+            done, waiting = ray.wait(waiting, num_returns=1, timeout=POLL_S)
+            for ref in done:
+                try:
+                    yield ray.get(ref)
+                except ray.exceptions.RayError as exc:
+                    raise WorkerError(f"a Ray task failed: {exc}") from exc
+
+    def close(self, terminate: bool = False) -> None:
+        """Cancel what has not finished (terminate) and disconnect (a local instance is stopped)."""
+        if self._closed:
+            return
+        self._closed = True
+        if terminate:
+            for ref in self._refs:
+                with contextlib.suppress(Exception):
+                    self._ray.cancel(ref, force=True)
+        self._ray.shutdown()
+
+    def __enter__(self) -> RayPool:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close(terminate=exc_type is not None)
+
+
+def make_pool(worker_cls: type, payload: Any, jobs: int, ray_address: str | None):
+    """A RayPool when ray_address is given (jobs: a local instance's CPUs), else a ProcessPool of `jobs`."""
+    if ray_address is not None:
+        return RayPool(ray_address, worker_cls, payload, jobs=jobs)
+    return ProcessPool(jobs, worker_cls, payload)
