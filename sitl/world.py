@@ -119,6 +119,16 @@ class _Scene:
         return math.sqrt(float(np.min(np.einsum("ij,ij->i", gap, gap))))
 
 
+# Open3D's threads per query (0: one per core). A worker of a parallel bench, one of several on the machine,
+# takes one (`use_one_thread`): each ray's and each point's answer is its own, so the results are the same.
+_threads = [0]
+
+
+def use_one_thread() -> None:
+    """Every World of this process queries Open3D on one thread (a worker among others, one per core)."""
+    _threads[0] = 1
+
+
 class World:
     """Obstacles and ground of one mission, with distance and ray queries at a given time.
 
@@ -165,7 +175,9 @@ class World:
         for scene in self._scenes:
             shifted = self._shifted(pts, scene.velocity_ned, t_s)  # alive while Open3D reads it (from_numpy shares it)
             # nsamples=3: the inside test votes over three ray directions, robust at edges and seams.
-            d = scene.raycasting.compute_signed_distance(o3d.core.Tensor.from_numpy(shifted), nsamples=3).numpy()
+            d = scene.raycasting.compute_signed_distance(
+                o3d.core.Tensor.from_numpy(shifted), nthreads=_threads[0], nsamples=3
+            ).numpy()
             out = d.astype(float) if out is None else np.minimum(out, d)
         if out is None:
             out = np.full(len(pts), np.inf)
@@ -214,7 +226,7 @@ class World:
                 halves[:, 0] = origin.astype(np.float32).view(_VEC3_F32)[0]  # one row, into every ray
             else:
                 np.subtract(o, scene.velocity_ned * t_s, out=rays[:, :3], casting="same_kind")
-            t_hit = scene.raycasting.cast_rays(o3d.core.Tensor.from_numpy(rays))["t_hit"].numpy()
+            t_hit = scene.raycasting.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=_threads[0])["t_hit"].numpy()
             if hit is None:
                 hit = t_hit.astype(float)
             else:

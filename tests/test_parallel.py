@@ -107,3 +107,49 @@ def test_a_mesh_mission_travels_as_bytes_and_builds_the_same_world_elsewhere(tmp
     here, there = World.from_mission(mission), World.from_mission(unpacked)
     assert np.array_equal(here.clearance(points), there.clearance(points))
     assert MissionBundle.of(load_mission(REPO / "missions" / "five_obstacles.yaml")).meshes == ()
+
+
+PARENT = """
+import sys
+from sitl.harness.parallel import ProcessPool
+from tests.test_parallel import Squarer
+if __name__ == "__main__":
+    pool = ProcessPool(2, Squarer, 0)
+    results = pool.map_unordered([1, "sleep", "sleep"])
+    next(results)
+    print(" ".join(str(p.pid) for p in pool._processes), flush=True)
+    sys.stdin.read()
+"""
+
+
+def test_workers_do_not_outlive_a_killed_bench(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    script = tmp_path / "parent.py"
+    script.write_text(PARENT)
+    parent = subprocess.Popen(
+        [sys.executable, str(script)],
+        cwd=REPO,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+    )
+    pids = [int(x) for x in parent.stdout.readline().split()]
+    assert len(pids) == 2 and all(os.path.exists(f"/proc/{p}") for p in pids)
+    parent.send_signal(signal.SIGKILL)  # no cleanup of its own at all
+    parent.wait(10)
+    deadline = time.monotonic() + 10
+    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in pids), [open(f"/proc/{p}/status").read().split("\n")[1:8] for p in pids if _alive(p)]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False

@@ -1,7 +1,7 @@
 """`dualtrack bench`: the bench (sitl/harness/bench.py) from the command line, with its JSON and its report
 (sitl/harness/report.py). Exit status 0 when the bench ran, 2 on bad input (printed on stderr; nothing
-flown), 1 when a worker failed (nothing written), 130 when it was interrupted (Ctrl-C: the workers are
-stopped, and the runs that finished are written, the JSON saying how many were planned)."""
+flown), 1 when a worker failed (nothing written), 130 when it was interrupted (Ctrl-C or SIGTERM: the
+workers are stopped, and the runs that finished are written, the JSON saying how many were planned)."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ from sitl.harness.bench import (
     summary_lines,
     write_json,
 )
-from sitl.harness.parallel import WorkerError, default_jobs, import_ray
+from sitl.harness.parallel import WorkerError, default_jobs, import_ray, stop_on_sigterm
 from sitl.harness.report import write_report
 from sitl.runner import FDMS
 
@@ -55,6 +55,7 @@ def bench_command(args: argparse.Namespace) -> int:
         print(f"dualtrack bench: error: cannot load a policy: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
+    stop_on_sigterm()
     try:
         result = run_bench(
             missions,

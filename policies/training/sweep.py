@@ -24,8 +24,8 @@ Without `--resume` a run folder that holds a checkpoint is refused (nothing is o
 When the runs are done, OUT/sweep.md and OUT/sweep.json hold one row per run: the final actor's held-out
 evaluation (success, collisions, mean tracking error and M_dev, the largest distance from the reference
 path: policies.training.envs.evaluate on td3.eval_seed's episodes, at the last curriculum stage reached),
-the transitions and the wall time; and per grid point the mean and spread over the seeds. Ctrl-C stops the
-workers (their checkpoints stay: `--resume` continues them) and writes the table of what finished.
+the transitions and the wall time; and per grid point the mean and spread over the seeds. Ctrl-C (or
+SIGTERM) stops the workers (their checkpoints stay: `--resume` continues them) and writes the table of what finished.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sitl.harness.parallel import WorkerError, make_pool, scratch_folder
+from sitl.harness.parallel import WorkerError, make_pool, scratch_folder, stop_on_sigterm
 
 FILES = ("checkpoint.pt", "best.pt", "progress.json", "config.json", "eval.csv", "episodes.csv", "curves.png")
 LOG_FILE = "train.log"
@@ -399,6 +399,7 @@ def sweep_command(args, config_path: Path) -> int:
     jobs = args.jobs if args.jobs is not None else default_jobs()
     where = f"Ray at {args.ray}" if args.ray is not None else f"{min(jobs, len(runs))} processes"
     print(f"sweep: {len(runs)} runs of {args.kind} on {where}; output in {out}", flush=True)
+    stop_on_sigterm()
     rows, ended = run_sweep(runs, out, jobs, args.ray, progress=lambda line: print(line, flush=True))
     md = write_summary(args.kind, out, rows, ended)
     print("\n".join(table_lines(args.kind, rows, ended)))

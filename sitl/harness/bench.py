@@ -68,7 +68,7 @@ from sitl.harness.episode import Agent, EpisodeResult, fly
 from sitl.harness.generate import format_spec, generate, parse_generate_spec
 from sitl.harness.metrics import AGENTS, RUN_KEYS
 from sitl.harness.parallel import MissionBundle, make_pool, scratch_folder
-from sitl.world import World
+from sitl.world import World, use_one_thread
 
 START_JITTER_M = 0.1  # the start offset's largest radius when a mission is flown with several seeds, m
 TIMING_KEYS = ("step_ms_p50", "step_ms_p99")  # the runs' only keys that differ between identical benches
@@ -389,6 +389,7 @@ class BenchWorker:
     flies one RunItem, exactly as the serial bench does (each run is seeded on its own)."""
 
     def __init__(self, payload: BenchPayload):
+        use_one_thread()  # one worker per core: Open3D on this worker's one
         self.payload = payload
         folder = scratch_folder("dualtrack-bench-")
         models = folder / "models"

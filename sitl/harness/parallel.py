@@ -43,10 +43,24 @@ RAY_LOCAL_HOST = "127.0.0.1"  # a Ray instance started here listens on loopback 
 RAY_OBJECT_STORE_BYTES = 512 << 20  # a local instance's object store: payloads are small, results smaller
 RAY_NOT_INSTALLED = "ray is not installed: pip install 'dualtrack[cluster]' (docs/cluster.md)"
 POLL_S = 0.2  # how often a waiting map looks for dead workers
+# A worker is one of one per core: its numerical libraries take one thread each (BLAS and OpenMP pools
+# would otherwise start one thread per core in every worker and fight over the cores). Set in a worker's
+# environment before it starts; Open3D's ray casting is told per call (sitl.world.use_one_thread).
+ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class WorkerError(RuntimeError):
     """An item failed in a worker (its traceback in the message), or a worker process died."""
+
+
+def stop_on_sigterm() -> None:
+    """SIGTERM (a service manager's or a CI runner's stop) stops a bench or a sweep as Ctrl-C does: the
+    workers are stopped and what finished is written. Call from the main thread of a command."""
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)
 
 
 def default_jobs() -> int:
@@ -105,9 +119,25 @@ _SCRATCH: list[tempfile.TemporaryDirectory] = []
 # Local processes
 
 
-def _process_main(worker_cls, payload, tasks, results) -> None:
+def _exit_with_parent(parent_pid: int) -> None:
+    """Linux: this process is killed when the process that started it dies (even by SIGKILL), so that no
+    worker outlives its bench; and if that happened before this was set (while this one started), it
+    exits now. Elsewhere a worker notices at its next read from the queue (EOF)."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
+def _process_main(worker_cls, payload, tasks, results, parent_pid: int) -> None:
     """A worker process: build the worker once, then run items until the None sentinel."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle: it stops us
+    _exit_with_parent(parent_pid)
     try:
         worker = worker_cls(payload)
     except BaseException:  # reported to the caller, who fails the map
@@ -136,7 +166,7 @@ class ProcessPool:
         self._processes = [
             context.Process(
                 target=_process_main,
-                args=(worker_cls, payload, self._tasks, self._results),
+                args=(worker_cls, payload, self._tasks, self._results, os.getpid()),
                 name=f"dualtrack-worker-{i}",
                 daemon=True,
             )
@@ -146,10 +176,17 @@ class ProcessPool:
         # an ignored SIGINT ignored): a Ctrl-C while they import is the caller's too, not a traceback each.
         main_thread = threading.current_thread() is threading.main_thread()
         previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main_thread else None
+        saved = {k: os.environ.get(k) for k in ONE_THREAD_ENV}
+        os.environ.update(ONE_THREAD_ENV)  # what a spawned child starts with
         try:
             for p in self._processes:
                 p.start()
         finally:
+            for k, v in saved.items():
+                if v is None:
+                    os.environ.pop(k, None)
+                else:
+                    os.environ[k] = v
             if main_thread:
                 signal.signal(signal.SIGINT, previous)
         self._closed = False
@@ -244,7 +281,11 @@ class RayPool:
         self._ray = ray
         self._worker_cls = worker_cls
         self._refs: list = []
-        kwargs: dict[str, Any] = {"log_to_driver": False, "logging_level": "ERROR", "configure_logging": True}
+        kwargs: dict[str, Any] = {
+            "log_to_driver": False,
+            "logging_level": "ERROR",
+            "runtime_env": {"env_vars": dict(ONE_THREAD_ENV)},
+        }
         if address == "local":
             kwargs.update(
                 address="local",
