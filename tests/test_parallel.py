@@ -94,8 +94,12 @@ def test_a_mesh_mission_travels_as_bytes_and_builds_the_same_world_elsewhere(tmp
     meshes = [o for o in mission.obstacles if isinstance(o, Mesh)]
     assert meshes, "warehouse.yaml is the mesh mission this test needs"
     bundle = MissionBundle.of(mission)
-    assert len(bundle.meshes) == len(meshes)
-    assert all(data == mission.mesh_path(o).read_bytes() for (_, _, data), o in zip(bundle.meshes, meshes, strict=True))
+    assert len(bundle.uses) == len(meshes)
+    distinct = {mission.mesh_path(o).resolve() for o in meshes}
+    assert len(bundle.files) == len(distinct)  # a file that several obstacles place travels once
+    assert bundle.bytes == sum(p.stat().st_size for p in distinct)
+    for (index, n), o in zip(bundle.uses, meshes, strict=True):
+        assert mission.obstacles[index] == o and bundle.files[n][1] == mission.mesh_path(o).read_bytes()
 
     elsewhere = tmp_path / "worker"
     elsewhere.mkdir()
@@ -106,7 +110,8 @@ def test_a_mesh_mission_travels_as_bytes_and_builds_the_same_world_elsewhere(tmp
     points = np.random.default_rng(0).uniform([-2, -8, -4], [30, 8, -0.2], (500, 3))
     here, there = World.from_mission(mission), World.from_mission(unpacked)
     assert np.array_equal(here.clearance(points), there.clearance(points))
-    assert MissionBundle.of(load_mission(REPO / "missions" / "five_obstacles.yaml")).meshes == ()
+    plain = MissionBundle.of(load_mission(REPO / "missions" / "five_obstacles.yaml"))
+    assert plain.files == plain.uses == () and plain.unpack(elsewhere) is plain.mission
 
 
 PARENT = """
@@ -144,7 +149,7 @@ def test_workers_do_not_outlive_a_killed_bench(tmp_path):
     deadline = time.monotonic() + 10
     while any(_alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert not any(_alive(p) for p in pids), [open(f"/proc/{p}/status").read().split("\n")[1:8] for p in pids if _alive(p)]
+    assert not any(_alive(p) for p in pids)
 
 
 def _alive(pid: int) -> bool:

@@ -222,9 +222,10 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_bench(sub: argparse._SubParsersAction) -> None:
-    """`dualtrack bench`: many missions and agents in one process."""
+    """`dualtrack bench`: many missions and agents, on local worker processes or Ray."""
     bench = sub.add_parser(
-        "bench", help="fly agents on many missions in one process, faster than real time, and report metrics"
+        "bench",
+        help="fly agents on many missions faster than real time (one worker per core, or Ray), and report metrics",
     )
     bench.add_argument("missions", nargs="*", metavar="MISSION_OR_DIR", help="mission files, or folders of *.yaml")
     bench.add_argument(

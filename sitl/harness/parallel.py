@@ -78,30 +78,47 @@ def default_jobs() -> int:
 @dataclass(frozen=True)
 class MissionBundle:
     """A mission with its mesh files' bytes: `mission` as validated (its mesh obstacles name files on the
-    machine that read it), `meshes` one (obstacle index, suffix, bytes) per mesh obstacle."""
+    machine that read it), `files` the bytes of each distinct mesh file once (suffix, bytes), and `uses`
+    one (obstacle index, index into files) per mesh obstacle."""
 
     mission: Mission
-    meshes: tuple[tuple[int, str, bytes], ...]
+    files: tuple[tuple[str, bytes], ...]
+    uses: tuple[tuple[int, int], ...]
 
     @classmethod
     def of(cls, mission: Mission) -> MissionBundle:
-        """Read the mission's mesh files (their sizes were bounded when the mission was loaded)."""
-        meshes = tuple(
-            (i, Path(o.file).suffix.lower(), mission.mesh_path(o).read_bytes())
-            for i, o in enumerate(mission.obstacles)
-            if isinstance(o, Mesh)
-        )
-        return cls(mission, meshes)
+        """Read the mission's mesh files, each once (their sizes were bounded when the mission was loaded)."""
+        numbers: dict[Path, int] = {}
+        files: list[tuple[str, bytes]] = []
+        uses: list[tuple[int, int]] = []
+        for i, o in enumerate(mission.obstacles):
+            if not isinstance(o, Mesh):
+                continue
+            path = mission.mesh_path(o).resolve()
+            if path not in numbers:
+                numbers[path] = len(files)
+                files.append((path.suffix.lower(), path.read_bytes()))
+            uses.append((i, numbers[path]))
+        return cls(mission, tuple(files), tuple(uses))
+
+    @property
+    def bytes(self) -> int:
+        """The mesh bytes it carries."""
+        return sum(len(data) for _, data in self.files)
 
     def unpack(self, folder: Path) -> Mission:
-        """The mission on this machine: each mesh written into `folder` and the obstacle pointed at it."""
-        if not self.meshes:
+        """The mission on this machine: each mesh file written into `folder` once and its obstacles pointed
+        at it."""
+        if not self.uses:
             return self.mission
-        obstacles = list(self.mission.obstacles)
-        for index, suffix, data in self.meshes:
-            path = folder / f"{self.mission.name}-obstacle-{index}{suffix}"
+        paths = []
+        for n, (suffix, data) in enumerate(self.files):
+            path = folder / f"{self.mission.name}-mesh-{n}{suffix}"
             path.write_bytes(data)
-            obstacles[index] = obstacles[index].model_copy(update={"file": str(path)})
+            paths.append(path)
+        obstacles = list(self.mission.obstacles)
+        for index, n in self.uses:
+            obstacles[index] = obstacles[index].model_copy(update={"file": str(paths[n])})
         return self.mission.model_copy(update={"obstacles": obstacles, "base_dir": folder})
 
 
