@@ -300,6 +300,20 @@ def without_governor(config: BrainConfig) -> BrainConfig:
     )
 
 
+def learned_only(config: BrainConfig) -> BrainConfig:
+    """`config` as the paper's method was trained, with nothing hand-written changing a policy's command:
+    no brake guard (and so no slide), no deviation governor, pi_cva's rejoin point uncapped. What stays is
+    the method itself (the switch with its look-ahead, the perception) and the refusals that hold the
+    vehicle instead of acting (no cloud, a stale cloud, a non-finite state), and the mission's speed limit.
+    `dualtrack bench --learned-only`, `python -m sitl.harness.evaluate_worlds --learned-only`."""
+    return dataclasses.replace(without_governor(config), guard=None)
+
+
+def is_learned_only(config: BrainConfig) -> bool:
+    """Whether `config` lets no hand-written layer change a policy's command (see learned_only)."""
+    return config.guard is None and config.governor is None
+
+
 def refuse_or_perceive(
     obs: Observation, config: BrainConfig, needs_reference_time: bool = True
 ) -> tuple[str, float, LevelCloud | None]:

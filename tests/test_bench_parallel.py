@@ -136,8 +136,11 @@ def alive(pid: int) -> bool:
 
 def test_ctrl_c_stops_every_worker_and_writes_the_runs_that_finished_in_order(tmp_path, serial):
     out = tmp_path / "cut.json"
+    # Started as a non-interactive shell starts a background job: with SIGINT ignored, which Python then
+    # keeps ignoring unless the bench sets its own handler (it does: sitl.harness.parallel.stop_on_signals).
+    command = [DUALTRACK, "bench", *BENCH, "--json", str(out), "--jobs", "2", "--report", str(tmp_path / "report")]
     proc = subprocess.Popen(
-        [DUALTRACK, "bench", *BENCH, "--json", str(out), "--jobs", "2", "--report", str(tmp_path / "report")],
+        ["sh", "-c", 'trap "" INT; exec "$@"', "sh", *command],
         cwd=tmp_path,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from flight.exit_codes import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
-from policies.brain import BrainConfig, without_governor
+from policies.brain import BrainConfig, learned_only, without_governor
 from policies.runtime import PolicyLoadError
 from sitl.harness.bench import (
     AgentMaker,
@@ -22,9 +22,13 @@ from sitl.harness.bench import (
     summary_lines,
     write_json,
 )
-from sitl.harness.parallel import WorkerError, default_jobs, import_ray, stop_on_sigterm
+from sitl.harness.paper_worlds import REPO
+from sitl.harness.parallel import WorkerError, default_jobs, import_ray, stop_on_signals
 from sitl.harness.report import write_report
+from sitl.harness.sets import TEST_SET_WARNING, world_set
 from sitl.runner import FDMS
+
+MISSIONS_DIR = REPO / "missions"
 
 
 def _check_outputs(args: argparse.Namespace) -> None:
@@ -45,8 +49,11 @@ def bench_command(args: argparse.Namespace) -> int:
             raise BenchInputError(f"--fdm must be one of {', '.join(FDMS)}, got {args.fdm!r}")
         _check_outputs(args)
         jobs = _jobs(args)
-        missions = collect_missions(args.missions, args.generate or [])
+        paths, specs = _with_sets(args)
+        missions = collect_missions(paths, specs)
         base = None if getattr(args, "governor", True) else without_governor(BrainConfig())
+        if getattr(args, "learned_only", False):
+            base = learned_only(BrainConfig())
         maker = AgentMaker(agents, args.models, missions[0].mission, base)
     except BenchInputError as exc:
         print(f"dualtrack bench: error: {exc}", file=sys.stderr)
@@ -55,7 +62,7 @@ def bench_command(args: argparse.Namespace) -> int:
         print(f"dualtrack bench: error: cannot load a policy: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
-    stop_on_sigterm()
+    stop_on_signals()
     try:
         result = run_bench(
             missions,
@@ -91,6 +98,22 @@ def bench_command(args: argparse.Namespace) -> int:
                 print(f"the report holds the {len(reported.missions)} missions whose runs all finished")
             print(f"wrote {write_report(reported, args.report, generated_figures=figures)}")
     return EXIT_INTERRUPTED if result.interrupted else EXIT_OK
+
+
+def _with_sets(args: argparse.Namespace) -> tuple[list[str], list[str]]:
+    """The command line's missions and generator specs, with those of each `--set` (sitl.harness.sets)
+    added; a test set is flown with a warning on stderr."""
+    paths, specs = list(args.missions), list(args.generate or [])
+    for name in getattr(args, "set", None) or []:
+        try:
+            chosen = world_set(name)
+        except ValueError as exc:
+            raise BenchInputError(f"--set: {exc}") from None
+        paths += [str(MISSIONS_DIR / m) for m in chosen.missions]
+        specs += list(chosen.specs)
+        if chosen.role == "test":
+            print(f"dualtrack bench: --set {name}: {TEST_SET_WARNING}", file=sys.stderr)
+    return paths, specs
 
 
 def _jobs(args: argparse.Namespace) -> int:

@@ -241,6 +241,13 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         metavar="SPEC",
         help="generated worlds, KIND:key=value,... (count=N: N worlds, seeds seed..seed+N-1); repeatable",
     )
+    bench.add_argument(
+        "--set",
+        action="append",
+        metavar="NAME",
+        help="fly a named set (sitl/harness/sets.py): validation, validation-clutter, test, test-clutter, paper; "
+        "repeatable",
+    )
     bench.add_argument("--json", metavar="OUT", help='write {"runs": [...], "extra": [...]} to OUT')
     bench.add_argument("--report", metavar="DIR", help="write DIR/results.md and a figure per mission")
     bench.add_argument(
@@ -256,6 +263,12 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         action="store_false",
         help="fly the dual agent without the deviation governor and with pi_cva's rejoin point uncapped: the "
         "decision core as shipped before the governor (docs/RESULTS.md)",
+    )
+    bench.add_argument(
+        "--learned-only",
+        action="store_true",
+        help="the policies as trained: no brake guard, no slide, no deviation governor (nothing hand-written "
+        "changes a policy's command; policies.brain.learned_only). Baselines fly as they are",
     )
     bench.add_argument(
         "--jobs",

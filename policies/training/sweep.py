@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sitl.harness.parallel import WorkerError, make_pool, scratch_folder, stop_on_sigterm
+from sitl.harness.parallel import WorkerError, make_pool, scratch_folder, stop_on_signals
 
 FILES = ("checkpoint.pt", "best.pt", "progress.json", "config.json", "eval.csv", "episodes.csv", "curves.png")
 LOG_FILE = "train.log"
@@ -399,7 +399,7 @@ def sweep_command(args, config_path: Path) -> int:
     jobs = args.jobs if args.jobs is not None else default_jobs()
     where = f"Ray at {args.ray}" if args.ray is not None else f"{min(jobs, len(runs))} processes"
     print(f"sweep: {len(runs)} runs of {args.kind} on {where}; output in {out}", flush=True)
-    stop_on_sigterm()
+    stop_on_signals()
     rows, ended = run_sweep(runs, out, jobs, args.ray, progress=lambda line: print(line, flush=True))
     md = write_summary(args.kind, out, rows, ended)
     print("\n".join(table_lines(args.kind, rows, ended)))

@@ -34,16 +34,16 @@ Bad input is refused with exit status 2 before anything is flown: every mission 
 generator spec built, and every policy file an agent needs is loaded and checked, first. A bench that
 ran exits 0 whatever the agents scored (the scores are its output, not its verdict).
 
-Output: `--json OUT` writes `{"runs": [run, ...], "extra": [info, ...]}`: each run exactly the metric
-keys of DESIGN.md plus mission, agent and seed (`sitl.harness.metrics.RUN_KEYS`); `extra` is parallel to
-`runs` and holds what the contract does not (end_reason, the source, the vehicle model, wall seconds,
-simulated seconds and the realtime factor). The same command gives the same file, byte for byte, but
-for the timings: step_ms_p50/p99 in runs and wall_s/realtime_factor in extra. `--report DIR` writes
-`DIR/results.md` and a figure per mission (`sitl.harness.report`; with `--report-figures failures`, a generated
-world gets one only when the first agent listed failed it). stdout gets a line per mission and agent
-and the bench's realtime factor (simulated seconds of all runs, climbs included, over the wall seconds
-of the flying, from the first World built to the last run's end).
-"""
+Output: `--json OUT` writes `{"runs": [run, ...], "extra": [info, ...]}`: each run exactly the metric keys of
+DESIGN.md plus mission, agent and seed (`sitl.harness.metrics.RUN_KEYS`); `extra` is parallel to `runs` and
+holds what the contract does not (end_reason, the source, the vehicle model, wall seconds, simulated seconds
+and the realtime factor, and the control steps flown with those whose command the brake guard or the deviation
+governor changed: `steps`, `guarded_steps`, `governed_steps`). The same command gives the same file, byte for
+byte, but for the timings: step_ms_p50/p99 in runs and wall_s/realtime_factor in extra. `--report DIR` writes
+`DIR/results.md` and a figure per mission (`sitl.harness.report`; with `--report-figures failures`, a
+generated world gets one only when the first agent listed failed it). stdout gets a line per mission and agent
+and the bench's realtime factor (simulated seconds of all runs, climbs included, over the wall seconds of the
+flying, from the first World built to the last run's end)."""
 
 from __future__ import annotations
 
@@ -62,7 +62,7 @@ import numpy as np
 
 from flight.mission import Mission, MissionError, Problem, load_mission
 from policies.baselines import make_baseline
-from policies.brain import MODELS_DIR, Brain, BrainConfig, SingleAgent, load_agent
+from policies.brain import MODELS_DIR, Brain, BrainConfig, SingleAgent, is_learned_only, load_agent
 from policies.reference import Reference
 from sitl.harness.episode import Agent, EpisodeResult, fly
 from sitl.harness.generate import format_spec, generate, parse_generate_spec
@@ -116,6 +116,9 @@ class BenchRun:
     fdm: str
     wall_s: float
     flight_time_s: float  # simulated seconds from the spawn to the end, the climb included
+    steps: int = 0  # control steps flown
+    guarded_steps: int = 0  # of them, those whose command the brake guard lowered
+    governed_steps: int = 0  # and those the deviation governor lowered
 
     def extra(self) -> dict:
         """The run's entry of the JSON's `extra` list."""
@@ -129,6 +132,9 @@ class BenchRun:
             "flight_time_s": self.flight_time_s,
             "wall_s": self.wall_s,
             "realtime_factor": self.flight_time_s / self.wall_s if self.wall_s > 0.0 else None,
+            "steps": self.steps,
+            "guarded_steps": self.guarded_steps,
+            "governed_steps": self.governed_steps,
         }
 
 
@@ -145,6 +151,7 @@ class BenchResult:
     tracks: dict[tuple[str, str], FlownTrack] = field(default_factory=dict)
     wall_s: float = 0.0
     governor: bool = True  # the dual agent flew with the deviation governor (the default; `--no-governor`)
+    learned_only: bool = False  # the policies flew with no guard and no governor (`--learned-only`)
     planned: int = 0  # runs the bench was to fly: more than len(runs) when it was interrupted
     workers: str = "serial"  # where the runs were flown: "serial", "N processes", "ray ADDRESS (N CPUs)"
 
@@ -380,6 +387,9 @@ class RunOutcome:
     wall_s: float
     flight_time_s: float
     track: FlownTrack | None  # seed 0's, for the figures
+    steps: int = 0
+    guarded_steps: int = 0
+    governed_steps: int = 0
 
 
 class BenchWorker:
@@ -474,7 +484,16 @@ def _outcome(flown: EpisodeResult, seed: int) -> RunOutcome:
     if tuple(metrics) != RUN_KEYS:  # the contract, in its order: never write another shape
         raise RuntimeError(f"run metrics have keys {tuple(metrics)}, the contract is {RUN_KEYS}")
     track = _track(flown) if seed == 0 else None
-    return RunOutcome(metrics, flown.end_reason, flown.wall_s, flown.flight_time_s, track)
+    return RunOutcome(
+        metrics,
+        flown.end_reason,
+        flown.wall_s,
+        flown.flight_time_s,
+        track,
+        steps=len(flown.policy),
+        guarded_steps=flown.guarded_steps,
+        governed_steps=flown.governed_steps,
+    )
 
 
 def bench_items(missions: Sequence[BenchMission], agents: Sequence[str], seeds: int) -> list[RunItem]:
@@ -505,8 +524,10 @@ def run_bench(
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
     jitter_m = START_JITTER_M if seeds > 1 else 0.0
-    governor = (maker.base or BrainConfig()).governor is not None
-    result = BenchResult(list(missions), list(agents), seeds, fdm, governor=governor)
+    base = maker.base or BrainConfig()
+    result = BenchResult(
+        list(missions), list(agents), seeds, fdm, governor=base.governor is not None, learned_only=is_learned_only(base)
+    )
     items = bench_items(missions, agents, seeds)
     result.planned = len(items)
     start = time.perf_counter()
@@ -525,7 +546,15 @@ def run_bench(
 def _add_run(result: BenchResult, item: RunItem, outcome: RunOutcome) -> BenchRun:
     bench_mission = result.missions[item.mission]
     run = BenchRun(
-        outcome.metrics, outcome.end_reason, bench_mission.source, result.fdm, outcome.wall_s, outcome.flight_time_s
+        outcome.metrics,
+        outcome.end_reason,
+        bench_mission.source,
+        result.fdm,
+        outcome.wall_s,
+        outcome.flight_time_s,
+        steps=outcome.steps,
+        guarded_steps=outcome.guarded_steps,
+        governed_steps=outcome.governed_steps,
     )
     if outcome.track is not None:
         result.tracks[(bench_mission.name, item.agent)] = outcome.track
@@ -602,10 +631,18 @@ def summary_lines(result: BenchResult) -> list[str]:
             ends = ", ".join(f"{e} {n}" for e, n in _counts(r.end_reason for r in runs).items())
             mean = {k: _mean(r.metrics[k] for r in runs) for k in ("L_traj_m", "T_exec_s", "M_dev_m")}
             clear = _mean(r.metrics["min_clearance_m"] for r in runs)
+            steps = sum(r.steps for r in runs)
+            layers = (
+                f"  guard {sum(r.guarded_steps for r in runs) / steps:.0%} governor "
+                f"{sum(r.governed_steps for r in runs) / steps:.0%} of steps"
+                if steps
+                else ""
+            )
             lines.append(
                 f"{item.name:<{width}}  {name:<6} success {ok}/{len(runs)} ({ends})  L_traj {mean['L_traj_m']:.2f} m"
                 f"  T_exec {mean['T_exec_s']:.1f} s  M_dev {mean['M_dev_m']:.2f} m  min clearance "
                 + ("-" if clear is None else f"{clear:.2f} m")
+                + layers
             )
     lines.append(realtime_line(result))
     return lines

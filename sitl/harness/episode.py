@@ -96,6 +96,8 @@ class EpisodeResult:
     scans: LiDAR scans cast (those handed to the agent; scan_id is the slot of the schedule).
     wall_s: wall-clock seconds the episode took (the only field that is not deterministic, with step_ms).
     metrics: `sitl.harness.metrics.compute_metrics` of this flight.
+    guarded_steps, governed_steps: the control steps whose command a hand-written layer changed (the brake
+    guard, the deviation governor: Decision.guarded, Decision.governed); 0 for learned-only agents.
     """
 
     mission: str
@@ -119,6 +121,8 @@ class EpisodeResult:
     scans: int
     wall_s: float
     metrics: RunMetrics
+    guarded_steps: int = 0  # control steps whose command the brake guard lowered (Decision.guarded)
+    governed_steps: int = 0  # and those the deviation governor lowered (Decision.governed)
 
     @property
     def flight_time_s(self) -> float:
@@ -253,6 +257,8 @@ class _Episode:
         self.commands: list[np.ndarray] = []
         self.heuristic: list[float] = []
         self.step_ms: list[float] = []
+        self.guarded_steps = 0  # steps whose command the brake guard lowered (Decision.guarded)
+        self.governed_steps = 0  # and the deviation governor (Decision.governed)
 
         self.n = 0  # sub-steps flown; the world clock is n * dt_s (an integer count: no drift)
         self.next_scan = 0  # index of the next scheduled scan, at next_scan * scan_period_s
@@ -320,6 +326,8 @@ class _Episode:
         self.commands.append(command)
         self.heuristic.append(float(decision.heuristic))
         self.step_ms.append(float(decision.timings.total_ms))
+        self.guarded_steps += bool(getattr(decision, "guarded", False))
+        self.governed_steps += bool(getattr(decision, "governed", False))
         return self.substeps
 
     def _fly(self, block: int) -> None:
@@ -408,4 +416,6 @@ class _Episode:
             scans=self.scans,
             wall_s=wall_s,
             metrics=metrics,
+            guarded_steps=self.guarded_steps,
+            governed_steps=self.governed_steps,
         )

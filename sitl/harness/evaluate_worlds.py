@@ -5,8 +5,10 @@
 World i (0-based) is `forest:seed=S` for even i and `mixed:seed=S` for odd i, S = first_seed + i // 2,
 with the generators' default densities (sitl.harness.generate): cylinders around a straight 20 m reference, and
 boxes and cylinders around a curved one. Training never sees these worlds (it draws its own curriculum
-worlds in policies.training.envs, and generate.py is not used there), and the default first seed, 1000, is
-outside every seed range of the tests. Each world is flown once per agent by `sitl.harness.episode.fly`, the
+worlds in policies.training.envs, and generate.py is not used there). The default first seed, 20000, with the
+default 200 worlds, is the validation set (sitl/harness/sets.py: `dualtrack bench --set validation` flies the
+same worlds); --first-seed 30000 is the test set, to be flown once per release. Seeds 1000-1049, the
+default before the sets, are retired. Each world is flown once per agent by `sitl.harness.episode.fly`, the
 bench's in-process flight, on the `simple` vehicle model (or --fdm jsbsim) at the reference's 1 m/s,
 with the LiDAR seeded by the world index.
 
@@ -29,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from flight.exit_codes import EXIT_BAD_INPUT, EXIT_OK
-from policies.brain import SWITCH_HEURISTIC, BrainConfig, with_governor, without_governor
+from policies.brain import SWITCH_HEURISTIC, BrainConfig, learned_only, with_governor, without_governor
 from policies.governor import GovernorConfig
 from policies.guard import GuardConfig
 from policies.reference import Reference
@@ -68,7 +70,7 @@ def table(summaries: dict[str, dict]) -> str:
 def evaluate_worlds(
     agents: list[str],
     worlds: int,
-    first_seed: int = 1000,
+    first_seed: int = 20000,
     models_dir: str | None = None,
     fdm: str = "simple",
     config: BrainConfig | None = None,
@@ -103,7 +105,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--worlds", type=int, default=200)
     parser.add_argument("--agents", default="dual,single", help="comma-separated: dual, single")
-    parser.add_argument("--first-seed", type=int, default=1000)
+    parser.add_argument(
+        "--first-seed", type=int, default=20000, help="default: the validation set (sitl/harness/sets.py)"
+    )
     parser.add_argument("--models", default=None, help="folder of trt.onnx, cva.onnx, single.onnx")
     parser.add_argument("--fdm", choices=("simple", "jsbsim"), default="simple")
     parser.add_argument("--switch", choices=("lookahead", "naive"), default="lookahead")
@@ -116,6 +120,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--guard", choices=("on", "off"), default="on", help="the brake guard (policies.guard) on every command"
+    )
+    parser.add_argument(
+        "--learned-only",
+        action="store_true",
+        help="the policies as trained: no guard, no slide, no governor (policies.brain.learned_only; overrides "
+        "--guard and --governor)",
     )
     parser.add_argument(
         "--governor",
@@ -152,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
         config = with_governor(config, GovernorConfig(pass_radius_m=args.pass_radius))
     else:
         config = without_governor(config)
+    if args.learned_only:
+        config = learned_only(config)
     if args.switch_radius is not None:
         config = dataclasses.replace(
             config, heuristic=dataclasses.replace(SWITCH_HEURISTIC, vehicle_radius_m=args.switch_radius)

@@ -53,13 +53,16 @@ class WorkerError(RuntimeError):
     """An item failed in a worker (its traceback in the message), or a worker process died."""
 
 
-def stop_on_sigterm() -> None:
-    """SIGTERM (a service manager's or a CI runner's stop) stops a bench or a sweep as Ctrl-C does: the
-    workers are stopped and what finished is written. Call from the main thread of a command."""
+def stop_on_signals() -> None:
+    """SIGINT (Ctrl-C) and SIGTERM (a service manager's or a CI runner's stop) stop a bench or a sweep: the
+    workers are stopped and what finished is written. SIGINT is set here too, because a process started in
+    the background by a non-interactive shell begins with SIGINT ignored, and Python then raises no
+    KeyboardInterrupt for it. Call from the main thread of a command."""
 
     def interrupt(signum, frame):
         raise KeyboardInterrupt
 
+    signal.signal(signal.SIGINT, interrupt)
     signal.signal(signal.SIGTERM, interrupt)
 
 

@@ -315,7 +315,10 @@ def _report_header(result: BenchResult) -> list[str]:
         f"Agents {', '.join(result.agents)}; {result.seeds} seed{'s' if result.seeds > 1 else ''} per mission and "
         f"agent; the `{result.fdm}` vehicle model; {len(result.runs)} runs."
         + (
-            " The dual agent flew without the deviation governor and with its rejoin point uncapped "
+            " **Learned only** (`--learned-only`): the dual and single agents flew their policies as trained, "
+            "with no brake guard, no slide and no deviation governor (not the default)."
+            if getattr(result, "learned_only", False)
+            else " The dual agent flew without the deviation governor and with its rejoin point uncapped "
             "(`--no-governor`: the decision core as shipped before the governor; not the default)."
             if not result.governor
             else ""

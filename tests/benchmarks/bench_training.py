@@ -1,6 +1,7 @@
 """Benchmark of training throughput: environment transitions per second of each kind and stage (random
 actions, 4 vehicles, the flight LiDAR and perception for cva and single), and one TD3 update per
-second for each shipped network size, on one core. Not a test:
+second for each shipped network size, on one core, with the update's FLOP rate (counted from the layer
+shapes) beside the rate torch's matrix products reach alone on the same shapes. Not a test:
 
     OMP_NUM_THREADS=1 .venv/bin/python tests/benchmarks/bench_training.py
 
@@ -61,20 +62,56 @@ def update_rate(obs_dim: int, hidden: tuple[int, ...], updates: int = 200, batch
     return updates / (time.perf_counter() - t)
 
 
+def mlp_flops(sizes: list[int]) -> int:
+    """Multiply-adds x 2 of one forward pass of an MLP with these layer sizes, per sample."""
+    return sum(2 * a * b for a, b in zip(sizes, sizes[1:], strict=False))
+
+
+def update_flops(obs_dim: int, hidden: tuple[int, ...], batch: int = 256) -> float:
+    """FLOPs of one update as update_rate makes it, counted from the shapes (a backward pass is twice its
+    forward): the critic step (the target's actor and two critics forward, then the two critics forward
+    and backward: A + 8Q per sample) and, every other update, the actor step (actor and critic forward,
+    both backward: 3A + 3Q), so batch x (2.5 A + 9.5 Q) on average."""
+    a = mlp_flops([obs_dim, *hidden, 3])
+    q = mlp_flops([obs_dim + 3, *hidden, 1])
+    return batch * (2.5 * a + 9.5 * q)
+
+
+def matmul_rate(obs_dim: int, hidden: tuple[int, ...], batch: int = 256, repeats: int = 300) -> float:
+    """GFLOP/s of torch's matrix products alone, for the critic's layer shapes at this batch (one thread)."""
+    sizes = [obs_dim + 3, *hidden, 1]
+    mats = [(torch.randn(batch, a), torch.randn(a, b)) for a, b in zip(sizes, sizes[1:], strict=False)]
+    flops = sum(2 * batch * x.shape[1] * w.shape[1] for x, w in mats)
+    for x, w in mats:
+        x @ w
+    t = time.perf_counter()
+    for _ in range(repeats):
+        for x, w in mats:
+            x @ w
+    return flops * repeats / (time.perf_counter() - t) / 1e9
+
+
 def main() -> None:
     torch.set_num_threads(1)
     print(f"Machine: {platform.platform()}, {platform.machine()}, os.cpu_count() = {os.cpu_count()}, one thread\n")
     print("| environment | transitions/s (4 vehicles, random actions) |\n| --- | ---: |")
     for kind, stage, steps in [("trt", 1, 600), ("trt", 2, 600), ("cva", 1, 150), ("cva", 3, 150), ("single", 2, 150)]:
         print(f"| {kind} stage {stage} | {env_rate(kind, stage, steps):.0f} |")
-    print("\n| network | TD3 updates/s (batch 256) |\n| --- | ---: |")
+    print(
+        "\n| network | TD3 updates/s (batch 256) | MFLOP per update | the update's GFLOP/s | the same shapes' "
+        "matrix products alone, GFLOP/s |\n| --- | ---: | ---: | ---: | ---: |"
+    )
     for name, obs_dim, hidden in [
         ("trt 24 -> 128 x 128", 24, (128, 128)),
         ("cva 189 -> 128 x 128", 189, (128, 128)),
         ("cva 189 -> 256 x 256", 189, (256, 256)),
         ("single 204 -> 256 x 256", 204, (256, 256)),
     ]:
-        print(f"| {name} | {update_rate(obs_dim, hidden):.0f} |")
+        rate, flops = update_rate(obs_dim, hidden), update_flops(obs_dim, hidden)
+        print(
+            f"| {name} | {rate:.0f} | {flops / 1e6:.0f} | {rate * flops / 1e9:.1f} | "
+            f"{matmul_rate(obs_dim, hidden):.1f} |"
+        )
 
 
 if __name__ == "__main__":
