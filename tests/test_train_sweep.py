@@ -110,6 +110,8 @@ def test_a_grid_trains_every_point_and_bad_grids_are_refused(tmp_path):
         ("td3.learning_rate: []\n", "non-empty list"),
         ("nothing\n", "expected a mapping"),
         ("model.size: [1]\n", "expected td3.KEY or env.KEY"),
+        ("td3.batch_size: [32]\ntd3.batch_size: [64]\n", "duplicate key"),  # read as every input file is
+        ("td3.batch_size: !!binary aGk=\n", "tags are not allowed"),
     ):
         grid.write_text(text)
         proc = train(tmp_path, "--grid", str(grid), "--out", str(tmp_path / "bad"))

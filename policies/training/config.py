@@ -14,8 +14,6 @@ import types
 import typing
 from pathlib import Path
 
-import yaml
-
 
 class ConfigError(ValueError):
     """A training configuration that cannot be used; the message names the file and the key."""
@@ -29,17 +27,22 @@ def load_train_config(path: str | Path, kind: str, overrides: dict | None = None
 
 def read_train_data(path: str | Path) -> dict:
     """A training configuration file's mapping, read and parsed; ConfigError on a file that is not one."""
-    path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read ({exc.strerror})") from exc
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({exc})") from exc
-    data = data or {}
+    data = read_yaml(path, ConfigError, "training configuration") or {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping with td3: and env:")
     return data
+
+
+def read_yaml(path: str | Path, error: type[Exception], what: str):
+    """A YAML file written by people (a configuration, a sweep's grid), read with the bounds of every input
+    file (flight.safe_yaml: size, depth, aliases, tags, duplicate keys); `error` with the file and one
+    bounded line when it is refused."""
+    from flight.safe_yaml import SafeYamlError, bounded_path, load_file
+
+    try:
+        return load_file(path, what=what)
+    except SafeYamlError as exc:
+        raise error(f"{bounded_path(path)}: {exc}") from None
 
 
 def build_train_config(data: dict, kind: str, where: str, overrides: dict | None = None):

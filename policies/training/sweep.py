@@ -98,15 +98,9 @@ def parse_seeds(text: str) -> list[int]:
 
 def read_grid(path: str | Path) -> list[dict]:
     """The grid points of a grid file (see the module docstring): a list of {dotted key: value}."""
-    import yaml
+    from policies.training.config import read_yaml
 
-    path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except OSError as exc:
-        raise SweepError(f"{path}: cannot read ({exc.strerror})") from exc
-    except yaml.YAMLError as exc:
-        raise SweepError(f"{path}: not valid YAML ({exc})") from exc
+    data = read_yaml(path, SweepError, "grid file")
     if not isinstance(data, dict) or not data:
         raise SweepError(f"{path}: expected a mapping of dotted configuration keys to lists of values")
     for key, values in data.items():
