@@ -3,8 +3,9 @@ keys and types checked, and overrides (a sweep's grid points) applied by dotted 
 
 Two sections, `td3:` (policies.training.td3.TD3Config) and `env:` (policies.training.envs.EnvConfig, with
 `reward:` and `observation:` inside); a key that is not a field of those dataclasses, or a value of the wrong
-type, is a ConfigError naming the file and the key. Light to import: torch loads only when a configuration
-is built.
+type, is a ConfigError naming the file and the key. The file is read as every input file is
+(flight.safe_yaml: bounded size, depth and aliases; no tags, no duplicate keys). Light to import: torch
+loads only when a configuration is built.
 """
 
 from __future__ import annotations
