@@ -21,6 +21,7 @@ import pytest
 
 from sitl.harness.bench import TIMING_KEYS
 from tests.conftest import REPO
+from tests.sitl_support.harness import process_alive
 
 DUALTRACK = str(Path(sys.executable).parent / "dualtrack")
 RAY = str(Path(sys.executable).parent / "ray")
@@ -126,14 +127,6 @@ def children(pid: int) -> set[int]:
         return set()
 
 
-def alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
-
-
 def test_ctrl_c_stops_every_worker_and_writes_the_runs_that_finished_in_order(tmp_path, serial):
     out = tmp_path / "cut.json"
     # Started as a non-interactive shell starts a background job: with SIGINT ignored, which Python then
@@ -160,7 +153,7 @@ def test_ctrl_c_stops_every_worker_and_writes_the_runs_that_finished_in_order(tm
     assert "interrupted" in stderr
     # the report compares agents on the missions all of whose runs finished, if any did
     assert (tmp_path / "report" / "results.md").is_file() or "no mission has all its runs finished" in stderr
-    assert workers and not any(alive(pid) for pid in workers)
+    assert workers and not any(process_alive(pid) for pid in workers)
 
     cut = json.loads(out.read_text())
     assert cut["interrupted"]["planned_runs"] == 12

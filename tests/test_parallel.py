@@ -14,6 +14,7 @@ from flight.mission import Mesh, load_mission
 from sitl.harness.parallel import MissionBundle, ProcessPool, WorkerError, default_jobs
 from sitl.world import World
 from tests.conftest import REPO
+from tests.sitl_support.harness import process_alive
 
 
 class Squarer:
@@ -147,14 +148,6 @@ def test_workers_do_not_outlive_a_killed_bench(tmp_path):
     parent.send_signal(signal.SIGKILL)  # no cleanup of its own at all
     parent.wait(10)
     deadline = time.monotonic() + 10
-    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+    while any(process_alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert not any(_alive(p) for p in pids)
-
-
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
+    assert not any(process_alive(p) for p in pids)

@@ -218,3 +218,12 @@ def flown_again_if_the_machine_paused(attempt, tmp_path) -> None:
     second = tmp_path / "second"
     second.mkdir()
     attempt(second, {})
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process `pid` exists and is not a zombie (from /proc)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
