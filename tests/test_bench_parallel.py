@@ -174,6 +174,7 @@ def test_bad_worker_options_are_refused_before_anything_flies(tmp_path):
         (["--jobs", "0"], "--jobs must be an integer >= 1"),
         (["--ray", "auto", "--jobs", "2"], "--jobs sets the CPUs of a Ray instance started here"),
         (["--ray", " "], "--ray is empty"),
+        (["--ray", "ray://127.0.0.1:10001"], "Ray Client (ray://) is not supported"),
     ):
         proc = subprocess.run(
             [DUALTRACK, "bench", MISSIONS[0], *options], cwd=tmp_path, capture_output=True, text=True, timeout=120

@@ -151,3 +151,16 @@ def test_workers_do_not_outlive_a_killed_bench(tmp_path):
     while any(process_alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(process_alive(p) for p in pids)
+
+
+def test_stop_on_signals_turns_sigterm_into_an_interrupt_and_restores_the_handlers():
+    import signal
+
+    from sitl.harness.parallel import stop_on_signals
+
+    before = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
+    with stop_on_signals():
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler raises here, at once
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before

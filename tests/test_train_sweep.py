@@ -71,6 +71,12 @@ def test_three_seeds_train_side_by_side_resume_and_summarise(tmp_path):
     proc = train(tmp_path, "--seeds", "0,1,2", "--out", str(out))
     assert proc.returncode == 2 and "holds a checkpoint" in proc.stderr
 
+    # --resume refuses to continue a checkpoint under a configuration it was not trained with.
+    edited = tmp_path / "edited.yaml"
+    edited.write_text(yaml.safe_dump({**TINY, "td3": {**TINY["td3"], "batch_size": 64}}))
+    proc = train(tmp_path, "--seeds", "0,1,2", "--out", str(out), "--resume", "--config", str(edited))
+    assert proc.returncode == 2 and "trained with another configuration (td3: batch_size)" in proc.stderr
+
     # --resume continues each run from its checkpoint, to the new length.
     proc = train(tmp_path, "--seeds", "0,1,2", "--jobs", "2", "--out", str(out), "--steps", "600", "--resume")
     assert proc.returncode == 0, proc.stderr
@@ -117,7 +123,7 @@ def test_a_grid_trains_every_point_and_bad_grids_are_refused(tmp_path):
         proc = train(tmp_path, "--grid", str(grid), "--out", str(tmp_path / "bad"))
         assert proc.returncode == 2, (text, proc.stderr)
         assert message in proc.stderr, (text, proc.stderr)
-    for seeds in ("", "a,b", "-3", "1-"):
+    for seeds in ("", "a,b", "-3", "1-", "5-3", "0-999999999"):  # the last refused before it is expanded
         proc = train(tmp_path, "--seeds", seeds, "--out", str(tmp_path / "bad"))
         assert proc.returncode == 2 and "--seeds" in proc.stderr, (seeds, proc.stderr)
     assert not (tmp_path / "bad").exists()  # nothing started

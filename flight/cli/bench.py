@@ -62,18 +62,18 @@ def bench_command(args: argparse.Namespace) -> int:
         print(f"dualtrack bench: error: cannot load a policy: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
-    stop_on_signals()
     try:
-        result = run_bench(
-            missions,
-            agents,
-            maker,
-            fdm=args.fdm,
-            seeds=args.seeds,
-            progress=not args.no_progress,
-            jobs=jobs,
-            ray_address=getattr(args, "ray", None),
-        )
+        with stop_on_signals():
+            result = run_bench(
+                missions,
+                agents,
+                maker,
+                fdm=args.fdm,
+                seeds=args.seeds,
+                progress=not args.no_progress,
+                jobs=jobs,
+                ray_address=getattr(args, "ray", None),
+            )
     except WorkerError as exc:
         print(f"dualtrack bench: error: {exc}", file=sys.stderr)
         return EXIT_FAILED
@@ -82,7 +82,9 @@ def bench_command(args: argparse.Namespace) -> int:
             f"dualtrack bench: interrupted: {len(result.runs)} of {result.planned} runs finished; writing those",
             file=sys.stderr,
         )
-    if not result.runs:
+    if not result.runs:  # interrupted before any run finished: say so in the JSON, not an older file
+        if args.json is not None:
+            print(f"wrote {write_json(result, args.json)}")
         return EXIT_INTERRUPTED
     for line in summary_lines(result):
         print(line)
@@ -126,6 +128,8 @@ def _jobs(args: argparse.Namespace) -> int:
     if address is not None:
         if not address.strip():
             raise BenchInputError("--ray is empty; expected local, auto or a head's HOST:PORT")
+        if address.startswith("ray://"):
+            raise BenchInputError("--ray: Ray Client (ray://) is not supported; run on a node of the cluster (auto)")
         if jobs is not None and address != "local":
             raise BenchInputError("--jobs sets the CPUs of a Ray instance started here (--ray local) only")
         try:

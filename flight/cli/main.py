@@ -280,8 +280,8 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     bench.add_argument(
         "--ray",
         metavar="ADDRESS",
-        help="fly the runs as Ray tasks: local (a Ray instance started here, on 127.0.0.1), auto (the cluster "
-        "this machine is in) or a head's HOST:PORT / ray://HOST:PORT; needs the [cluster] extra (docs/cluster.md)",
+        help="fly the runs as Ray tasks: local (a Ray instance started here), auto (the cluster this machine is a "
+        "node of) or the head's HOST:PORT; needs the [cluster] extra (docs/cluster.md)",
     )
     bench.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     bench.set_defaults(func=_cmd_bench)

@@ -36,13 +36,14 @@ import itertools
 import json
 import math
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from sitl.harness.parallel import WorkerError, make_pool, scratch_folder, stop_on_signals
+from sitl.harness.parallel import WorkerError, make_pool, stop_on_signals
 
 FILES = ("checkpoint.pt", "best.pt", "progress.json", "config.json", "eval.csv", "episodes.csv", "curves.png")
 LOG_FILE = "train.log"
@@ -88,9 +89,11 @@ def parse_seeds(text: str) -> list[int]:
             values = range(int(low), int(high) + 1) if dash and low else [int(part)]
         except ValueError:
             raise SweepError(f"--seeds {text!r}: {part!r} is not an integer or a range A-B") from None
-        seeds += [v for v in values if v not in seeds]
-        if len(seeds) > MAX_SEEDS:
+        if len(values) + len(seeds) > MAX_SEEDS:  # checked before a huge range is expanded
             raise SweepError(f"--seeds {text!r}: more than {MAX_SEEDS} seeds")
+        if not values:
+            raise SweepError(f"--seeds {text!r}: the range {part!r} is empty (A-B needs A <= B)")
+        seeds += [v for v in values if v not in seeds]
     if not seeds or any(s < 0 for s in seeds):
         raise SweepError(f"--seeds {text!r}: expected integers >= 0, such as 0,1,2")
     return seeds
@@ -144,6 +147,8 @@ def plan(
             has_checkpoint = (folder / "checkpoint.pt").exists()
             if has_checkpoint and not resume:
                 raise SweepError(f"{folder} holds a checkpoint: --resume to continue it, or choose another --out")
+            if has_checkpoint:
+                _check_same_run(folder, dataclasses.replace(td3, seed=seed), env)
             runs.append(
                 SweepRun(
                     name,
@@ -158,6 +163,29 @@ def plan(
     return runs
 
 
+def _check_same_run(folder: Path, td3, env) -> None:
+    """A run resumed is the run planned: its config.json (written when it started) holds the same
+    configuration but for the length (td3.total_timesteps, which --steps may extend). SweepError otherwise:
+    a grid or configuration edited since would continue another run's checkpoint under this run's name."""
+    from policies.training.td3 import config_to_dict
+
+    try:
+        saved = json.loads((folder / "config.json").read_text())
+    except (OSError, ValueError):
+        raise SweepError(f"{folder}: has a checkpoint but no readable config.json; not resumed") from None
+    planned = {"td3": config_to_dict(td3), "env": config_to_dict(env)}
+    for section in ("td3", "env"):
+        have, want = dict(saved.get(section) or {}), dict(planned[section])
+        have.pop("total_timesteps", None)
+        want.pop("total_timesteps", None)
+        if have != want:
+            keys = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+            raise SweepError(
+                f"{folder} was trained with another configuration ({section}: {', '.join(keys)[:200]}); "
+                "resume it with the configuration it started with, or choose another --out"
+            )
+
+
 class TrainWorker:
     """A sweep worker (sitl.harness.parallel): trains one SweepRun per `run` and returns its row."""
 
@@ -165,28 +193,32 @@ class TrainWorker:
         self.payload = payload
 
     def run(self, item: SweepRun) -> dict:
-        from policies.training.td3 import train
-
-        if self.payload.out_root is not None:
-            out = Path(self.payload.out_root) / item.name
-            send = None
-        else:  # Ray: this machine's own folder, the files sent home after every checkpoint
-            out = scratch_folder("dualtrack-train-") / item.name
-            out.mkdir(parents=True)
+        if self.payload.out_root is not None:  # local processes: the run's folder itself
+            return self._train(item, Path(self.payload.out_root) / item.name, None)
+        # Ray: a folder of this machine's own (removed after the run; the files went home at each checkpoint)
+        with tempfile.TemporaryDirectory(prefix="dualtrack-train-") as folder:
+            out = Path(folder) / item.name
+            out.mkdir()
             for name, data in item.carry:
                 (out / name).write_bytes(data)
 
-            def send(folder: Path) -> None:
+            def send(run_folder: Path) -> None:
                 import ray
 
-                ray.get(item.home.write.remote(item.name, folder_files(folder)))
+                ray.get(item.home.write.remote(item.name, folder_files(run_folder)))
+
+            row = self._train(item, out, send)
+            send(out)  # train.log as it ends
+            return row
+
+    @staticmethod
+    def _train(item: SweepRun, out: Path, send) -> dict:
+        from policies.training.td3 import train
 
         out.mkdir(parents=True, exist_ok=True)
         start = time.perf_counter()
         with (out / LOG_FILE).open("a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
             summary = train(item.td3, item.env, out, resume=item.resume, progress=False, on_checkpoint=send)
-        if send is not None:
-            send(out)  # train.log as it ends
         return run_row(item, summary, time.perf_counter() - start)
 
 
@@ -220,7 +252,10 @@ def run_row(item: SweepRun, summary: dict, session_s: float) -> dict:
 def unfinished_row(item: SweepRun, out: Path, status: str) -> dict:
     """The row of a run that did not finish here: what its progress.json says, if anything."""
     progress = out / item.name / "progress.json"
-    state = json.loads(progress.read_text()) if progress.is_file() else {}
+    try:
+        state = json.loads(progress.read_text()) if progress.is_file() else {}
+    except (OSError, ValueError):  # cut short by the stop itself: the row says what is known
+        state = {}
     return {
         "run": item.name,
         "point": item.point,
@@ -378,10 +413,13 @@ def sweep_command(args, config_path: Path) -> int:
         if args.jobs is not None and args.jobs < 1:
             raise SweepError(f"--jobs must be an integer >= 1, got {args.jobs}")
         if args.ray is not None:
+            if args.ray.startswith("ray://"):
+                raise SweepError("--ray: Ray Client (ray://) is not supported; run on a node of the cluster (auto)")
             if args.jobs is not None and args.ray != "local":
                 raise SweepError("--jobs sets the CPUs of a Ray instance started here (--ray local) only")
             import_ray()
-        out = Path(args.out) if args.out else Path("runs/train") / f"{args.kind}-sweep"
+        # absolute: on Ray the actor that writes the files home resolves paths in its own working folder
+        out = (Path(args.out) if args.out else Path("runs/train") / f"{args.kind}-sweep").resolve()
         if seeds is None:  # a grid alone: the configuration's seed
             from policies.training.config import load_train_config
 
@@ -393,8 +431,8 @@ def sweep_command(args, config_path: Path) -> int:
     jobs = args.jobs if args.jobs is not None else default_jobs()
     where = f"Ray at {args.ray}" if args.ray is not None else f"{min(jobs, len(runs))} processes"
     print(f"sweep: {len(runs)} runs of {args.kind} on {where}; output in {out}", flush=True)
-    stop_on_signals()
-    rows, ended = run_sweep(runs, out, jobs, args.ray, progress=lambda line: print(line, flush=True))
+    with stop_on_signals():
+        rows, ended = run_sweep(runs, out, jobs, args.ray, progress=lambda line: print(line, flush=True))
     md = write_summary(args.kind, out, rows, ended)
     print("\n".join(table_lines(args.kind, rows, ended)))
     print(f"wrote {md} and {out / 'sweep.json'}")

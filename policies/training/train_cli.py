@@ -44,7 +44,7 @@ def add_train_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument(
         "--ray",
         metavar="ADDRESS",
-        help="a sweep's runs as Ray tasks: local, auto or a head's HOST:PORT (the [cluster] extra; docs/cluster.md)",
+        help="a sweep's runs as Ray tasks: local, auto or the head's HOST:PORT (the [cluster] extra; docs/cluster.md)",
     )
     p.add_argument("--out", help="output folder (default runs/train/KIND)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")

@@ -346,9 +346,13 @@ class AgentMaker:
         return make_baseline(name, reference, config)
 
     def policy_files(self) -> tuple[tuple[str, bytes], ...]:
-        """The bytes of the policy files the agents need (file name, bytes), for workers elsewhere."""
-        names = [f for a in self.agents for f in POLICY_FILES.get(a, ())]
-        return tuple((name, (self.models_dir / name).read_bytes()) for name in names)
+        """The bytes of the policy files the agents need (file name, bytes), for workers elsewhere: the bytes
+        that were loaded and checked here, not the files read again (they may have changed since)."""
+        files = []
+        for name, loaded in self._loaded.items():
+            models = (loaded.trt, loaded.cva) if isinstance(loaded, Brain) else (loaded.policy,)
+            files += [(file, model.model_bytes) for file, model in zip(POLICY_FILES[name], models, strict=True)]
+        return tuple(files)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -533,7 +537,7 @@ def run_bench(
     start = time.perf_counter()
     with _progress(progress, len(items)) as advance:
         try:
-            if jobs == 1 and ray_address is None:
+            if ray_address is None and min(jobs, len(items)) <= 1:  # one worker: this process is one
                 _run_serial(result, maker, jitter_m, advance)
             else:
                 _run_workers(result, maker, items, jitter_m, advance, jobs, ray_address)

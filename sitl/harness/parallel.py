@@ -11,8 +11,10 @@ finish, in whatever order they finish; the caller puts them back in order.
   stops them (`close(terminate=True)`). A worker that dies (killed, out of memory) fails the map with the
   exit status, never a hang.
 - `RayPool(address, worker, payload)`: the same items as Ray tasks (`ray` is an optional dependency: the
-  `[cluster]` extra), on a Ray instance started here (`local`: on 127.0.0.1 only, stopped at the end) or
-  on a running cluster (`auto`, or the head's `HOST:PORT` / `ray://HOST:PORT`). The payload goes into
+  `[cluster]` extra), on a Ray instance started here (`local`, stopped at the end; Ray 2.61 binds its
+  services to every interface whatever address it is asked for, so the instance requires Ray's token:
+  RAY_AUTH_MODE=token unless set otherwise; docs/cluster.md) or on a running cluster this machine is a
+  node of (`auto`, or the head's `HOST:PORT`; Ray Client's `ray://` is refused). The payload goes into
   Ray's object store once, as bytes and plain values (no shared filesystem is assumed: mission meshes and
   policy files travel inside it); each Ray worker process builds its worker from it once and keeps it for
   the tasks that follow. The workers need dualtrack installed (docs/cluster.md).
@@ -39,7 +41,7 @@ from typing import Any
 
 from flight.mission import Mesh, Mission
 
-RAY_LOCAL_HOST = "127.0.0.1"  # a Ray instance started here listens on loopback only
+RAY_LOCAL_HOST = "127.0.0.1"  # the address a Ray instance started here is asked to use (docs/cluster.md)
 RAY_OBJECT_STORE_BYTES = 512 << 20  # a local instance's object store: payloads are small, results smaller
 RAY_NOT_INSTALLED = "ray is not installed: pip install 'dualtrack[cluster]' (docs/cluster.md)"
 POLL_S = 0.2  # how often a waiting map looks for dead workers
@@ -53,17 +55,28 @@ class WorkerError(RuntimeError):
     """An item failed in a worker (its traceback in the message), or a worker process died."""
 
 
-def stop_on_signals() -> None:
-    """SIGINT (Ctrl-C) and SIGTERM (a service manager's or a CI runner's stop) stop a bench or a sweep: the
-    workers are stopped and what finished is written. SIGINT is set here too, because a process started in
-    the background by a non-interactive shell begins with SIGINT ignored, and Python then raises no
-    KeyboardInterrupt for it. Call from the main thread of a command."""
+@contextlib.contextmanager
+def stop_on_signals():
+    """While it is entered, SIGINT (Ctrl-C) and SIGTERM (a service manager's or a CI runner's stop) stop a
+    bench or a sweep: KeyboardInterrupt, so that the workers are stopped and what finished is written. SIGINT
+    is set too, because a process started in the background by a non-interactive shell begins with SIGINT
+    ignored, and Python then raises no KeyboardInterrupt for it. The previous handlers come back on exit.
+    Outside the main thread (where handlers cannot be set) it does nothing."""
 
     def interrupt(signum, frame):
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGINT, interrupt)
-    signal.signal(signal.SIGTERM, interrupt)
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig in previous:
+        signal.signal(sig, interrupt)
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
 
 
 def default_jobs() -> int:
@@ -208,7 +221,7 @@ class ProcessPool:
                 else:
                     os.environ[k] = v
             if main_thread:
-                signal.signal(signal.SIGINT, previous)
+                signal.signal(signal.SIGINT, previous if previous is not None else signal.SIG_DFL)
         self._closed = False
 
     @property
@@ -292,11 +305,16 @@ def _ray_run(worker_cls, key: str, payload_box: list, index: int, item: Any) -> 
 
 
 class RayPool:
-    """The items as Ray tasks (see the module docstring). address: "local" (a new instance here, on
+    """The items as Ray tasks (see the module docstring). address: "local" (a new instance here, asked for
     127.0.0.1, with `jobs` CPUs: default one per core), "auto" (the cluster this machine belongs to) or a
-    head's address. Use as a context manager, or close()."""
+    head's HOST:PORT (this machine a node of its cluster). Use as a context manager, or close()."""
 
     def __init__(self, address: str, worker_cls: type, payload: Any, jobs: int | None = None):
+        if address.startswith("ray://"):
+            raise WorkerError(
+                "Ray Client (ray://) is not supported: run dualtrack on a node of the cluster, with --ray auto "
+                "or the head's HOST:PORT (docs/cluster.md)"
+            )
         ray = import_ray()
         self._ray = ray
         self._worker_cls = worker_cls
@@ -307,6 +325,10 @@ class RayPool:
             "runtime_env": {"env_vars": dict(ONE_THREAD_ENV)},
         }
         if address == "local":
+            # Ray 2.61 binds its services to every interface, whatever node address it is given: an instance
+            # started here requires Ray's token (made once, ~/.ray/auth_token, mode 600), unless the user
+            # chose otherwise with RAY_AUTH_MODE (docs/cluster.md).
+            os.environ.setdefault("RAY_AUTH_MODE", "token")
             kwargs.update(
                 address="local",
                 num_cpus=jobs or default_jobs(),
