@@ -153,6 +153,9 @@ def test_ctrl_c_stops_every_worker_and_writes_the_runs_that_finished_in_order(tm
     assert "interrupted" in stderr
     # the report compares agents on the missions all of whose runs finished, if any did
     assert (tmp_path / "report" / "results.md").is_file() or "no mission has all its runs finished" in stderr
+    deadline = time.monotonic() + 10  # the resource tracker, a child too, exits just after the bench
+    while any(process_alive(pid) for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.1)
     assert workers and not any(process_alive(pid) for pid in workers)
 
     cut = json.loads(out.read_text())
