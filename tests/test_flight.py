@@ -506,7 +506,7 @@ def test_a_stalled_loop_hands_the_vehicle_to_px4s_offboard_failsafe(tmp_path, mo
     events = read_events(flight.log_dir)
     trip = next(e for e in events if e["event"] == "watchdog" and e["check"] == "stall")
     cut = next(e for e in events if e["event"] == "setpoint_stream_cut")
-    assert trip["stream_cut"] and 200.0 < trip["age_ms"] < 300.0
+    assert trip["stream_cut"] and 200.0 <= trip["age_ms"] < 300.0  # > 200 ms, logged to 0.1 ms
     # On a machine starved by other jobs the loop can stall by itself before the hook does: the watchdog
     # must then hand over the same way; the hook's timing is checked when it was the stall.
     stall = next((e for e in events if e["event"] == "debug_stall"), None)
