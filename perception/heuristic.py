@@ -29,9 +29,27 @@ What Algorithm 1 says, and what is done here:
 - No region: pi, the largest clearance there is. (The paper returns 0 there, which as a reward ranks
   open space below flying past an obstacle.)
 
-Like Algorithm 1 this is planar: vertical motion is not judged (the vertical band only picks the points
-that count). A 3D variant, with elevation bins and the heading's elevation, is left out until a mission
-needs climbing avoidance.
+Like Algorithm 1 that is planar: vertical motion is not judged (the vertical band only picks the points
+that count), so a beam across the path at flight altitude, an overhang or a wall with a window blocks
+every heading towards it, over and under and through included. `HeuristicConfig.form = "3d"` judges the
+velocity's direction in 3D instead:
+
+- A point at distance d (3D, within trigger_range_m) blocks the directions within asin(vehicle_radius_m
+  / d) (+ heading_margin_rad) of its own direction: a cone around the ray to it, the same cone as the
+  planar form's but on the sphere, so a point above or below the vehicle blocks climbing or descending
+  into it, and not flying level past it. No vertical band: a ceiling 1 m above blocks only the
+  directions that rise towards it.
+- The velocity's direction (its full 3D vector; below min_speed_mps of speed the vehicle heads nowhere,
+  value pi) is in S_col when it lies in a cone, edges included: value -alpha_10 * |v|, as before.
+- Otherwise the value is the angular clearance on the sphere: the smallest angle from the direction to
+  the edge of any cone, in [0, pi]; pi with no point in reach.
+- No bins: a cone is exact, so there are no regions to list (`regions` is empty) and nothing to wrap
+  at +-pi. For an upright obstacle (a pole, a wall) flown past level, the point that limits the
+  direction is the one at the vehicle's altitude, and the 3D clearance is the planar one less the
+  planar form's outward rounding to its bins.
+
+Its look-ahead (`blocked_along`) has the same 3D form. The planar form stays the default of
+HeuristicConfig, for the paper's ablation; the decision core picks its own (policies.brain).
 
 Pure: no clock, no I/O; the result depends only on the set of points, not their order or count.
 """
@@ -53,6 +71,7 @@ _TWO_PI = 2.0 * math.pi
 _MIN_HORIZONTAL_M = 1e-3
 # Slack for float rounding in the on-the-edge tests, radians.
 _EDGE_EPS_RAD = 1e-9
+FORMS = ("azimuth", "3d")
 
 
 @dataclass(frozen=True)
@@ -74,6 +93,9 @@ class HeuristicConfig:
     n_azimuth_bins: bins around the circle; 180 (2 deg) keeps the outward rounding of region edges small.
     min_speed_mps: below this horizontal speed the heading is undefined and the value is pi.
     alpha_10: the penalty factor for heading into a region (the paper's alpha_10 = 9.0).
+    form: "azimuth", Algorithm 1's planar form (the default), or "3d": cones on the sphere around the
+    velocity's 3D direction (module notes). In 3D, trigger_range_m is a 3D distance, min_speed_mps the
+    3D speed, and vertical_band_m and n_azimuth_bins are not used.
     """
 
     trigger_range_m: float = 1.5
@@ -83,8 +105,11 @@ class HeuristicConfig:
     n_azimuth_bins: int = 180
     min_speed_mps: float = 0.05
     alpha_10: float = 9.0
+    form: str = "azimuth"
 
     def __post_init__(self) -> None:
+        if self.form not in FORMS:
+            raise ValueError(f"HeuristicConfig: form must be one of {', '.join(FORMS)}, got {self.form!r}")
         for name in ("trigger_range_m", "vertical_band_m", "alpha_10"):
             value = getattr(self, name)
             if not (value > 0.0 and math.isfinite(value)):
@@ -178,11 +203,21 @@ def blocked_along(
     if offsets.shape[0] == 0:
         return out
     # A cheap cut before the K x M pass: a point outside the states' bounding box, grown by the trigger
-    # range horizontally and the band vertically, is out of every state's reach.
-    grow = np.array([config.trigger_range_m, config.trigger_range_m, config.vertical_band_m])
+    # range horizontally and the band vertically (the range in 3D), is out of every state's reach.
+    grow = _reach(config)
     coordinates = within_box(kernel_input(points), offsets.min(axis=0) - grow, offsets.max(axis=0) + grow)
     if coordinates.shape[1] == 0:
         return out
+    if config.form == "3d":
+        return _blocked_states_3d(
+            np.ascontiguousarray(coordinates),
+            offsets,
+            velocities,
+            config.trigger_range_m,
+            config.vehicle_radius_m,
+            config.heading_margin_rad,
+            config.min_speed_mps,
+        )
     return _blocked_states(
         np.ascontiguousarray(coordinates),  # within_box's slice is C-contiguous only when nothing was cut
         offsets,
@@ -243,6 +278,89 @@ def _blocked_states(coordinates, offsets, velocities, trigger_range_m, band_m, r
                 out[k] = True
                 break
     return out
+
+
+@jit
+def _blocked_states_3d(coordinates, offsets, velocities, range_m, radius_m, margin_rad, min_speed_mps):
+    """`blocked_along` in the 3D form, coordinates (3, M) finite: state k (K,) bool is blocked when the
+    direction of velocities[k] lies within a point's cone, the points moved by -offsets[k]. Per (state,
+    point), the arithmetic of `_cone_clearances_3d` in its order (libm's arccos and arcsin: numpy's
+    vectorised ones may differ in the last bit, which moves only a direction within rounding of a cone's
+    edge). A state stops at its first covering point."""
+    out = np.zeros(offsets.shape[0], dtype=np.bool_)
+    for k in range(offsets.shape[0]):
+        vx, vy, vz = velocities[k, 0], velocities[k, 1], velocities[k, 2]
+        speed = vx * vx
+        speed += vy * vy
+        speed += vz * vz
+        speed = np.sqrt(speed)
+        if not speed >= min_speed_mps:
+            continue
+        ux, uy, uz = vx / speed, vy / speed, vz / speed
+        for i in range(coordinates.shape[1]):
+            north = coordinates[0, i] - offsets[k, 0]
+            east = coordinates[1, i] - offsets[k, 1]
+            down = coordinates[2, i] - offsets[k, 2]
+            distance = north * north
+            distance += east * east
+            distance += down * down
+            distance = np.sqrt(distance)
+            if not (distance <= range_m and distance >= _MIN_HORIZONTAL_M):
+                continue
+            cosine = north * ux
+            cosine += east * uy
+            cosine += down * uz
+            cosine = min(1.0, max(-1.0, cosine / distance))
+            clearance = np.arccos(cosine) - (np.arcsin(min(1.0, radius_m / distance)) + margin_rad)
+            if clearance <= _EDGE_EPS_RAD:
+                out[k] = True
+                break
+    return out
+
+
+def _reach(config: HeuristicConfig) -> np.ndarray:
+    """The half-sizes (north, east, down) of the box around the vehicle that holds every point that counts."""
+    if config.form == "3d":
+        return np.full(3, config.trigger_range_m)
+    return np.array([config.trigger_range_m, config.trigger_range_m, config.vertical_band_m])
+
+
+def _cone_clearances_3d(coordinates: np.ndarray, direction: np.ndarray, config: HeuristicConfig) -> np.ndarray:
+    """The angle (M',) radians from the unit vector `direction` to the edge of each point's cone (negative
+    inside it), for the finite points given as coordinates (3, M) within trigger_range_m (3D) of the vehicle."""
+    north, east, down = coordinates
+    distance = north * north
+    distance += east * east
+    distance += down * down
+    np.sqrt(distance, out=distance)
+    near = (distance <= config.trigger_range_m) & (distance >= _MIN_HORIZONTAL_M)
+    distance = distance[near]
+    cosine = north[near] * direction[0]
+    cosine += east[near] * direction[1]
+    cosine += down[near] * direction[2]
+    cosine = np.clip(cosine / distance, -1.0, 1.0)
+    cone_rad = np.arcsin(np.minimum(1.0, config.vehicle_radius_m / distance)) + config.heading_margin_rad
+    return np.arccos(cosine) - cone_rad
+
+
+def heuristic_3d(points_level: np.ndarray, velocity_ned: ArrayLike, config: HeuristicConfig) -> HeuristicResult:
+    """The 3D form of the heuristic (module notes) on a level-frame cloud (M, 3) and a velocity (3,) m/s."""
+    velocity = np.asarray(velocity_ned, dtype=np.float64)
+    if velocity.shape != (3,) or not np.all(np.isfinite(velocity)):
+        raise ValueError(f"heuristic_3d: velocity_ned must be 3 finite numbers (m/s), got {velocity_ned}")
+    points = _as_array(points_level)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"heuristic_3d: points_level must have shape (M, 3), got {points.shape}")
+    speed_mps = float(np.linalg.norm(velocity))
+    if not speed_mps >= config.min_speed_mps:
+        return HeuristicResult(value=math.pi, blocked=False, heading_rad=None, regions=())
+    heading_rad = math.atan2(float(velocity[1]), float(velocity[0]))
+    reach = _reach(config)
+    clearances = _cone_clearances_3d(within_box(kernel_input(points), -reach, reach), velocity / speed_mps, config)
+    if clearances.size and float(clearances.min()) <= _EDGE_EPS_RAD:
+        return HeuristicResult(value=-config.alpha_10 * speed_mps, blocked=True, heading_rad=heading_rad, regions=())
+    clearance_rad = min(float(clearances.min()), math.pi) if clearances.size else math.pi
+    return HeuristicResult(value=clearance_rad, blocked=False, heading_rad=heading_rad, regions=())
 
 
 def _as_array(points_level: ArrayLike) -> np.ndarray:
@@ -328,9 +446,12 @@ def collision_heuristic(
     """Algorithm 1 (collision heuristic) on a level-frame cloud and the vehicle's velocity.
 
     points_level: (M, 3), metres, level frame (origin at the vehicle); velocity_ned: (3,) m/s.
-    Same as `heading_heuristic(obstacle_regions(points_level, config), velocity_ned, config)`.
+    Same as `heading_heuristic(obstacle_regions(points_level, config), velocity_ned, config)` in the
+    planar form, and `heuristic_3d(points_level, velocity_ned, config)` in the 3D one.
     """
     config = config or HeuristicConfig()
+    if config.form == "3d":
+        return heuristic_3d(points_level, velocity_ned, config)
     return heading_heuristic(obstacle_regions(points_level, config), velocity_ned, config)
 
 

@@ -35,7 +35,7 @@ import numpy as np
 from perception.cloud import Cloud, Coverage
 from perception.encoding import encode
 from perception.frames import euler_to_quat_wxyz
-from perception.heuristic import HeuristicConfig, blocked_along, collision_heuristic
+from perception.heuristic import FORMS, HeuristicConfig, blocked_along, collision_heuristic
 from perception.jit import jit
 from perception.level import LevelCloud, LevelConfig, preprocess
 from perception.sectors import SectorConfig, SectorMemory
@@ -433,8 +433,10 @@ def warm_up() -> None:
         level = preprocess(Cloud(points, 0.0), np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), 0.0, level_config)
         for cloud in (level.points, points[:3]):
             encode(cloud)
-            collision_heuristic(cloud, np.array([1.0, 0.0, 0.0]))
-            blocked_along(cloud, np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]]))
+            for form in FORMS:  # the planar kernels and the 3D one
+                heuristic = HeuristicConfig(form=form)
+                collision_heuristic(cloud, np.array([1.0, 0.0, 0.0]), heuristic)
+                blocked_along(cloud, np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]]), heuristic)
             hidden = GuardMemory(guard).hidden(0, cloud, np.array([0.0, 0.0, -2.0]), 0.0)  # and the tracker's
             guard_command(np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.0, 0.0]), cloud, guard, hidden)
             govern(north, np.array([0.0, 0.3, 0.0]), north, cloud, governor, np.array([1.0, -0.3, 0.0]))

@@ -251,3 +251,98 @@ def test_non_finite_points_and_the_array_layout_change_nothing():
     for layout in (with_nan, np.asfortranarray(with_nan), np.repeat(with_nan, 2, axis=0)[::2]):
         assert obstacle_regions(layout) == obstacle_regions(points)
         assert blocked_along(layout, offsets, velocities).tolist() == expected
+
+
+# ---- the 3D form (issue 21) ---------------------------------------------------------------------------------
+
+CONFIG_3D = HeuristicConfig(form="3d")
+
+
+def beam(ahead_m: float, height_m: float = 0.0, thickness_m: float = 0.3) -> np.ndarray:
+    """A bar across the way north (east from -3 to +3 m), ahead_m ahead, centred height_m above the vehicle."""
+    east, up = np.meshgrid(np.arange(-3.0, 3.001, 0.05), np.arange(-thickness_m / 2, thickness_m / 2 + 1e-9, 0.05))
+    return np.column_stack([np.full(east.size, ahead_m), east.ravel(), -(height_m + up.ravel())])
+
+
+def test_a_beam_at_flight_altitude_blocks_flying_level_into_it_and_not_over_or_under_in_3d():
+    """The planar form blocks every heading towards a beam, over and under included; the 3D form blocks
+    only the directions that meet it, and scores the way over and the way under by their angle clear."""
+    points = beam(1.0)
+    level, climb, dive = np.array([1.0, 0.0, 0.0]), np.array([1.0, 0.0, -1.0]), np.array([1.0, 0.0, 1.0])
+    assert collision_heuristic(points, level, CONFIG_3D).blocked
+    assert collision_heuristic(points, level, CONFIG_3D).value == pytest.approx(-9.0)
+    for direction in (climb, dive):
+        assert collision_heuristic(points, direction, CONFIG).blocked  # planar: the beam is a wall
+        result = collision_heuristic(points, direction, CONFIG_3D)
+        assert not result.blocked and 0.0 < result.value < math.pi / 4
+    # the cone is the planar form's, on the sphere: the top edge (0.15 m up, 1 m ahead) is 8.5 deg up and
+    # blocks within asin(0.25 / 1.011) = 14.3 deg of it, so up to 22.8 deg (0.398 rad)
+    for elevation_rad, blocked in ((0.37, True), (0.42, False)):
+        direction = np.array([math.cos(elevation_rad), 0.0, -math.sin(elevation_rad)])
+        assert collision_heuristic(points, direction, CONFIG_3D).blocked == blocked
+
+
+def test_a_ceiling_above_blocks_only_climbing_into_it_in_3d():
+    """A ceiling 0.4 m above (a slab 3 x 3 m): inside the planar band, so the planar form blocks flying
+    level under it; the 3D form does not, but does block climbing into it."""
+    north, east = np.meshgrid(np.arange(-1.5, 1.501, 0.05), np.arange(-1.5, 1.501, 0.05))
+    ceiling = np.column_stack([north.ravel(), east.ravel(), np.full(north.size, -0.4)])
+    level = np.array([1.0, 0.0, 0.0])
+    assert collision_heuristic(ceiling, level, CONFIG).blocked
+    assert not collision_heuristic(ceiling, level, CONFIG_3D).blocked
+    assert collision_heuristic(ceiling, np.array([0.2, 0.0, -1.0]), CONFIG_3D).blocked
+
+
+def test_a_post_flown_past_level_scores_as_in_the_planar_form():
+    """For an upright obstacle flown past level, the 3D clearance is the planar one (less the planar
+    form's outward rounding to its 2 deg bins)."""
+    points = post(0.0, 1.2)
+    for heading_deg in (20.0, 35.0, 60.0, 120.0):
+        v = velocity(heading_deg, 1.0)
+        planar, spatial = collision_heuristic(points, v, CONFIG), collision_heuristic(points, v, CONFIG_3D)
+        assert not planar.blocked and not spatial.blocked
+        assert planar.value <= spatial.value <= planar.value + 2 * BIN_RAD + 1e-6
+
+
+def test_the_3d_form_is_pi_with_nothing_in_reach_and_for_a_slow_vehicle():
+    assert collision_heuristic(np.zeros((0, 3)), np.array([1.0, 0.0, 0.0]), CONFIG_3D).value == math.pi
+    assert collision_heuristic(beam(2.0), np.array([1.0, 0.0, 0.0]), CONFIG_3D).value == math.pi  # 2 m: out of reach
+    slow = collision_heuristic(beam(0.5), np.array([0.01, 0.0, 0.01]), CONFIG_3D)
+    assert not slow.blocked and slow.value == math.pi and slow.heading_rad is None
+    with pytest.raises(ValueError):
+        HeuristicConfig(form="spherical")
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    rows=st.lists(st.tuples(*[st.floats(-2.5, 2.5) for _ in range(3)]), min_size=0, max_size=50),
+    offsets=st.lists(st.tuples(*[st.floats(-0.8, 0.8) for _ in range(3)]), min_size=1, max_size=12),
+    directions=st.lists(st.tuples(*[st.floats(-1.0, 1.0) for _ in range(3)]), min_size=12, max_size=12),
+    speed=st.sampled_from([0.0, 0.03, 0.7, 1.5]),
+)
+def test_blocked_along_in_3d_is_the_heuristic_of_each_moved_state(rows, offsets, directions, speed):
+    """The look-ahead's compiled 3D test gives, for every moved state, what the 3D heuristic says of the
+    cloud seen from there."""
+    points = np.array(rows, dtype=float).reshape(-1, 3)
+    offsets = np.array(offsets)
+    velocities = []
+    for d in directions[: len(offsets)]:
+        d = np.array(d)
+        norm = np.linalg.norm(d)
+        velocities.append(speed * d / norm if norm > 1e-3 else np.array([speed, 0.0, 0.0]))
+    velocities = np.array(velocities)
+    batched = blocked_along(points, offsets, velocities, CONFIG_3D)
+    one_by_one = [
+        collision_heuristic(points - o, v, CONFIG_3D).blocked for o, v in zip(offsets, velocities, strict=True)
+    ]
+    assert batched.tolist() == one_by_one
+
+
+def test_the_3d_form_depends_on_the_set_of_points_only():
+    rng = np.random.default_rng(9)
+    points = rng.uniform(-2.0, 2.0, (300, 3))
+    v = np.array([0.8, -0.3, 0.2])
+    expected = collision_heuristic(points, v, CONFIG_3D)
+    shuffled = np.concatenate([points, points[:40], np.full((2, 3), np.nan)])[rng.permutation(342)]
+    again = collision_heuristic(shuffled, v, CONFIG_3D)
+    assert (again.value, again.blocked) == (expected.value, expected.blocked)

@@ -401,3 +401,134 @@ def test_a_policy_path_that_is_not_a_regular_file_is_refused_at_once(tmp_path):
     assert len(results) == 4, "a policy load blocked"
     assert "not a regular file" in results[0] and "not a regular file" in results[1]
     assert "no such policy file" in results[3]
+
+
+def _run_record(out) -> dict:
+    """What a training run produced, less its wall times: networks, buffer, counters, logs."""
+    import csv
+
+    ck = torch.load(out / "checkpoint.pt", weights_only=False)
+    state = {k: v for k, v in ck["state"].items() if k not in ("wall_s", "learner_wait_s")}
+
+    def rows(name):
+        with (out / name).open() as f:
+            return [{k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)]
+
+    return {
+        "actor": {k: v.numpy() for k, v in ck["actor"].items()},
+        "qf1": {k: v.numpy() for k, v in ck["qf1"].items()},
+        "replay": ck["replay"],
+        "state": state,
+        "episodes": rows("episodes.csv"),
+        "eval": rows("eval.csv"),
+    }
+
+
+@pytest.mark.parametrize(
+    "kind, total, starts",
+    [("trt", 240, 80), ("cva", 96, 40)],
+)
+def test_a_collector_process_trains_bit_for_bit_as_the_inline_one(tmp_path, kind, total, starts):
+    """The collector in its own process (the two cores at once) and in the learner's (one after the other)
+    give the same run: the same transitions, episodes, evaluations, updates and weights, bit for bit."""
+    td3 = dataclasses.replace(
+        TINY_TD3, total_timesteps=total, learning_starts=starts, round_steps=10, eval_every=total // 2,
+        checkpoint_every=total,
+    )  # fmt: skip
+    env = TINY_ENV if kind == "trt" else EnvConfig(kind="cva", num_envs=2, cva_max_steps=30)
+    runs = {}
+    for collector in ("inline", "process"):
+        out = tmp_path / collector
+        summary = train(dataclasses.replace(td3, collector=collector), env, out, progress=False)
+        assert summary["step"] == total and summary["updates"] == (total - starts) * td3.updates_per_transition
+        runs[collector] = _run_record(out)
+    a, b = runs["inline"], runs["process"]
+    assert a["state"] == b["state"]
+    assert a["episodes"] == b["episodes"] and len(a["episodes"]) > 0
+    assert a["eval"] == b["eval"] and len(a["eval"]) == 2  # mid-run and final
+    for net in ("actor", "qf1"):
+        for key in a[net]:
+            np.testing.assert_array_equal(a[net][key], b[net][key], err_msg=f"{net}.{key}")
+    for key in a["replay"]:
+        np.testing.assert_array_equal(a["replay"][key], b["replay"][key], err_msg=f"replay.{key}")
+
+
+def test_a_collector_that_fails_stops_the_run_with_its_error(tmp_path):
+    """A collector process that raises (here: actions of the wrong shape from a broken environment
+    configuration is hard to make, so a request it does not know) is a WorkerError in the learner, and the
+    worker is gone afterwards."""
+    from policies.training.collect import CollectorSpec, ProcessCollector
+    from sitl.harness.parallel import WorkerError
+
+    spec = CollectorSpec(TINY_ENV, 1, (8,), 0.1, 0, 1, 10_000)
+    collector = ProcessCollector(spec)
+    try:
+        collector.submit(("no such request",))
+        with pytest.raises(WorkerError, match="unknown collector request"):
+            collector.take()
+    finally:
+        collector.close()
+
+
+def test_episodes_are_randomised_around_both_vehicles_with_wind_and_lossy_scans():
+    """Each episode draws its vehicle (time constant, dead time, acceleration limit), its wind and its
+    sensor loss within the configured ranges: both the simple model and the JSBSim vehicle's figures are
+    inside them, and some episodes have wind, gusts and scans with sectors missing, which the decision
+    core's sector memory sees as flight does."""
+    cfg = EnvConfig(kind="cva", num_envs=1, stage=2)
+    assert cfg.time_constant_s[0] < 0.15 and 0.475 < cfg.time_constant_s[1]  # simple 0.15 s, JSBSim 0.475 s
+    assert cfg.command_delay_steps[1] * 0.04 > 0.18  # JSBSim's dead time
+    assert cfg.accel_limit_mps2[0] < 2.0 < cfg.accel_limit_mps2[1] and cfg.wind_mps[1] >= 5.0
+    env = DualtrackVecEnv(cfg, seed=11)
+    taus, accels, winds, gusts, delays, losses = set(), set(), [], 0, set(), []
+    for _ in range(40):
+        env._reset_one(0)
+        ep = env._episodes[0]
+        taus.add(ep.model.time_constant_s)
+        accels.add(ep.model.limits.acc_hor_mps2)
+        winds.append(float(np.linalg.norm(ep.model._wind_ned)))
+        gusts += ep.model._turbulence
+        delays.add(len(ep.pending_cmds))
+        losses.append(ep.sector_loss)
+    assert len(taus) == 40 and len(accels) == 40 and len(delays) >= 5
+    assert all(cfg.time_constant_s[0] <= t <= cfg.time_constant_s[1] for t in taus)
+    assert 0 < sum(w > 0 for w in winds) < 40 and max(winds) <= 5.0 and 0 < gusts
+    assert 0 < sum(x > 0 for x in losses) < 40
+    # a lossy episode: its scans carry a Coverage with sectors missing, and what was lost holds no point
+    env = DualtrackVecEnv(dataclasses.replace(cfg, sector_loss_probability=1.0, sector_loss=(0.5, 0.5)), seed=2)
+    env.reset(seed=2)
+    for _ in range(3):
+        env.step(np.zeros((1, 3)))
+    cloud = env._episodes[0].cloud
+    assert cloud.coverage is not None and 20 < len(cloud.coverage.missing) < 52
+    from perception.cloud import sector_of
+
+    assert not np.isin(sector_of(cloud.points_sensor, cloud.coverage.sector_count), cloud.coverage.missing).any()
+
+
+def test_moving_obstacles_cross_the_line_and_3d_worlds_hold_a_structure_across_it():
+    """From stage 2 some worlds hold an obstacle that crosses the line to the goal at up to 0.5 m/s; in
+    cva stage 4 half the worlds hold a beam, a window, a bridge, a ceiling or a hoop across the line. In
+    every world the start and the goal are clear."""
+    from policies.reference import Reference as Ref
+
+    env = DualtrackVecEnv(EnvConfig(kind="cva", num_envs=1, stage=4, moving_probability=0.5), seed=5)
+    moving, kinds = 0, set()
+    for _ in range(60):
+        env._reset_one(0)
+        ep = env._episodes[0]
+        world = ep.world
+        assert np.all(world.clearance(np.stack([ep.reference.start, ep.goal_ned])) > 0.45)
+        for o in world.obstacles:
+            if o.moving:
+                moving += 1
+                speed = float(np.linalg.norm(o.velocity_ned))
+                assert 0.1 <= speed <= 0.5
+                # it crosses the line: its track passes within its radius of the line, square to it
+                flat = np.array([1.0, 1.0, 0.0])  # seen from above
+                line = Ref(np.stack([ep.reference.start * flat, ep.goal_ned * flat]), "polyline", 1.0)
+                track = (np.asarray(o.spec.center) + np.outer(np.linspace(0.0, 60.0, 1201), o.velocity_ned)) * flat
+                assert line.distance_to_window(track, 0.0, line.duration_s).min() < 0.05
+            kinds.add(o.spec.kind)
+    assert moving > 5 and {"box", "hoop", "cylinder"} <= kinds
+    assert env.placement_failures == 0

@@ -23,23 +23,31 @@ Curricula (the paper's "Simulation setup"):
   vehicle starts at a random point of a box around the line and must join and follow it (stage-1
   episodes stay mixed in, so the first skill is not forgotten).
 - cva stage 1: two 0.1 m cylinders, goal box x, y in [-1, 1] m; stage 2: two 0.25 m cylinders, [-2, 2] m;
-  stage 3: four 1.5 x 1 x 5 m cuboids, [-4, 4] m. Altitude 1..3 m, start (0, 0, -2). The goal is the target.
+  stage 3: four 1.5 x 1 x 5 m cuboids, [-4, 4] m; stage 4 (3D, issue 21): half the worlds hold one
+  structure across the line that is passed over, under or through (`_structure`: a beam, a window in a
+  wall, a low bridge, a ceiling over cuboids, a hoop), the others are stage-3 worlds. Altitude 1..3 m,
+  start (0, 0, -2). The goal is the target. From stage 2 on, some worlds hold an obstacle that crosses
+  the line (`_crossing_obstacle`).
 - single stage 1: a line from (0, 0, -2) to a goal of the cva stage-2 box with two 0.25 m cylinders near
-  it; stage 2: the cuboid world with a line to a stage-3 goal.
+  it; stage 2: the cuboid world with a line to a stage-3 goal; stage 3: the cva stage-4 worlds.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from flight.mission import Box, Cylinder
+from flight.cloud_wire import DEFAULT_SECTORS
+from flight.mission import Box, Cylinder, Hoop
+from perception.cloud import Cloud, Coverage, sector_of
 from perception.encoding import encode
 from perception.heuristic import HeuristicConfig, collision_heuristic
 from perception.level import LevelConfig, preprocess
+from perception.sectors import SectorMemory
 from policies.observations import (
     ACT_DIM,
     KINDS,
@@ -53,7 +61,7 @@ from policies.observations import (
 from policies.reference import Reference
 from sitl.dynamics_simple import SimpleQuadModel
 from sitl.lidar import LidarConfig, LidarSimulator
-from sitl.vehicle import Setpoint
+from sitl.vehicle import Limits, Setpoint
 from sitl.world import PlacedObstacle, World, obstacle_mesh
 
 START_NED = (0.0, 0.0, -2.0)  # the paper's p_start, 2 m altitude
@@ -93,6 +101,13 @@ class RewardConfig:
     step_penalty: subtracted from every step's reward in the progress form (0 by default). Progress sums
     to the distance covered whatever the speed, so only the discount rewards arriving soon, and without it
     the default policy crept towards the goal (docs/BENCHMARKS.md, "Training: the reward's forms").
+    alpha_dev, deviation_free_m: in the progress form, -alpha_dev * max(0, dev - deviation_free_m) every
+    step, dev the distance (m, clipped at error_clip_m) from the vehicle to the episode's reference, the
+    line from the start to the goal: the detour costs by its width and its length, so that the policy
+    itself keeps M_dev low (the deviation governor of policies/governor.py enforces it by hand on the
+    policies trained without). 0.3 m free: about the vehicle's collision distance, the width of a detour
+    no obstacle asks for. 2.0 a metre per step against the progress term's 8 per m/s. NOT yet measured
+    against 0 on the validation set.
     """
 
     alpha_1: float = 2.0
@@ -119,6 +134,8 @@ class RewardConfig:
     goal_bonus: float = 10.0
     beyond_goal_m: float | None = None
     step_penalty: float = 0.0
+    alpha_dev: float = 2.0
+    deviation_free_m: float = 0.3
 
     def __post_init__(self) -> None:
         if self.cva_form not in ("paper", "progress"):
@@ -136,11 +153,28 @@ class EnvConfig:
     down) of the box of random starts around a point of the line (trt stage 2). stage1_mix: share of
     stage-1 episodes in stage 2. extra_time_s: a trt episode lasts the line's duration plus this.
     time_constant_s: range of the model's velocity time constant tau; command_delay_steps: range
-    (inclusive) of the control periods a command waits before the model gets it. The ranges hold both
-    vehicles' responses to a velocity step (the JSBSim vehicle's lag and dead time, the simple model's
-    tau: docs/BENCHMARKS.md, "Vehicle models" and "The safety envelope on the PX4-like vehicle").
+    (inclusive) of the control periods a command waits before the model gets it; accel_limit_mps2: range
+    of its horizontal acceleration limit (MPC_ACC_HOR). The ranges hold both vehicles' responses with room
+    on each side: the JSBSim vehicle under PX4's cascade answers a horizontal step after 0.18 s of dead
+    time with a 0.475 s lag limited to 2.0 m/s^2, the simple model with tau 0.15 s and no dead time
+    (docs/BENCHMARKS.md, "The JSBSim vehicle's velocity response"): tau 0.08-0.7 s, 0-6 periods (0-0.24 s),
+    1.5-3.0 m/s^2.
+    wind_probability, wind_mps, turbulence_probability: the share of episodes with a steady horizontal
+    wind, its speed range (direction uniform), and the share of those with gusts on top (the simple
+    model's Gauss-Markov turbulence, 1 m/s per axis).
     velocity_noise_mps: std of the noise on the measured velocity. range_noise_m, dropout: ranges of the
-    LiDAR's noise and dropout per episode.
+    LiDAR's noise and dropout per episode. sector_loss_probability, sector_loss: the share of episodes
+    whose scans arrive with sectors missing, as a lossy cloud stream delivers them, and the range of the
+    probability that each of a scan's 72 sectors is missing in those (flight.cloud_wire.DEFAULT_SECTORS;
+    the policy sees what the flight's decision core makes of it: perception.sectors fills a missing
+    sector from memory for 0.5 s, and leaves it empty after that).
+    structure_share: in cva stage 4 and single stage 3, the share of episodes in a 3D world (a beam, a
+    window, a bridge, a ceiling or a hoop across the line: `_structure`); the others are stage-3 cuboid
+    worlds. heuristic_form: the collision heuristic of the reward's c(t) (perception.heuristic: "3d" or the
+    paper's "azimuth"), which must match the one the switch uses in flight.
+    moving_probability, moving_speed_mps: the share of cva/single episodes (from their second stage) with
+    one more obstacle that crosses the line to the goal, and its speed range (m/s); it crosses at a random
+    point of the middle of the line, timed to meet a vehicle flying at 0.5-1.5 m/s.
     cva_max_steps: the cva/single time limit in steps (the paper's 20 steps = 0.8 s cannot reach a goal
     4 m away at 1.5 m/s; 250 steps = 10 s can, with room to go around a cuboid). goal_radius_m: r_g.
     collision_m: training's collision distance (the paper's 0.35 m; flight counts 0.25 m); a vehicle
@@ -161,11 +195,21 @@ class EnvConfig:
     stage2_box_m: tuple[float, float, float] = (2.0, 2.0, 0.8)
     stage1_mix: float = 0.3
     extra_time_s: float = 3.0
-    time_constant_s: tuple[float, float] = (0.08, 0.6)
-    command_delay_steps: tuple[int, int] = (0, 4)
+    time_constant_s: tuple[float, float] = (0.08, 0.7)
+    command_delay_steps: tuple[int, int] = (0, 6)
+    accel_limit_mps2: tuple[float, float] = (1.5, 3.0)
+    wind_probability: float = 0.5
+    wind_mps: tuple[float, float] = (0.0, 5.0)
+    turbulence_probability: float = 0.5
     velocity_noise_mps: float = 0.02
-    range_noise_m: tuple[float, float] = (0.0, 0.02)
-    dropout: tuple[float, float] = (0.0, 0.1)
+    range_noise_m: tuple[float, float] = (0.0, 0.03)
+    dropout: tuple[float, float] = (0.0, 0.15)
+    sector_loss: tuple[float, float] = (0.0, 0.3)
+    sector_loss_probability: float = 0.3
+    moving_probability: float = 0.3
+    moving_speed_mps: tuple[float, float] = (0.1, 0.5)
+    structure_share: float = 0.5
+    heuristic_form: str = "3d"
     cva_max_steps: int = 250
     goal_radius_m: float = 0.2
     collision_m: float = 0.35
@@ -186,9 +230,14 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.stage for {self.kind} must be in 1..{n_stages(self.kind)}, got {self.stage}")
 
 
-def n_stages(kind: str) -> int:
-    """The number of curriculum stages of a kind: trt 2, cva 3, single 2."""
+def planar_stages(kind: str) -> int:
+    """The curriculum stages before the 3D one (all of trt's): the stages a planar expert can demonstrate."""
     return {"trt": 2, "cva": 3, "single": 2}[kind]
+
+
+def n_stages(kind: str) -> int:
+    """The number of curriculum stages of a kind: trt 2, cva 4, single 3."""
+    return {"trt": 2, "cva": 4, "single": 3}[kind]
 
 
 @dataclass(frozen=True)
@@ -239,6 +288,10 @@ class _Episode:
     joined_step: int | None = None
     goal_error_m: float | None = None  # |e_g| after the previous step (the progress reward)
     positions: list = field(default_factory=list)  # every step's position, for M_dev at the end
+    index: int = 0  # which vehicle of the env
+    scans: int = 0  # scans taken (the scan id of the latest)
+    sector_loss: float = 0.0  # the probability that each sector of a scan is missing (0: whole scans)
+    sectors: SectorMemory | None = None  # the decision core's memory of the scan's sectors
 
 
 class DualtrackVecEnv:
@@ -264,7 +317,7 @@ class DualtrackVecEnv:
             -np.ones((self.num_envs, ACT_DIM), np.float32), np.ones((self.num_envs, ACT_DIM), np.float32)
         )
         self.stage = config.stage
-        self._heuristic = HeuristicConfig()
+        self._heuristic = HeuristicConfig(form=config.heuristic_form)
         self._level = LevelConfig()
         self._seed(seed)
         self._episodes: list[_Episode | None] = [None] * self.num_envs
@@ -343,6 +396,12 @@ class DualtrackVecEnv:
         cfg = self.config
         tau = float(rng.uniform(*cfg.time_constant_s))
         model_seed = int(rng.integers(2**31))
+        accel_mps2 = float(rng.uniform(*cfg.accel_limit_mps2))
+        wind_ned = np.zeros(3)
+        if rng.random() < cfg.wind_probability:
+            heading = rng.uniform(-math.pi, math.pi)
+            wind_ned[:2] = rng.uniform(*cfg.wind_mps) * np.array([math.cos(heading), math.sin(heading)])
+        turbulence = bool(rng.random() < cfg.turbulence_probability) and bool(np.any(wind_ned))
         if cfg.vehicle == "jsbsim":
             if self._jsbsim_models[i] is None:
                 from sitl.dynamics_jsbsim import JsbsimQuadModel
@@ -350,7 +409,12 @@ class DualtrackVecEnv:
                 self._jsbsim_models[i] = JsbsimQuadModel()
             model = self._jsbsim_models[i]
         else:
-            model = SimpleQuadModel(time_constant_s=tau, max_substep_s=cfg.model_substep_s, seed=model_seed)
+            model = SimpleQuadModel(
+                limits=Limits(acc_hor_mps2=accel_mps2),
+                time_constant_s=tau,
+                max_substep_s=cfg.model_substep_s,
+                seed=model_seed,
+            )
         stage = self.stage
         if self.kind == "trt":
             if stage == 2 and rng.random() < cfg.stage1_mix:
@@ -362,14 +426,19 @@ class DualtrackVecEnv:
             reference, start, world = self._obstacle_task(rng, stage)
             goal = reference.goal
             max_steps = cfg.cva_max_steps
-        _spawn(model, start, cfg.spawn_tolerance_m)
+        _spawn(model, start, cfg.spawn_tolerance_m)  # in still air: the wind starts with the episode
+        model.set_wind(wind_ned, turbulence)
         lidar = None
+        sector_loss = 0.0
         if self.kind != "trt":
             lidar_config = LidarConfig(
                 range_noise_m=float(rng.uniform(*cfg.range_noise_m)), dropout=float(rng.uniform(*cfg.dropout))
             )
             lidar = LidarSimulator(world, lidar_config, seed=int(rng.integers(2**31)))
+            if rng.random() < cfg.sector_loss_probability:
+                sector_loss = float(rng.uniform(*cfg.sector_loss))
         ep = _Episode(
+            index=i,
             model=model,
             reference=reference,
             goal_ned=goal,
@@ -381,6 +450,8 @@ class DualtrackVecEnv:
             max_steps=max_steps,
             stage=stage,
             goal_error_m=float(np.linalg.norm(model.state.position_ned - goal)),
+            sector_loss=sector_loss,
+            sectors=SectorMemory(),
         )
         self._episodes[i] = ep
         obs, _ = self._observe(ep)
@@ -396,9 +467,14 @@ class DualtrackVecEnv:
         if self.kind == "trt":
             return trt_observation(ep.reference, ep.t_s, p, v, ep.cmd_ned, self.obs_config), None
         if ep.t_s >= ep.next_scan_s - 1e-9:  # the LiDAR's 10 Hz
-            ep.cloud = ep.lidar.scan(p, state.quaternion_wxyz, ep.t_s)
+            ep.scans += 1
+            ep.cloud = ep.lidar.scan(p, state.quaternion_wxyz, ep.t_s, scan_id=ep.scans)
+            if ep.sector_loss > 0.0:
+                ep.cloud = _lose_sectors(ep.cloud, ep.sector_loss, self._rngs[ep.index])
             ep.next_scan_s += ep.lidar.config.period_s
         level = preprocess(ep.cloud, state.quaternion_wxyz, v, ep.t_s, self._level)
+        # as the flight's decision core sees it: a missing sector from memory, or empty (perception.sectors)
+        level = dataclasses.replace(level, points=ep.sectors.fill(ep.cloud, level, p).points)
         enc = encode(level.points, self.obs_config.encoding)
         if self.kind == "cva":
             return cva_observation(enc, p, v, ep.cmd_ned, ep.goal_ned, self.obs_config), level
@@ -493,6 +569,9 @@ class DualtrackVecEnv:
             progress = (prev_eg_m - eg_m) / self.obs_config.period_s  # m/s, 1 m/s -> 1
             r = rw.alpha_5 * progress + rw.alpha_6 * min(l_m - rw.lm_safe_m, 0.0) + rw.alpha_7 * min(c, 0.0)
             r -= rw.step_penalty
+            if rw.alpha_dev:
+                dev_m = clip(float(ep.reference.distance_to_window(p, 0.0, ep.reference.duration_s)))
+                r -= rw.alpha_dev * max(0.0, dev_m - rw.deviation_free_m)
             if reached:
                 r += rw.goal_bonus * rw.alpha_8
         return r, collided or reached, collided, reached
@@ -569,16 +648,22 @@ class DualtrackVecEnv:
     def _obstacle_task(self, rng: np.random.Generator, stage: int) -> tuple[Reference, np.ndarray, World]:
         cfg = self.config
         start = np.array(START_NED)
-        world_stage = stage if self.kind == "cva" else stage + 1  # single: cylinders 0.25, then cuboids
-        half = {1: 1.0, 2: 2.0, 3: 4.0}[world_stage]
+        world_stage = stage if self.kind == "cva" else stage + 1  # single: cylinders 0.25, cuboids, 3D
+        if world_stage == 4 and rng.random() >= cfg.structure_share:
+            world_stage = 3  # stage 4 keeps cuboid worlds mixed in
+        half = {1: 1.0, 2: 2.0, 3: 4.0, 4: 4.0}[world_stage]
         margin = cfg.collision_m + 0.1
         last = None
         for _ in range(100):
             goal = np.array([rng.uniform(-half, half), rng.uniform(-half, half), -rng.uniform(*cfg.altitude_m)])
-            if np.linalg.norm(goal - start) < max(0.6, 0.4 * half):
+            if np.linalg.norm(goal - start) < max(0.6, 0.4 * half, 3.0 if world_stage == 4 else 0.0):
                 continue
-            specs = _obstacles(rng, world_stage, start, goal, half)
-            world = World([PlacedObstacle(i, s, obstacle_mesh(s), np.zeros(3)) for i, s in enumerate(specs)])
+            specs = (
+                _structure(rng, start, goal) if world_stage == 4 else _obstacles(rng, world_stage, start, goal, half)
+            )
+            if world_stage >= 2 and rng.random() < cfg.moving_probability:
+                specs.append(_crossing_obstacle(rng, start, goal, cfg.moving_speed_mps))
+            world = World([PlacedObstacle(i, s, obstacle_mesh(s), s.velocity_ned) for i, s in enumerate(specs)])
             clearance = world.clearance(np.stack([start, goal]))
             if np.all(clearance > margin):
                 return Reference(np.stack([start, goal]), "polyline", 1.0), start, world
@@ -618,6 +703,114 @@ def _obstacles(rng: np.random.Generator, world_stage: int, start: np.ndarray, go
             yaw = float(rng.uniform(-math.pi, math.pi))
             out.append(Box(kind="box", center=center, size=[1.5, 1.0, 5.0], yaw_rad=yaw))
     return out
+
+
+STRUCTURES = ("beam", "window", "bridge", "ceiling", "hoop")
+
+
+def _structure(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray) -> list:
+    """A world of curriculum stage 4 (3D): one structure across the start-goal line, square to it at a point
+    of its middle, that is passed over, under or through rather than round (heights and widths random):
+
+    - beam: a bar 8 m long across the line at about the line's altitude (+-0.3 m), 0.2-0.5 m thick and
+      high: over or under;
+    - window: a wall 8 m wide and 5 m high with a 1.0-1.6 m square-ish hole near the line: through;
+    - bridge: a deck 8 m across, 1-3 m deep along the line, from 0.3-0.6 m below the line's altitude up to
+      5 m: under (a low bridge, an overhang);
+    - ceiling: a slab 10 x 10 m, 0.5-1.0 m above the line's higher end, with two cuboids under it: round the cuboids,
+      and the ceiling, which blocks nothing the vehicle flies towards, is not in the way;
+    - hoop: a ring (radius 0.6-0.9 m) standing on the line: through, or round.
+    Boxes and the hoop face along the line (yaw); the heights are clipped so that every gap the vehicle
+    must use is at least 0.9 m."""
+    line = goal - start
+    heading = math.atan2(line[1], line[0])
+    u = rng.uniform(0.4, 0.6)
+    c = start + u * line
+    altitude = -float(c[2])  # metres above the ground at the crossing
+    kind = STRUCTURES[int(rng.integers(len(STRUCTURES)))]
+    across = np.array([-math.sin(heading), math.cos(heading), 0.0])
+
+    def box(centre_xy, z_low: float, z_high: float, length_along: float, width_across: float) -> Box:
+        """A box standing between heights z_low and z_high (metres above the ground)."""
+        return Box(
+            kind="box",
+            center=[float(centre_xy[0]), float(centre_xy[1]), -0.5 * (z_low + z_high)],
+            size=[float(length_along), float(width_across), float(z_high - z_low)],
+            yaw_rad=float(heading),
+        )
+
+    if kind == "beam":
+        thick, high = rng.uniform(0.2, 0.5, 2)
+        mid = max(altitude + rng.uniform(-0.3, 0.3), 0.9 + 0.5 * high)
+        return [box(c, mid - 0.5 * high, mid + 0.5 * high, thick, 8.0)]
+    if kind == "window":
+        w, h = rng.uniform(1.0, 1.6, 2)
+        offset = rng.uniform(-0.4, 0.4)
+        sill = max(0.45, altitude + rng.uniform(-0.3, 0.3) - 0.5 * h)
+        top = sill + h
+        thick = 0.2
+        left_w = 4.0 + offset - 0.5 * w  # from the wall's left end (-4 m across) to the hole's left edge
+        right_w = 4.0 - offset - 0.5 * w
+        parts = [
+            box(c + across * (-4.0 + 0.5 * left_w), 0.0, 5.0, thick, left_w),
+            box(c + across * (4.0 - 0.5 * right_w), 0.0, 5.0, thick, right_w),
+            box(c + across * offset, 0.0, sill, thick, w),
+            box(c + across * offset, top, 5.0, thick, w),
+        ]
+        return parts
+    if kind == "bridge":
+        depth = rng.uniform(1.0, 3.0)
+        bottom = max(0.9, altitude - rng.uniform(0.3, 0.6))
+        return [box(c, bottom, 5.0, depth, 8.0)]
+    if kind == "ceiling":
+        height = max(-float(start[2]), -float(goal[2])) + rng.uniform(0.5, 1.0)
+        out = [box(0.5 * (start + goal), height, height + 0.3, 10.0, 10.0)]
+        for _ in range(2):
+            p = start + rng.uniform(0.35, 0.65) * line + across * rng.uniform(-0.5, 0.5)
+            out.append(Box(kind="box", center=[float(p[0]), float(p[1]), -0.5 * height], size=[1.5, 1.0, height],
+                           yaw_rad=float(rng.uniform(-math.pi, math.pi))))  # fmt: skip
+        return out
+    radius = rng.uniform(0.6, 0.9)
+    centre = c + across * rng.uniform(-0.3, 0.3)
+    centre[2] = -max(altitude + rng.uniform(-0.2, 0.2), radius + 0.2)
+    return [Hoop(kind="hoop", center=[float(v) for v in centre], radius_m=float(radius), tube_m=0.08,
+                 yaw_rad=float(heading))]  # fmt: skip
+
+
+def _crossing_obstacle(
+    rng: np.random.Generator, start: np.ndarray, goal: np.ndarray, speed_mps: tuple[float, float]
+) -> Cylinder:
+    """A 5 m tall cylinder (radius 0.2-0.4 m) that crosses the start-goal line square to it, at a point of
+    its middle (35-65 % of the way), at speed_mps, timed to be there when a vehicle flying 0.5-1.5 m/s
+    along the line would be (within +-1 s); from either side."""
+    line = goal - start
+    length_m = float(np.linalg.norm(line[:2]))
+    across = np.array([-line[1], line[0], 0.0]) / max(length_m, 1e-9)
+    across *= 1.0 if rng.random() < 0.5 else -1.0
+    u = rng.uniform(0.35, 0.65)
+    crossing = start + u * line
+    meet_s = max(0.0, u * float(np.linalg.norm(line)) / rng.uniform(0.5, 1.5) + rng.uniform(-1.0, 1.0))
+    speed = rng.uniform(*speed_mps)
+    centre = crossing - across * speed * meet_s
+    return Cylinder(
+        kind="cylinder",
+        center=[float(centre[0]), float(centre[1]), -2.5],
+        radius_m=float(rng.uniform(0.2, 0.4)),
+        height_m=5.0,
+        velocity_mps=[float(v) for v in across * speed],
+    )
+
+
+def _lose_sectors(cloud: Cloud, probability: float, rng: np.random.Generator) -> Cloud:
+    """The scan as a lossy cloud stream delivers it: each of its DEFAULT_SECTORS azimuth sectors missing
+    with `probability`, their points gone and the Coverage saying so (flight.cloud_wire, perception.sectors)."""
+    missing = np.flatnonzero(rng.random(DEFAULT_SECTORS) < probability)
+    if missing.size == 0:
+        return dataclasses.replace(cloud, coverage=Coverage(DEFAULT_SECTORS))
+    keep = ~np.isin(sector_of(cloud.points_sensor, DEFAULT_SECTORS), missing)
+    return dataclasses.replace(
+        cloud, points_sensor=cloud.points_sensor[keep], coverage=Coverage(DEFAULT_SECTORS, tuple(missing.tolist()))
+    )
 
 
 def _spawn(model, start_ned: np.ndarray, tolerance_m: float) -> None:
@@ -666,4 +859,13 @@ def evaluate(act_fn, config: EnvConfig, episodes: int, seed: int, stage: int | N
     return summary, done
 
 
-__all__ = ["BoxSpace", "DualtrackVecEnv", "EnvConfig", "RewardConfig", "evaluate", "n_stages", "clip_norm"]
+__all__ = [
+    "BoxSpace",
+    "DualtrackVecEnv",
+    "EnvConfig",
+    "RewardConfig",
+    "evaluate",
+    "n_stages",
+    "planar_stages",
+    "clip_norm",
+]

@@ -31,10 +31,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn as nn
 import torch.nn.functional as F
 
-from policies.training.envs import DualtrackVecEnv, EnvConfig, evaluate, n_stages
+from policies.training.collect import Batch, CollectorSpec, actor_weights, make_collector
+from policies.training.envs import DualtrackVecEnv, EnvConfig, n_stages, planar_stages
+from policies.training.networks import Actor, QNetwork
 
 
 @dataclass(frozen=True)
@@ -73,42 +74,11 @@ class TD3Config:
     # transition instead of uniform random actions. learning_starts still holds the first update back
     # until the buffer has that many transitions. None: networks from scratch.
     init_from: str | None = None
-
-
-# ---- networks --------------------------------------------------------------------------------------------
-
-
-def mlp(sizes: list[int], out_act: nn.Module | None = None) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i in range(len(sizes) - 1):
-        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
-        if i < len(sizes) - 2:
-            layers.append(nn.ReLU())
-    if out_act is not None:
-        layers.append(out_act)
-    return nn.Sequential(*layers)
-
-
-class Actor(nn.Module):
-    """obs (B, obs_dim) float32 -> action (B, act_dim) in [-1, 1] (tanh)."""
-
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
-        super().__init__()
-        self.net = mlp([obs_dim, *hidden, act_dim], nn.Tanh())
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(obs)
-
-
-class QNetwork(nn.Module):
-    """(obs (B, obs_dim), action (B, act_dim)) -> Q (B, 1)."""
-
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
-        super().__init__()
-        self.net = mlp([obs_dim + act_dim, *hidden, 1])
-
-    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([obs, act], dim=1))
+    # Where the vehicles are stepped (policies/training/collect.py): "process", a worker process beside the
+    # learner (the two cores at once), or "inline", the learner's own process (the same run, bit for bit,
+    # one after the other). round_steps: steps of every vehicle between two hand-overs of the actor's weights.
+    collector: str = "process"
+    round_steps: int = 50
 
 
 # ---- replay buffer ---------------------------------------------------------------------------------------
@@ -140,6 +110,19 @@ class ReplayBuffer:
             )
             self.ptr = (self.ptr + 1) % self.capacity
             self.size = min(self.size + 1, self.capacity)
+
+    def add_batch(self, batch: Batch) -> None:
+        """Add a collector's Batch (policies.training.collect), in its order."""
+        n = len(batch)
+        if n == 0:
+            return
+        if n > self.capacity:
+            raise ValueError(f"a batch of {n} transitions is larger than the buffer ({self.capacity})")
+        idx = (self.ptr + np.arange(n)) % self.capacity
+        self.obs[idx], self.act[idx], self.rew[idx] = batch.obs, batch.act, batch.rew
+        self.next_obs[idx], self.done[idx] = batch.next_obs, batch.done
+        self.ptr = (self.ptr + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
 
     def sample(self, rng: np.random.Generator, batch_size: int) -> tuple[torch.Tensor, ...]:
         idx = rng.integers(0, self.size, batch_size)
@@ -208,11 +191,15 @@ def train(
         _resume(ckpt_path, env_cfg, nets, rb, state, rng)
     (out / "config.json").write_text(json.dumps(meta, indent=2))
 
-    run = _Run(cfg, env_cfg, out, nets, rb, rng, state, meta, act_dim, progress, on_checkpoint)
     if cfg.demo_transitions > 0 and state["step"] == 0:
-        _fill_with_demonstrations(cfg, env_cfg, rb, run.episodes_csv)
-    while state["step"] < cfg.total_timesteps:
-        run.transition()
+        _fill_with_demonstrations(cfg, env_cfg, rb, _CsvLog(out / "episodes.csv"))
+    run = _Run(cfg, env_cfg, out, nets, rb, rng, state, meta, act_dim, progress, on_checkpoint)
+    try:
+        while state["step"] < cfg.total_timesteps:
+            run.round()
+    except BaseException:
+        run.close()
+        raise
     return run.finish()
 
 
@@ -297,24 +284,36 @@ def _save_checkpoint(
 
 
 class _Run:
-    """The training loop of one `train` call: the environments, the logs and the counters between
-    transitions. Each `transition` steps every vehicle once, then learns, logs, evaluates and checkpoints
-    when due."""
+    """The training loop of one `train` call in lockstep rounds (policies/training/collect.py): each
+    `round` hands the actor's weights to the collector, makes the updates owed while it steps the vehicles,
+    then stores its transitions and logs, evaluates and checkpoints when due."""
 
     def __init__(self, cfg, env_cfg, out, nets, rb, rng, state, meta, act_dim, progress, on_checkpoint=None):
         self.cfg, self.env_cfg, self.out, self.nets, self.rb, self.rng = cfg, env_cfg, out, nets, rb, rng
         self.state, self.meta, self.act_dim = state, meta, act_dim
         self.on_checkpoint = on_checkpoint
-        self.env = DualtrackVecEnv(env_cfg, seed=cfg.seed)
-        self.env.set_stage(stage_at(state["step"], cfg.stage_starts, env_cfg.kind))
-        self.obs, _ = self.env.reset(seed=cfg.seed + 7919 * state["step"])
+        spec = CollectorSpec(
+            env=env_cfg,
+            seed=cfg.seed,
+            hidden_sizes=tuple(cfg.hidden_sizes),
+            exploration_noise=cfg.exploration_noise,
+            random_until=cfg.learning_starts if cfg.init_from is None else 0,
+            eval_episodes=cfg.eval_episodes,
+            eval_seed=cfg.eval_seed,
+        )
+        self.collector = make_collector(cfg.collector, spec)
+        self.stage = stage_at(state["step"], cfg.stage_starts, env_cfg.kind)
+        self.collector.submit(("reset", state["step"], self.stage))
+        self.collector.take()
         self.episodes_csv = _CsvLog(out / "episodes.csv")
         self.eval_csv = _CsvLog(out / "eval.csv")
-        self.update_debt = 0.0
+        state.setdefault("update_debt", 0.0)
+        state.setdefault("learner_wait_s", 0.0)
         self.t0 = time.perf_counter() - state["wall_s"]
         self.next_ckpt = (state["step"] // cfg.checkpoint_every + 1) * cfg.checkpoint_every
         self.next_eval = (state["step"] // cfg.eval_every + 1) * cfg.eval_every
         self.next_log = (state["step"] // cfg.log_every + 1) * cfg.log_every
+        self.eval_due = False
         self.recent_returns: list[float] = []
         self.recent_errors: list[float] = []
         self.losses = {"qf_loss": float("nan"), "actor_loss": float("nan")}
@@ -324,89 +323,107 @@ class _Run:
         with torch.no_grad():
             return self.nets.actor(torch.from_numpy(np.asarray(obs, np.float32))).numpy()
 
-    def transition(self) -> None:
-        """One step of every vehicle, then the updates, the log line, the evaluation and the checkpoint due."""
+    def round(self) -> None:
+        """One round: the collector steps every vehicle round_steps times (fewer at the end) with the actor
+        as it is now, while the learner makes its updates; then store, log, evaluate, checkpoint."""
         cfg, state = self.cfg, self.state
         stage = stage_at(state["step"], cfg.stage_starts, self.env_cfg.kind)
-        if stage != self.env.stage:
-            self.env.set_stage(stage)
+        if stage != self.stage:
+            self.stage = stage
             print(f"step {state['step']}: curriculum stage {stage}", flush=True)
-        self._collect()
+        evaluation = self._submit_evaluation() if self.eval_due else None
+        n = self.env_cfg.num_envs
+        n_steps = min(cfg.round_steps, -(-(cfg.total_timesteps - state["step"]) // n))
+        self.collector.submit(("collect", actor_weights(self.nets.actor), state["step"], n_steps, stage))
         self._learn()
+        waited = time.perf_counter()
+        if evaluation is not None:
+            self._record_evaluation(evaluation, self.collector.take())
+        self._store(self.collector.take())
+        state["learner_wait_s"] += time.perf_counter() - waited
         state["wall_s"] = time.perf_counter() - self.t0
         self.bar.update(state["step"])
         if state["step"] >= self.next_log:
-            self.next_log += cfg.log_every
+            self.next_log = (state["step"] // cfg.log_every + 1) * cfg.log_every
             self._print_progress(stage)
         if state["step"] >= self.next_eval:
-            self.next_eval += cfg.eval_every
-            self._evaluate(stage)
+            self.next_eval = (state["step"] // cfg.eval_every + 1) * cfg.eval_every
+            self.eval_due = True  # with the next round's collection (or at the end)
         if state["step"] >= self.next_ckpt or state["step"] >= cfg.total_timesteps:
-            self.next_ckpt += cfg.checkpoint_every
+            self.next_ckpt = (state["step"] // cfg.checkpoint_every + 1) * cfg.checkpoint_every
             self._checkpoint()
 
     def finish(self) -> dict:
-        """The final actor's held-out evaluation (unless the last step had one), the last checkpoint,
-        progress.json and curves; the final progress summary."""
-        self.bar.close()
-        last = self.state.get("last_eval")
-        if last is None or last["step"] != self.state["step"]:
-            self._evaluate(stage_at(self.state["step"], self.cfg.stage_starts, self.env_cfg.kind))
-        self._checkpoint()
+        """The updates the last round earned, the final actor's held-out evaluation (unless one was made at
+        the last step), the last checkpoint, progress.json and curves; the final progress summary."""
+        try:
+            self.bar.close()
+            self._learn()  # what the last round's transitions earned
+            last = self.state.get("last_eval")
+            if last is None or last["step"] != self.state["step"]:
+                self._record_evaluation(self._submit_evaluation(), self.collector.take())
+            self._checkpoint()
+        finally:
+            self.close()
         return json.loads((self.out / "progress.json").read_text())
 
-    def _collect(self) -> None:
-        """Act (uniform random at first, then the actor plus Gaussian exploration noise), step, store."""
-        cfg, state, env = self.cfg, self.state, self.env
-        if state["step"] < cfg.learning_starts and cfg.init_from is None:
-            actions = self.rng.uniform(-1.0, 1.0, (env.num_envs, self.act_dim)).astype(np.float32)
-        else:
-            actions = self.act_deterministic(self.obs)
-            actions = np.clip(actions + self.rng.normal(0.0, cfg.exploration_noise, actions.shape), -1.0, 1.0)
-        next_obs, rewards, terminated, truncated, info = env.step(actions)
-        # the real next observation of a finished episode is final_obs, and only termination cuts the bootstrap
-        self.rb.add(self.obs, actions, rewards, info["final_obs"], terminated.astype(np.float32))
-        self.obs = next_obs
-        state["step"] += env.num_envs
-        for ep in info["episodes"]:
+    def close(self) -> None:
+        self.collector.close()
+
+    def _submit_evaluation(self) -> dict:
+        """Ask the collector for a held-out evaluation of the actor now; what `_record_evaluation` needs."""
+        self.eval_due = False
+        weights = actor_weights(self.nets.actor)
+        self.collector.submit(("evaluate", weights, self.stage))
+        return {"step": self.state["step"], "stage": self.stage, "weights": weights, "wall_s": self.state["wall_s"]}
+
+    def _store(self, batch: Batch) -> None:
+        """The round's transitions into the replay buffer, its episodes into the log; the updates they earn."""
+        cfg, state = self.cfg, self.state
+        self.rb.add_batch(batch)
+        start = state["step"]
+        state["step"] += len(batch)
+        # every transition from learning_starts on earns updates_per_transition updates (made next round)
+        earning = max(0, state["step"] - max(start, cfg.learning_starts))
+        state["update_debt"] += earning * cfg.updates_per_transition
+        wall_s = round(time.perf_counter() - self.t0, 2)
+        for ep in batch.episodes:
             state["episodes"] += 1
             self.recent_returns.append(ep["return"])
             self.recent_errors.append(ep["mean_error_m"])
-            self.episodes_csv.write({"step": state["step"], "wall_s": round(time.perf_counter() - self.t0, 2), **ep})
+            self.episodes_csv.write({**ep, "wall_s": wall_s})
 
     def _learn(self) -> None:
-        """updates_per_transition gradient steps per transition collected, once learning has started."""
-        cfg = self.cfg
-        if self.state["step"] < cfg.learning_starts:
-            return
-        self.update_debt += self.env.num_envs * cfg.updates_per_transition
-        while self.update_debt >= 1.0:
-            self.update_debt -= 1.0
-            self.losses.update(_update(cfg, self.rb, self.rng, self.nets, self.state))
+        """The updates owed (a whole number of them; the fraction carries over)."""
+        state = self.state
+        while state["update_debt"] >= 1.0:
+            state["update_debt"] -= 1.0
+            self.losses.update(_update(self.cfg, self.rb, self.rng, self.nets, state))
 
     def _print_progress(self, stage: int) -> None:
         state, returns, errors = self.state, self.recent_returns, self.recent_errors
-        sps = state["step"] / max(state["wall_s"], 1e-9)
+        wall = max(state["wall_s"], 1e-9)
         print(
             f"step {state['step']} stage {stage} episodes {state['episodes']} "
             f"return(last 20) {np.mean(returns[-20:]) if returns else float('nan'):.2f} "
             f"|e|(last 20) {np.mean(errors[-20:]) if errors else float('nan'):.3f} m "
             f"qf_loss {self.losses['qf_loss']:.4f} actor_loss {self.losses['actor_loss']:.4f} "
-            f"{sps:.0f} transitions/s, {state['updates'] / max(state['wall_s'], 1e-9):.0f} updates/s",
+            f"{state['step'] / wall:.0f} transitions/s, {state['updates'] / wall:.0f} updates/s, "
+            f"learner waited {state['learner_wait_s'] / wall:.0%}",
             flush=True,
         )
 
-    def _evaluate(self, stage: int) -> None:
-        """A held-out evaluation in the current stage; best.pt when it is the best of the last stage."""
-        cfg, state = self.cfg, self.state
-        eval_cfg = dataclasses.replace(self.env_cfg, stage=stage)
-        summary, _ = evaluate(self.act_deterministic, eval_cfg, cfg.eval_episodes, cfg.eval_seed, stage)
-        self.eval_csv.write({"step": state["step"], "wall_s": round(state["wall_s"], 1), "stage": stage, **summary})
-        print(f"eval step {state['step']} stage {stage}: {json.dumps(summary)}", flush=True)
-        state["last_eval"] = {"step": state["step"], "stage": stage, **summary}
+    def _record_evaluation(self, request: dict, summary: dict) -> None:
+        """A held-out evaluation's summary, logged; best.pt when it is the best of the last stage."""
+        state, step, stage = self.state, request["step"], request["stage"]
+        self.eval_csv.write({"step": step, "wall_s": round(request["wall_s"], 1), "stage": stage, **summary})
+        print(f"eval step {step} stage {stage}: {json.dumps(summary)}", flush=True)
+        state["last_eval"] = {"step": step, "stage": stage, **summary}
         if stage == n_stages(self.env_cfg.kind) and _better(summary, state["best_eval"]):
-            state["best_eval"] = {"step": state["step"], **summary}
-            _save_best(self.out / "best.pt", self.meta, self.nets.actor, state)
+            state["best_eval"] = {"step": step, **summary}
+            actor = Actor(self.nets.actor.net[0].in_features, self.act_dim, tuple(self.cfg.hidden_sizes))
+            actor.load_state_dict(request["weights"])
+            _save_best(self.out / "best.pt", self.meta, actor, state)
 
     def _checkpoint(self) -> None:
         """checkpoint.pt, progress.json and curves.png."""
@@ -454,12 +471,12 @@ def _update(cfg: TD3Config, rb: ReplayBuffer, rng, nets: _Networks, state: dict)
 
 
 def _fill_with_demonstrations(cfg: TD3Config, env_cfg: EnvConfig, rb: ReplayBuffer, log: _CsvLog) -> None:
-    """cfg.demo_transitions transitions of the apf expert, an equal share from each curriculum stage,
+    """cfg.demo_transitions transitions of the apf expert, an equal share from each planar curriculum stage,
     into the replay buffer (their episodes are logged with stage "demo-S"); they do not count as
     training steps."""
     from policies.baselines import PotentialFieldAgent
 
-    stages = n_stages(env_cfg.kind)
+    stages = planar_stages(env_cfg.kind)  # the expert steers in the plane: no demonstrations of 3D worlds
     per_stage = cfg.demo_transitions // stages
     for stage in range(1, stages + 1):
         env = DualtrackVecEnv(dataclasses.replace(env_cfg, stage=stage), seed=cfg.seed + 104_729 * stage)

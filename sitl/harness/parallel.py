@@ -230,10 +230,19 @@ class ProcessPool:
 
     def map_unordered(self, items: Iterable[Any]) -> Iterator[tuple[int, Any]]:
         """(index, result) of each item as it finishes. WorkerError when an item raised or a worker died."""
+        yield from self.results(self.submit(items))
+
+    def submit(self, items: Iterable[Any]) -> int:
+        """Queue items (indexed from 0 in this call) without waiting; the count queued, for `results`. With
+        one worker, items run, and their results come back, in the order submitted."""
         pending = 0
         for index, item in enumerate(items):
             self._tasks.put((index, item))
             pending += 1
+        return pending
+
+    def results(self, pending: int) -> Iterator[tuple[int, Any]]:
+        """(index, result) of the next `pending` items to finish (see `submit`); WorkerError as map_unordered."""
         while pending:
             try:
                 kind, index, value = self._results.get(timeout=POLL_S)
