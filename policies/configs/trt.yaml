@@ -3,18 +3,20 @@
 # policies.training.envs.EnvConfig (env:). Units: metres, seconds, m/s.
 td3:
   seed: 1
-  total_timesteps: 2000000
+  total_timesteps: 3100000       # about 10,000 episodes of about 309 steps (the paper's 10,000)
   gamma: 0.98
   batch_size: 256
-  learning_starts: 5000
-  updates_per_transition: 0.5    # one gradient step per 2 transitions: a single core is the budget
+  learning_starts: 10000
+  updates_per_transition: 0.25   # the learner's core sets the pace (docs/BENCHMARKS.md, "Training throughput")
   exploration_noise: 0.1
-  hidden_sizes: [128, 128]       # twice the updates/s of 256 x 256 (docs/BENCHMARKS.md, "Training throughput")
+  hidden_sizes: [128, 128]
   torch_threads: 1
-  checkpoint_every: 20000
-  eval_every: 20000
-  eval_episodes: 12
-  stage_starts: [250000]         # stage 2 (random starts, join and follow) from 250k transitions
+  collector: process             # the vehicles on the other core, in lockstep (policies/training/collect.py)
+  round_steps: 50
+  checkpoint_every: 50000
+  eval_every: 100000
+  eval_episodes: 24
+  stage_starts: [600000]         # stage 2 (random starts, join and follow) from 600k transitions
 env:
   num_envs: 4
   stage: 1
@@ -23,8 +25,13 @@ env:
   stage2_box_m: [2.0, 2.0, 0.8]
   stage1_mix: 0.3
   extra_time_s: 3.0
-  time_constant_s: [0.08, 0.6]    # holds the JSBSim vehicle's ~0.5 s lag (see EnvConfig)
-  command_delay_steps: [0, 4]      # 0 to 0.16 s dead time; JSBSim's is about 0.14 s
+  # around both vehicles, wider than either (EnvConfig; docs/BENCHMARKS.md, "The JSBSim vehicle's velocity response")
+  time_constant_s: [0.08, 0.7]
+  command_delay_steps: [0, 6]
+  accel_limit_mps2: [1.5, 3.0]
+  wind_probability: 0.5
+  wind_mps: [0.0, 5.0]
+  turbulence_probability: 0.5
   velocity_noise_mps: 0.02
   reward:
     following_eps_m2: 0.04

@@ -116,7 +116,9 @@ def export_checkpoint(checkpoint: str | Path, path: str | Path) -> Path:
 
     actor, meta = load_actor(checkpoint)
     config = _obs_config_from_meta(meta)
-    return export_actor(actor, path, meta["kind"], config, {"td3": meta["td3"], "env": meta["env"]})
+    return export_actor(
+        actor, path, meta["kind"], config, {"td3": meta["td3"], "env": meta["env"], "code": meta.get("code", [])}
+    )
 
 
 def main(argv: list[str] | None = None) -> int:

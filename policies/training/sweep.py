@@ -35,6 +35,7 @@ import dataclasses
 import itertools
 import json
 import math
+import multiprocessing
 import sys
 import tempfile
 import time
@@ -165,7 +166,8 @@ def plan(
 
 def _check_same_run(folder: Path, td3, env) -> None:
     """A run resumed is the run planned: its config.json (written when it started) holds the same
-    configuration but for the length (td3.total_timesteps, which --steps may extend). SweepError otherwise:
+    configuration but for the length (td3.total_timesteps, which --steps may extend) and td3.collector (which
+    gives the same run in or beside the learner's process). SweepError otherwise:
     a grid or configuration edited since would continue another run's checkpoint under this run's name."""
     from policies.training.td3 import config_to_dict
 
@@ -176,8 +178,9 @@ def _check_same_run(folder: Path, td3, env) -> None:
     planned = {"td3": config_to_dict(td3), "env": config_to_dict(env)}
     for section in ("td3", "env"):
         have, want = dict(saved.get(section) or {}), dict(planned[section])
-        have.pop("total_timesteps", None)
-        want.pop("total_timesteps", None)
+        for key in ("total_timesteps", "collector"):  # the length, and where the vehicles step (the same run)
+            have.pop(key, None)
+            want.pop(key, None)
         if have != want:
             keys = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
             raise SweepError(
@@ -217,8 +220,13 @@ class TrainWorker:
 
         out.mkdir(parents=True, exist_ok=True)
         start = time.perf_counter()
+        td3 = item.td3
+        if multiprocessing.current_process().daemon:
+            # a pool's worker may not start processes: the run's vehicles step in it (the same run, bit for
+            # bit; the sweep has the cores busy with its other runs)
+            td3 = dataclasses.replace(td3, collector="inline")
         with (out / LOG_FILE).open("a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
-            summary = train(item.td3, item.env, out, resume=item.resume, progress=False, on_checkpoint=send)
+            summary = train(td3, item.env, out, resume=item.resume, progress=False, on_checkpoint=send)
         return run_row(item, summary, time.perf_counter() - start)
 
 

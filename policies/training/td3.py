@@ -35,6 +35,7 @@ import torch.nn.functional as F
 
 from policies.training.collect import Batch, CollectorSpec, actor_weights, make_collector
 from policies.training.envs import DualtrackVecEnv, EnvConfig, n_stages, planar_stages
+from policies.training.export import git_commit
 from policies.training.networks import Actor, QNetwork
 
 
@@ -180,7 +181,7 @@ def train(
     nets = _Networks.build(cfg, obs_dim, act_dim)
     rb = ReplayBuffer(cfg.buffer_size, obs_dim, act_dim)
 
-    meta = {"td3": config_to_dict(cfg), "env": config_to_dict(env_cfg), "kind": env_cfg.kind}
+    meta = {"td3": config_to_dict(cfg), "env": config_to_dict(env_cfg), "kind": env_cfg.kind, "code": []}
     state = {"step": 0, "updates": 0, "episodes": 0, "wall_s": 0.0, "best_eval": None}
     ckpt_path = out / "checkpoint.pt"
     if cfg.init_from is not None and not resume:
@@ -188,7 +189,12 @@ def train(
         nets.load(ck, _NETWORK_KEYS)
         print(f"networks from {cfg.init_from}; replay buffer, optimisers and counters fresh", flush=True)
     if resume:
-        _resume(ckpt_path, env_cfg, nets, rb, state, rng)
+        meta["code"] = _resume(ckpt_path, env_cfg, nets, rb, state, rng)
+    # The code that trained it: the commit, and whether the tree had changes, at the start and at each resume.
+    commit, dirty = git_commit()
+    meta["code"].append({"step": state["step"], "git_commit": commit, "git_dirty": dirty})
+    if dirty:
+        print("warning: the working tree has uncommitted changes; the model will not be reproducible", flush=True)
     (out / "config.json").write_text(json.dumps(meta, indent=2))
 
     if cfg.demo_transitions > 0 and state["step"] == 0:
@@ -246,8 +252,9 @@ class _Networks:
         return {key: getattr(self, key).state_dict() for key in _CHECKPOINT_KEYS}
 
 
-def _resume(ckpt_path: Path, env_cfg: EnvConfig, nets: _Networks, rb: ReplayBuffer, state: dict, rng) -> None:
-    """Continue the run of ckpt_path: its networks, optimisers, replay buffer, counters and RNGs."""
+def _resume(ckpt_path: Path, env_cfg: EnvConfig, nets: _Networks, rb: ReplayBuffer, state: dict, rng) -> list:
+    """Continue the run of ckpt_path: its networks, optimisers, replay buffer, counters and RNGs; returns
+    the checkpoint's record of the code that trained it (meta["code"])."""
     if not ckpt_path.exists():
         raise FileNotFoundError(f"--resume: no checkpoint at {ckpt_path}")
     ck = torch.load(ckpt_path, weights_only=False)
@@ -261,6 +268,7 @@ def _resume(ckpt_path: Path, env_cfg: EnvConfig, nets: _Networks, rb: ReplayBuff
     random.setstate(ck["rng"]["python"])
     torch.set_rng_state(ck["rng"]["torch"])
     print(f"resumed from {ckpt_path} at step {state['step']}", flush=True)
+    return list(ck["meta"].get("code", []))
 
 
 def _save_checkpoint(
