@@ -309,6 +309,14 @@ def learned_only(config: BrainConfig) -> BrainConfig:
     return dataclasses.replace(without_governor(config), guard=None)
 
 
+def with_heuristic_form(config: BrainConfig, form: str) -> BrainConfig:
+    """`config` with the switch's collision heuristic in `form`: "azimuth" (Algorithm 1's planar form) or
+    "3d" (cones on the sphere: a beam, a ceiling or a window is judged by the velocity's 3D direction;
+    perception.heuristic). The cone's radius and every other parameter stay. `--heuristic` of the bench
+    and of `python -m sitl.harness.evaluate_worlds`."""
+    return dataclasses.replace(config, heuristic=dataclasses.replace(config.heuristic, form=form))
+
+
 def is_learned_only(config: BrainConfig) -> bool:
     """Whether `config` lets no hand-written layer change a policy's command (see learned_only)."""
     return config.guard is None and config.governor is None

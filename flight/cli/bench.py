@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from flight.exit_codes import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
-from policies.brain import BrainConfig, learned_only, without_governor
+from policies.brain import BrainConfig, learned_only, with_heuristic_form, without_governor
 from policies.runtime import PolicyLoadError
 from sitl.harness.bench import (
     AgentMaker,
@@ -54,6 +54,8 @@ def bench_command(args: argparse.Namespace) -> int:
         base = None if getattr(args, "governor", True) else without_governor(BrainConfig())
         if getattr(args, "learned_only", False):
             base = learned_only(BrainConfig())
+        if getattr(args, "heuristic", None) is not None:
+            base = with_heuristic_form(base or BrainConfig(), args.heuristic)
         maker = AgentMaker(agents, args.models, missions[0].mission, base)
     except BenchInputError as exc:
         print(f"dualtrack bench: error: {exc}", file=sys.stderr)

@@ -271,6 +271,12 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         "changes a policy's command; policies.brain.learned_only). Baselines fly as they are",
     )
     bench.add_argument(
+        "--heuristic",
+        choices=("azimuth", "3d"),  # perception.heuristic.FORMS (not imported: the command line starts light)
+        help="the switch's collision heuristic: azimuth (the paper's Algorithm 1, planar) or 3d (the velocity's "
+        "direction in 3D: beams, ceilings, windows; perception.heuristic). Default: the decision core's",
+    )
+    bench.add_argument(
         "--jobs",
         type=int,
         metavar="N",

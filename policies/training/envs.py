@@ -108,6 +108,11 @@ class RewardConfig:
     policies trained without). 0.3 m free: about the vehicle's collision distance, the width of a detour
     no obstacle asks for. 2.0 a metre per step against the progress term's 8 per m/s. NOT yet measured
     against 0 on the validation set.
+    single_form: the single agent's reward. "paper" is r_3 as printed (+a14 l_m rewards clearance however
+    large). "dual" gives it the dual agent's machinery (the fair baseline of issue 20): pi_trt's r_1 terms
+    with their weights (a11..a13, +a15 following), plus pi_cva's obstacle terms in the progress form,
+    a6 min(l_m - lm_safe_m, 0) + a7 min(c, 0) with c(t) from EnvConfig.heuristic_form, and -a16 on a
+    collision.
     """
 
     alpha_1: float = 2.0
@@ -136,8 +141,11 @@ class RewardConfig:
     step_penalty: float = 0.0
     alpha_dev: float = 2.0
     deviation_free_m: float = 0.3
+    single_form: str = "paper"
 
     def __post_init__(self) -> None:
+        if self.single_form not in ("paper", "dual"):
+            raise ValueError(f"RewardConfig.single_form must be 'paper' or 'dual', got {self.single_form!r}")
         if self.cva_form not in ("paper", "progress"):
             raise ValueError(f"RewardConfig.cva_form must be 'paper' or 'progress', got {self.cva_form!r}")
 
@@ -504,7 +512,7 @@ class DualtrackVecEnv:
         elif self.kind == "cva":
             r, terminated, collided, reached = self._cva_reward(ep, p, eg_m, level)
         else:
-            r, terminated, collided, reached = self._single_reward(ep, p, e_m, eg_m, following)
+            r, terminated, collided, reached = self._single_reward(ep, p, e_m, eg_m, following, level)
         r *= rw.scale
         ep.ret += r
         ep.sum_error_m += e_m
@@ -577,7 +585,7 @@ class DualtrackVecEnv:
         return r, collided or reached, collided, reached
 
     def _single_reward(
-        self, ep: _Episode, p: np.ndarray, e_m: float, eg_m: float, following: bool
+        self, ep: _Episode, p: np.ndarray, e_m: float, eg_m: float, following: bool, level
     ) -> tuple[float, bool, bool, bool]:
         """The single agent's reward, unscaled; (reward, terminated, collided, reached)."""
         cfg, rw, clip = self.config, self.config.reward, self._clip
@@ -586,6 +594,14 @@ class DualtrackVecEnv:
         reached = eg_m <= cfg.goal_radius_m and ep.t_s >= ep.reference.duration_s
         if collided:
             r = -rw.alpha_16
+        elif rw.single_form == "dual":  # pi_trt's terms and pi_cva's penalties (see RewardConfig)
+            points = level.points
+            c = collision_heuristic(points, ep.velocity_meas_ned, self._heuristic).value
+            penalties = rw.alpha_6 * min(l_m - rw.lm_safe_m, 0.0) + rw.alpha_7 * min(c, 0.0)
+            if following:
+                r = rw.alpha_15 + penalties
+            else:
+                r = -rw.alpha_11 * clip(e_m) ** 2 - rw.alpha_12 * clip(eg_m) ** 2 - rw.alpha_13 * clip(d_m) + penalties
         elif following:
             r = rw.alpha_15
         else:  # eq. r_3

@@ -238,9 +238,22 @@ class _Networks:
         actor_target.load_state_dict(actor.state_dict())
         qf1_target.load_state_dict(qf1.state_dict())
         qf2_target.load_state_dict(qf2.state_dict())
-        q_optimizer = torch.optim.Adam(list(qf1.parameters()) + list(qf2.parameters()), lr=cfg.learning_rate)
-        actor_optimizer = torch.optim.Adam(actor.parameters(), lr=cfg.learning_rate)
+        # fused: one kernel per step for all of a network's tensors (on this CPU, 15-20 % more updates/s
+        # than the per-tensor loop: docs/BENCHMARKS.md, "Training throughput")
+        q_optimizer = torch.optim.Adam(
+            list(qf1.parameters()) + list(qf2.parameters()), lr=cfg.learning_rate, fused=True
+        )
+        actor_optimizer = torch.optim.Adam(actor.parameters(), lr=cfg.learning_rate, fused=True)
         return cls(actor, qf1, qf2, actor_target, qf1_target, qf2_target, q_optimizer, actor_optimizer)
+
+    @property
+    def online_parameters(self) -> list[torch.Tensor]:
+        """The actor's and the critics' parameters, in the order of `target_parameters`."""
+        return [p for net in (self.actor, self.qf1, self.qf2) for p in net.parameters()]
+
+    @property
+    def target_parameters(self) -> list[torch.Tensor]:
+        return [p for net in (self.actor_target, self.qf1_target, self.qf2_target) for p in net.parameters()]
 
     def load(self, ck: dict, keys: tuple[str, ...]) -> None:
         """Load the state dicts of a checkpoint's `keys` (names of this class's fields)."""
@@ -472,9 +485,8 @@ def _update(cfg: TD3Config, rb: ReplayBuffer, rng, nets: _Networks, state: dict)
         actor_opt.step()
         out["actor_loss"] = actor_loss.item()
         with torch.no_grad():
-            for net, tgt in ((actor, actor_target), (qf1, qf1_target), (qf2, qf2_target)):
-                for p, tp in zip(net.parameters(), tgt.parameters(), strict=True):
-                    tp.mul_(1.0 - cfg.tau).add_(cfg.tau * p)
+            # Polyak averaging, target += tau (online - target), all tensors of the three pairs at once
+            torch._foreach_lerp_(nets.target_parameters, nets.online_parameters, cfg.tau)
     return out
 
 

@@ -152,6 +152,7 @@ class BenchResult:
     wall_s: float = 0.0
     governor: bool = True  # the dual agent flew with the deviation governor (the default; `--no-governor`)
     learned_only: bool = False  # the policies flew with no guard and no governor (`--learned-only`)
+    heuristic_form: str = "azimuth"  # the switch's collision heuristic (`--heuristic`: perception.heuristic)
     planned: int = 0  # runs the bench was to fly: more than len(runs) when it was interrupted
     workers: str = "serial"  # where the runs were flown: "serial", "N processes", "ray ADDRESS (N CPUs)"
 
@@ -530,7 +531,13 @@ def run_bench(
     jitter_m = START_JITTER_M if seeds > 1 else 0.0
     base = maker.base or BrainConfig()
     result = BenchResult(
-        list(missions), list(agents), seeds, fdm, governor=base.governor is not None, learned_only=is_learned_only(base)
+        list(missions),
+        list(agents),
+        seeds,
+        fdm,
+        governor=base.governor is not None,
+        learned_only=is_learned_only(base),
+        heuristic_form=base.heuristic.form,
     )
     items = bench_items(missions, agents, seeds)
     result.planned = len(items)

@@ -31,7 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from flight.exit_codes import EXIT_BAD_INPUT, EXIT_OK
-from policies.brain import SWITCH_HEURISTIC, BrainConfig, learned_only, with_governor, without_governor
+from perception.heuristic import FORMS
+from policies.brain import BrainConfig, learned_only, with_governor, with_heuristic_form, without_governor
 from policies.governor import GovernorConfig
 from policies.guard import GuardConfig
 from policies.reference import Reference
@@ -140,6 +141,12 @@ def main(argv: list[str] | None = None) -> int:
         default=GovernorConfig().pass_radius_m,
         help="the governor's pass radius, metres (GovernorConfig.pass_radius_m)",
     )
+    parser.add_argument(
+        "--heuristic",
+        choices=FORMS,
+        help="the switch's collision heuristic: azimuth (Algorithm 1) or 3d (perception.heuristic); default the "
+        "decision core's",
+    )
     parser.add_argument("--json", default=None, help="write every run's metrics and the summaries here")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
@@ -166,8 +173,11 @@ def main(argv: list[str] | None = None) -> int:
         config = learned_only(config)
     if args.switch_radius is not None:
         config = dataclasses.replace(
-            config, heuristic=dataclasses.replace(SWITCH_HEURISTIC, vehicle_radius_m=args.switch_radius)
+            config, heuristic=dataclasses.replace(config.heuristic, vehicle_radius_m=args.switch_radius)
         )
+    if args.heuristic is not None:
+        config = with_heuristic_form(config, args.heuristic)
+    args.heuristic = config.heuristic.form  # the form flown, in the JSON's args
     args.switch_radius = config.heuristic.vehicle_radius_m  # the cone flown, in the JSON's args
     try:
         summaries, records = evaluate_worlds(

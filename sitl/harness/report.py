@@ -322,6 +322,12 @@ def _report_header(result: BenchResult) -> list[str]:
             "(`--no-governor`: the decision core as shipped before the governor; not the default)."
             if not result.governor
             else ""
+        )
+        + (
+            f" The switch judged S_col with the **{result.heuristic_form}** form of the collision heuristic "
+            "(`--heuristic`)."
+            if getattr(result, "heuristic_form", "azimuth") != "azimuth"
+            else ""
         ),
         "",
         f"Realtime factor: **{result.realtime_factor:.1f}x** ({result.simulated_s:.1f} simulated s, climbs "

@@ -3,7 +3,14 @@ actions, 4 vehicles, the flight LiDAR and perception for cva and single), and on
 second for each shipped network size, on one core, with the update's FLOP rate (counted from the layer
 shapes) beside the rate torch's matrix products reach alone on the same shapes. Not a test:
 
-    OMP_NUM_THREADS=1 .venv/bin/python tests/benchmarks/bench_training.py
+    OMP_NUM_THREADS=1 .venv/bin/python tests/benchmarks/bench_training.py [--loop]
+
+--loop: the training loop itself, from the shipped configurations (policies/configs/trt.yaml, cva.yaml: their
+networks, batch, updates per transition and randomisation; cva in its last stage, the 3D one), with the
+collector in the learner's process (inline: one after the other) and in its own (process: both cores),
+LOOP_TRANSITIONS transitions after LOOP_WARMUP of random actions: transitions/s, updates/s, the share of
+the learner's time spent waiting for the collector, and what the configuration's total_timesteps would take
+at that rate.
 
 A training run's own throughput (environment steps, updates, evaluations and checkpoints together) is
 in its progress.json and its model card.
@@ -91,8 +98,58 @@ def matmul_rate(obs_dim: int, hidden: tuple[int, ...], batch: int = 256, repeats
     return flops * repeats / (time.perf_counter() - t) / 1e9
 
 
+LOOP_WARMUP = 2000
+LOOP_TRANSITIONS = {"trt": 40_000, "cva": 12_000}
+
+
+def loop_rate(kind: str, collector: str) -> dict:
+    """One short training run of the shipped configuration (see the module docstring): its progress.json."""
+    import dataclasses
+    import json
+    import tempfile
+
+    from policies.training.config import load_train_config
+    from policies.training.td3 import train
+
+    td3, env = load_train_config(REPO / "policies" / "configs" / f"{kind}.yaml", kind)
+    total = LOOP_WARMUP + LOOP_TRANSITIONS[kind]
+    td3 = dataclasses.replace(
+        td3, total_timesteps=total, learning_starts=LOOP_WARMUP, demo_transitions=0, collector=collector,
+        eval_every=10 * total, checkpoint_every=10 * total, log_every=10 * total, eval_episodes=4,
+        stage_starts=(0,) * len(td3.stage_starts),
+    )  # fmt: skip
+    with tempfile.TemporaryDirectory() as out:
+        summary = train(td3, env, out, progress=False)
+        summary["planned_total"] = load_train_config(REPO / "policies" / "configs" / f"{kind}.yaml", kind)[
+            0
+        ].total_timesteps
+        (Path(out) / "progress.json").write_text(json.dumps(summary))
+    return summary
+
+
+def loop_table() -> None:
+    print(
+        "\n| configuration | collector | transitions/s | updates/s | learner waiting | its total_timesteps at this rate"
+        " |"
+        "\n| --- | --- | ---: | ---: | ---: | ---: |"
+    )
+    for kind in ("trt", "cva"):
+        for collector in ("inline", "process"):
+            s = loop_rate(kind, collector)
+            rate = s["step"] / s["wall_s"]
+            print(
+                f"| {kind}.yaml | {collector} | {rate:.0f} | {s['updates'] / s['wall_s']:.0f} | "
+                f"{s.get('learner_wait_s', 0.0) / s['wall_s']:.0%} | {s['planned_total'] / rate / 60:.0f} min |",
+                flush=True,
+            )
+
+
 def main() -> None:
     torch.set_num_threads(1)
+    if "--loop" in sys.argv[1:]:
+        print(f"Machine: {platform.platform()}, {platform.machine()}, os.cpu_count() = {os.cpu_count()}")
+        loop_table()
+        return
     print(f"Machine: {platform.platform()}, {platform.machine()}, os.cpu_count() = {os.cpu_count()}, one thread\n")
     print("| environment | transitions/s (4 vehicles, random actions) |\n| --- | ---: |")
     for kind, stage, steps in [("trt", 1, 600), ("trt", 2, 600), ("cva", 1, 150), ("cva", 3, 150), ("single", 2, 150)]:
