@@ -532,3 +532,21 @@ def test_moving_obstacles_cross_the_line_and_3d_worlds_hold_a_structure_across_i
             kinds.add(o.spec.kind)
     assert moving > 5 and {"box", "hoop", "cylinder"} <= kinds
     assert env.placement_failures == 0
+
+
+def test_a_model_card_records_the_training_commits_the_episodes_and_how_to_reproduce(trained):
+    """The card of an exported run names the commit each part of the training ran at (the start and the
+    resume), whether its tree was dirty, the episodes, the randomisation and the command that reproduces it."""
+    import json as _json
+
+    from policies.training.export import git_commit
+    from policies.training.model_card import _meta, card
+
+    out, path, _ = trained
+    text = card(path, out, None, "Status: a test.", "policies/configs/trt.yaml")
+    commit, _ = git_commit()
+    code = _json.loads(_meta(path)["train_config"])["code"]
+    assert f"trained at `{commit[:7]}`" in text and "from step 240" in text  # started, then resumed at 240
+    assert "episodes;" in text and "acceleration limit" in text and "wind" in text
+    assert "| reproduce | `dualtrack train trt --config policies/configs/trt.yaml --seed 3`" in text
+    assert [c["step"] for c in code] == [0, 240] and all(c["git_commit"] == commit for c in code)

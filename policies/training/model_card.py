@@ -42,6 +42,54 @@ def _read_csv(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+def cpu_model() -> str:
+    """This machine's CPU model, from /proc/cpuinfo ("unknown CPU" elsewhere)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown CPU"
+
+
+def randomisation(env: dict) -> str:
+    """The episode randomisation of a training configuration (EnvConfig's fields), in words."""
+    parts = [
+        f"time constant {env.get('time_constant_s')} s",
+        f"command delay {env.get('command_delay_steps')} periods",
+        f"acceleration limit {env.get('accel_limit_mps2')} m/s²",
+        f"wind {env.get('wind_mps')} m/s in {env.get('wind_probability', 0):.0%} of episodes "
+        f"(gusts in {env.get('turbulence_probability', 0):.0%} of those)",
+        f"range noise {env.get('range_noise_m')} m, dropout {env.get('dropout')}",
+    ]
+    if env.get("kind") != "trt":
+        parts += [
+            f"sectors lost {env.get('sector_loss')} in {env.get('sector_loss_probability', 0):.0%} of episodes",
+            f"a crossing obstacle at {env.get('moving_speed_mps')} m/s in {env.get('moving_probability', 0):.0%} "
+            "of worlds from stage 2",
+            f"3D structures in {env.get('structure_share', 0):.0%} of the last stage's worlds",
+            f"heuristic `{env.get('heuristic_form', 'azimuth')}`",
+        ]
+    return "; ".join(parts)
+
+
+def code_line(code: list[dict], meta: dict) -> str:
+    """The commits that trained the model (at the start and at each resume) and exported it, each marked
+    when its tree had uncommitted changes."""
+
+    def one(commit: str, dirty) -> str:
+        return f"`{str(commit)[:7]}`" + (" (with uncommitted changes)" if dirty in (True, "true") else "")
+
+    trained = ", ".join(
+        f"{one(c.get('git_commit', '?'), c.get('git_dirty'))} from step {c.get('step', 0):,}" for c in code
+    )
+    return (
+        f"trained at {trained or 'an unrecorded commit'}; exported at "
+        f"{one(meta.get('git_commit', '?'), meta.get('git_dirty'))}"
+    )
+
+
 def card(onnx_path: Path, run: Path, worlds: Path | None, status: str, config_file: str) -> str:
     meta = _meta(onnx_path)
     train = json.loads(meta.get("train_config", "{}"))
@@ -69,21 +117,22 @@ def card(onnx_path: Path, run: Path, worlds: Path | None, status: str, config_fi
         f"| algorithm | TD3 (`policies/training/td3.py`), configuration `{config_file}`, seed {td3.get('seed', '?')}, "
         f"gamma {td3.get('gamma', '?')}, {td3.get('updates_per_transition', '?')} updates per transition, "
         f"exploration noise {td3.get('exploration_noise', '?')} |",
-        f"| training | {progress['step']:,} transitions ({progress['updates']:,} updates) in {wall_min:.0f} min "
-        f"of wall time, {progress['step'] / max(progress['wall_s'], 1e-9):.0f} transitions/s on one core of "
-        f"{platform.machine()} Linux with 2 cores (other jobs shared the machine) |",
+        f"| training | {progress['step']:,} transitions ({progress['updates']:,} updates, "
+        f"{progress.get('episodes', 0):,} episodes; {td3.get('demo_transitions', 0):,} demonstration transitions "
+        f"before) in {wall_min:.0f} min of wall time, {progress['step'] / max(progress['wall_s'], 1e-9):.0f} "
+        f"transitions/s, collector `{td3.get('collector', 'inline')}`, on {cpu_model()} ({platform.machine()} "
+        "Linux, 2 cores) |",
         f"| curriculum | stages begin at {td3.get('stage_starts', [])} transitions (`policies/training/envs.py`) |",
-        f"| randomisation | time constant {env.get('time_constant_s')} s, command delay "
-        f"{env.get('command_delay_steps')} periods, range noise {env.get('range_noise_m')} m, "
-        f"dropout {env.get('dropout')} |",
+        f"| randomisation | {randomisation(env)} |",
         f"| reward | `{json.dumps(env.get('reward', {}))}` |",
-        f"| code | exported at commit `{meta.get('git_commit', '?')[:7]}`"
-        f"{' (with uncommitted changes)' if meta.get('git_dirty') == 'true' else ''} |",
+        f"| code | {code_line(train.get('code', []), meta)} |",
+        f"| reproduce | `dualtrack train {kind} --config {config_file} --seed {td3.get('seed', '?')}` at the "
+        "training commit (bit-identical on the same machine and library versions: tests/test_policies.py) |",
         f"| curves | `{onnx_path.stem}_curves.png` |",
         "",
         "## Evaluation: held-out episodes during training",
         "Episodes of the training curriculum from a seed range training never uses (`td3.eval_seed`), the",
-        "deterministic actor, every 20k transitions (the last five):",
+        f"deterministic actor, every {td3.get('eval_every', 20000):,} transitions (the last five):",
         "",
         "| transitions | stage | episodes | success | collided | final goal error m | mean \\|e\\| m |",
         "| ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
