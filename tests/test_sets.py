@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from sitl.harness.bench import split_count
@@ -44,7 +45,7 @@ def test_the_paper_missions_are_a_test_set_and_every_set_can_be_built():
     paper = world_set("paper")
     assert paper.role == "test" and len(paper.missions) == 6
     assert all((REPO / "missions" / m).is_file() for m in paper.missions)
-    for name in ("validation", "validation-clutter", "test", "test-clutter"):
+    for name in ("validation", "validation-clutter", "validation-3d", "test", "test-clutter", "test-3d"):
         first = sorted(worlds(name))[0]
         kind, params = parse_generate_spec(first)
         assert generate(kind, params).obstacles  # a world with something in it
@@ -65,3 +66,29 @@ def test_the_bench_refuses_an_unknown_set_and_warns_on_a_test_set(tmp_path):
         [DUALTRACK, "bench", "--set", "validation", "--set", "nope"], capture_output=True, text=True, timeout=120
     )
     assert proc.returncode == 2 and "test set" not in proc.stderr
+
+
+@pytest.mark.parametrize("seed", [22000, 22001, 22002, 22003, 22004, 22005])
+def test_a_structures_world_blocks_the_line_and_leaves_a_way_over_under_or_through(seed):
+    """Each structure of a `structures` world stands across the line (the line at 2 m meets it) and spans
+    the band and 4 m beyond, so it is not gone round; and it leaves a way: over or under a beam, through a
+    window, under a bridge, with at least 0.45 m of clearance at the middle of the way."""
+    from sitl.world import World
+
+    mission = generate("structures", {"seed": seed})
+    world = World.from_mission(mission)
+    slabs = [o for o in mission.obstacles if o.kind == "box" and o.size[1] >= 1.0 and o.yaw_rad == 0.0]
+    stations = sorted({round(o.center[0], 4) for o in slabs if o.size[1] > 8.0 or o.size[0] <= 0.2})
+    assert stations and all(4.0 - 1e-9 <= x <= 16.0 + 1e-9 for x in stations)
+    for x in stations:
+        line = np.array([[x, 0.0, -2.0]])
+        at = [o for o in slabs if abs(o.center[0] - x) < 1e-6]
+        # the way: the best of over (0.6 m above the top), under (midway to the ground) and through (a window)
+        candidates = []
+        for east in np.linspace(-1.5, 1.5, 61):
+            for up in np.linspace(0.5, 5.6, 103):
+                candidates.append([x, east, -up])
+        clearance = world.clearance(np.array(candidates))
+        assert clearance.max() >= 0.45, (seed, x)
+        assert world.clearance(line)[0] < 0.35 or any(o.size[1] < 8.0 for o in at), (seed, x)  # the line meets it
+        assert max(o.size[1] for o in at) >= 8.0 or len(at) == 4  # spans the band (a window is four boxes)

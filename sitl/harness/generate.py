@@ -17,6 +17,8 @@ Kinds (all in PX4 local NED; the reference at 2 m altitude, z = -2.0, flown at 1
 - `forest`: upright cylinders of radius `radius` (m) along a straight reference of `length` (m) from
   (0, 0) northwards, in a band `width` m wide centred on it; `density` cylinders per 100 m^2 of the band
   (count = round(density * length * width / 100)), centres uniform in the band.
+- `structures`: a straight line with beams, walls with windows and low bridges across it, to be passed over,
+  under or through (`_structures`), and upright boxes and cylinders between them.
 - `mixed`: boxes (sides in [size_min, size_max] m, random yaw) and cylinders (diameters in the same
   range), half and half on average, along a C2 spline through `waypoints` random interior waypoints
   (evenly spaced northwards, east offsets uniform in +-`lateral` m) from (0, 0) to (length, 0); each
@@ -101,7 +103,16 @@ KINDS: dict[str, dict[str, Param]] = {
         "size_max": Param(float, 1.5, 0.0, True, "largest box side / cylinder diameter, m", 10.0),
         "seed": Param(int, 0, 0, False, "seed of the generator", 2**32 - 1),
     },
+    "structures": {
+        "structures": Param(int, 2, 1, False, "structures across the line (beams, windows, bridges)", 20),
+        "length": Param(float, 20.0, 8.0, False, "reference length, m", 500.0),
+        "width": Param(float, 8.0, GAP_M + 1.0, False, "band width across the reference, m", 20.0),
+        "density": Param(float, 1.0, 0.0, False, "upright obstacles per 100 m^2 of the band", 1000.0),
+        "seed": Param(int, 0, 0, False, "seed of the generator", 2**32 - 1),
+    },
 }
+STRUCTURE_KINDS = ("beam", "window", "bridge")
+STRUCTURE_SPAN_M = 4.0  # a structure reaches this far beyond the band on each side: no way round it
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -210,7 +221,7 @@ def generate(kind: str, params: Mapping[str, Any] | None = None) -> Mission:
     spec = format_spec(kind, full)
     _check_area(kind, float(full["length"]), float(full["width"]), "length")  # mixed: the path, checked per draw
     rng = np.random.default_rng(int(full["seed"]))
-    build = _forest if kind == "forest" else _mixed
+    build = {"forest": _forest, "mixed": _mixed, "structures": _structures}[kind]
     for _ in range(MAX_TRIES):
         data = build(rng, full)
         if data is not None:
@@ -276,6 +287,75 @@ def _mixed(rng: np.random.Generator, p: Mapping[str, Any]) -> tuple | None:
             return None
         obstacles.append(candidate)
     return ("spline", points, obstacles) if _has_passage(obstacles, band, ends) else None
+
+
+def _structures(rng: np.random.Generator, p: Mapping[str, Any]) -> tuple | None:
+    """A straight line north at 2 m with `structures` structures across it that are passed over, under or
+    through, not round (each spans the band and STRUCTURE_SPAN_M beyond it on both sides), and upright
+    obstacles in the band between them:
+    - beam: a bar 0.2-0.5 m deep and high, centred 1.7-2.3 m up: over or under;
+    - window: a wall 0.2 m thick from the ground to 5 m with a hole 1.0-1.6 m wide and high, its centre
+      -0.8..+0.8 m east of the line and 1.8-2.4 m up: through;
+    - bridge: a deck 1-3 m deep from 1.1-1.6 m up to 5 m: under.
+    The structures stand at evenly spaced stations (+-1 m) between 4 m from the start and 4 m from the goal;
+    the upright obstacles (boxes and cylinders of 0.4-1.2 m) keep 1.5 m along the line from every
+    structure, the usual 1 m from the start and the goal, and the top view's 1 m gap (the structures,
+    which leave a way over, under or through by construction, are not in the top-view check)."""
+    length, width = float(p["length"]), float(p["width"])
+    n = int(p["structures"])
+    points = np.array([[0.0, 0.0, ALTITUDE_Z_M], [length, 0.0, ALTITUDE_Z_M]])
+    ends = points[[0, -1], :2]
+    span = width + 2.0 * STRUCTURE_SPAN_M
+    stations = np.linspace(4.0, length - 4.0, n + 2)[1:-1] if n > 1 else np.array([length / 2.0])
+    stations = np.clip(stations + rng.uniform(-1.0, 1.0, n), 4.0, length - 4.0)
+    structures: list[dict] = []
+    for x in stations:
+        kind = STRUCTURE_KINDS[int(rng.integers(len(STRUCTURE_KINDS)))]
+        if kind == "beam":
+            depth, high = rng.uniform(0.2, 0.5, 2)
+            mid = rng.uniform(1.7, 2.3)
+            structures.append(_slab(x, 0.0, mid - high / 2.0, mid + high / 2.0, depth, span))
+        elif kind == "window":
+            w, h = rng.uniform(1.0, 1.6, 2)
+            east = rng.uniform(-0.8, 0.8)
+            mid = rng.uniform(1.8, 2.4)
+            sill, top = mid - h / 2.0, mid + h / 2.0
+            west_w, east_w = span / 2.0 + east - w / 2.0, span / 2.0 - east - w / 2.0
+            structures += [
+                _slab(x, -span / 2.0 + west_w / 2.0, 0.0, OBSTACLE_HEIGHT_M, 0.2, west_w),
+                _slab(x, span / 2.0 - east_w / 2.0, 0.0, OBSTACLE_HEIGHT_M, 0.2, east_w),
+                _slab(x, east, 0.0, sill, 0.2, w),
+                _slab(x, east, top, OBSTACLE_HEIGHT_M, 0.2, w),
+            ]
+        else:
+            depth = rng.uniform(1.0, 3.0)
+            structures.append(_slab(x, 0.0, rng.uniform(1.1, 1.6), OBSTACLE_HEIGHT_M, depth, span))
+    count = round(float(p["density"]) * length * width / 100.0)
+    _check_count(count)
+    uprights = []
+    for _ in range(count):
+        for _attempt in range(1000):
+            xy = np.array([rng.uniform(0.0, length), rng.uniform(-width / 2.0, width / 2.0)])
+            size = rng.uniform(0.4, 1.2, 2)
+            candidate = _box(xy, size, rng.uniform(0.0, math.pi)) if rng.random() < 0.5 else _cylinder(xy, size[0] / 2)
+            clear_of_structures = np.min(np.abs(stations - xy[0])) >= 1.5 + 0.9  # 0.9: the largest half-diagonal
+            if np.min(_surface_distance(candidate, ends)) >= KEEPOUT_M and clear_of_structures:
+                break
+        else:  # pragma: no cover
+            return None
+        uprights.append(candidate)
+    band = _Band(points[:, :2], width)
+    return ("polyline", points, structures + uprights) if _has_passage(uprights, band, ends) else None
+
+
+def _slab(north_m: float, east_m: float, bottom_m: float, top_m: float, depth_m: float, width_m: float) -> dict:
+    """A box square to the line north: depth_m along it, width_m across, from bottom_m to top_m above the ground."""
+    return {
+        "kind": "box",
+        "center": [_r(north_m), _r(east_m), _r(-(bottom_m + top_m) / 2.0)],
+        "size": [_r(depth_m), _r(width_m), _r(top_m - bottom_m)],
+        "yaw_rad": 0.0,
+    }
 
 
 def _cylinder(xy: np.ndarray, radius: float) -> dict:

@@ -64,6 +64,12 @@ SETS: dict[str, WorldSet] = {
             description="100 mixed worlds at the paper's clutter",
         ),
         WorldSet(
+            "validation-3d",
+            "validation",
+            ("structures:seed=22000,count=100",),
+            description="100 lines with beams, windows and low bridges across them (issue 21)",
+        ),
+        WorldSet(
             "test",
             "test",
             ("forest:seed=30000,count=100", "mixed:seed=30000,count=100"),
@@ -74,6 +80,12 @@ SETS: dict[str, WorldSet] = {
             "test",
             (f"mixed:seed=31000,count=100,{PAPER_CLUTTER}",),
             description="100 mixed worlds at the paper's clutter",
+        ),
+        WorldSet(
+            "test-3d",
+            "test",
+            ("structures:seed=32000,count=100",),
+            description="100 lines with beams, windows and low bridges across them (issue 21)",
         ),
         WorldSet(
             "paper",
