@@ -127,11 +127,17 @@ import numpy as np
 
 from perception.heuristic import collision_heuristic
 from perception.level import voxel_downsample
-from policies.brain import BrainConfig, Decision, Observation, StepTimings, refuse_or_perceive
+from perception.sectors import SectorMemory
+from policies.brain import BrainConfig, Decision, Observation, StepTimings, apply_guard, refuse_or_perceive
+from policies.guard import GuardMemory
 from policies.observations import clip_norm
 from policies.reference import Reference
 
-BASELINES: tuple[str, ...] = ("apf", "optim")
+BASELINES: tuple[str, ...] = ("apf", "optim", "apf-guarded", "optim-guarded")
+# A baseline named NAME-guarded flies inside the dual agent's safety envelope: the brake guard with its
+# slide (policies.guard, BrainConfig.guard) bounds each of its commands, as it bounds the policies' (the
+# fair comparison of issue 20: the planner against the learned policies, each with the same envelope).
+GUARDED_SUFFIX = "-guarded"
 
 
 @dataclass(frozen=True)
@@ -263,15 +269,22 @@ class _Baseline:
 
     name = "baseline"
 
-    def __init__(self, reference: Reference, config: BrainConfig | None, timer: Callable[[], float]):
+    def __init__(
+        self, reference: Reference, config: BrainConfig | None, timer: Callable[[], float], envelope: bool = False
+    ):
         self.reference = reference
         self.config = config or BrainConfig()
         self._timer = timer
+        self.envelope = bool(envelope) and self.config.guard is not None
+        if self.envelope:
+            self.name = f"{type(self).name}{GUARDED_SUFFIX}"
         self.reset()
 
     def reset(self) -> None:
-        """Forget the last command (a new flight)."""
+        """Forget the last command, the scan's sectors and the guard's memory (a new flight)."""
         self._command = np.zeros(3)
+        self._sectors = SectorMemory(self.config.sectors)
+        self._guard_memory = GuardMemory(self.config.guard) if self.envelope else None
 
     @property
     def command_ned(self) -> np.ndarray:
@@ -285,11 +298,17 @@ class _Baseline:
             return self._hold(reason, start, age_s)
         position = np.asarray(obs.position_ned, dtype=float).reshape(3)
         velocity = np.asarray(obs.velocity_ned, dtype=float).reshape(3)
-        heuristic = collision_heuristic(level.points, velocity, cfg.heuristic)
+        # the sectors of a stream's scan that did not arrive, from memory, as the dual agent sees them
+        filled = self._sectors.fill(obs.cloud, level, obs.position_ned)
+        points = filled.points
+        heuristic = collision_heuristic(points, velocity, cfg.heuristic)
         perceived = self._timer()
-        desired = self._plan(float(obs.reference_time_s), position, velocity, level.points)
+        desired = self._plan(float(obs.reference_time_s), position, velocity, points)
         change = clip_norm(np.asarray(desired, dtype=float).reshape(3) - self._command, self._max_change_mps)
         command = clip_norm(self._command + change, cfg.max_speed_mps)
+        command, guarded = apply_guard(
+            self._guard_memory, obs, command, velocity, points, cfg.max_speed_mps, filled.unknown_points
+        )
         self._command = command
         end = self._timer()
         timings = StepTimings(
@@ -305,6 +324,8 @@ class _Baseline:
             heuristic=float(heuristic.value),
             dropped_points=level.dropped_nonfinite,
             cloud_age_s=age_s,
+            guarded=guarded,
+            sectors_unknown=len(filled.unknown),
         )
 
     @property
@@ -337,9 +358,10 @@ class PotentialFieldAgent(_Baseline):
         config: BrainConfig | None = None,
         apf: ApfConfig | None = None,
         timer: Callable[[], float] = time.perf_counter,
+        envelope: bool = False,
     ):
         self.apf = apf or ApfConfig()
-        super().__init__(reference, config, timer)
+        super().__init__(reference, config, timer, envelope)
 
     def reset(self) -> None:
         """Forget the last command and the vortex's side (a new flight)."""
@@ -425,6 +447,7 @@ class SamplingMpcAgent(_Baseline):
         config: BrainConfig | None = None,
         mpc: MpcConfig | None = None,
         timer: Callable[[], float] = time.perf_counter,
+        envelope: bool = False,
     ):
         self.mpc = mpc or MpcConfig()
         m = self.mpc
@@ -438,7 +461,7 @@ class SamplingMpcAgent(_Baseline):
         if checks[-1] != m.horizon_steps - 1:
             checks = np.append(checks, m.horizon_steps - 1)
         self._checks = checks
-        super().__init__(reference, config, timer)
+        super().__init__(reference, config, timer, envelope)
 
     def reset(self) -> None:
         """Forget the last command and the warm start (a new flight)."""
@@ -557,10 +580,13 @@ class SamplingMpcAgent(_Baseline):
 def make_baseline(
     name: str, reference: Reference, config: BrainConfig | None = None
 ) -> PotentialFieldAgent | SamplingMpcAgent:
-    """The baseline `name` ("apf": PotentialFieldAgent, "optim": SamplingMpcAgent) with default gains,
-    for one mission's reference. Another name is a ValueError."""
-    if name == "apf":
-        return PotentialFieldAgent(reference, config)
-    if name == "optim":
-        return SamplingMpcAgent(reference, config)
+    """The baseline `name` ("apf": PotentialFieldAgent, "optim": SamplingMpcAgent, each NAME-guarded inside
+    the brake guard of `config`) with default gains, for one mission's reference. Another name is a
+    ValueError."""
+    envelope = name.endswith(GUARDED_SUFFIX)
+    base = name[: -len(GUARDED_SUFFIX)] if envelope else name
+    if name in BASELINES and base == "apf":
+        return PotentialFieldAgent(reference, config, envelope=envelope)
+    if name in BASELINES and base == "optim":
+        return SamplingMpcAgent(reference, config, envelope=envelope)
     raise ValueError(f"unknown baseline {name!r}; expected one of {', '.join(BASELINES)}")

@@ -55,7 +55,7 @@ from policies.observations import (
 )
 from policies.reference import Reference
 
-Acting = Literal["trt", "cva", "single", "apf", "optim", "transit", "hold"]
+Acting = Literal["trt", "cva", "single", "apf", "optim", "apf-guarded", "optim-guarded", "transit", "hold"]
 
 # The way to the mission's start (`Brain.transit`): a proportional approach at this gain (1/s), at most
 # this speed, under the brake guard.

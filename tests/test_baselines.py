@@ -77,6 +77,11 @@ def test_make_baseline_builds_both_and_refuses_others():
     assert 48 <= optim.n_candidates <= 96
     with pytest.raises(ValueError, match="unknown baseline 'dual'"):
         make_baseline("dual", reference)
+    with pytest.raises(ValueError, match="unknown baseline 'dual-guarded'"):
+        make_baseline("dual-guarded", reference)
+    guarded = make_baseline("apf-guarded", reference)
+    assert isinstance(guarded, PotentialFieldAgent) and guarded.name == "apf-guarded" and guarded.envelope
+    assert make_baseline("optim-guarded", reference).name == "optim-guarded" and apf.name == "apf"
     with pytest.raises(ValueError, match="ApfConfig"):
         ApfConfig(carrot_blend=1.5)
     with pytest.raises(ValueError, match="MpcConfig"):
@@ -185,7 +190,7 @@ def test_nan_points_are_dropped_and_counted(name):
     assert d.acting == name and np.all(np.isfinite(d.velocity_ned))
 
 
-@pytest.mark.parametrize("name", BASELINES)
+@pytest.mark.parametrize("name", ["apf", "optim"])  # the guarded ones brake at once (the next test)
 def test_a_wall_ahead_stops_the_approach(name):
     """A vehicle on its reference, flying north at 1 m/s, with a wall 0.6 m ahead (0.35 m of margin
     beyond the collision distance) at every step: the command stops closing on it, within the limits.
@@ -236,3 +241,20 @@ def test_max_speed_of_the_config_is_respected():
         result = fly(mission, make_baseline(name, reference, BrainConfig(max_speed_mps=0.9)))
         assert result.metrics.success
         assert_within_limits(result.commands_ned, 0.9)
+
+
+@pytest.mark.parametrize("name", ["apf", "optim"])
+def test_a_guarded_baseline_flies_inside_the_brake_guard(name):
+    """NAME-guarded is the planner inside the dual agent's safety envelope: flying at 1.5 m/s at a wall
+    0.9 m ahead, the guard cuts its command towards the wall (the step says guarded), where the planner
+    alone leaves more of it; with no guard configured there is no envelope to fly in."""
+    _, reference = line_mission()
+    plain, guarded = make_baseline(name, reference), make_baseline(f"{name}-guarded", reference)
+    for agent in (plain, guarded):
+        agent._command = np.array([1.5, 0.0, 0.0])
+    o = obs(velocity=(1.5, 0.0, 0.0), points=wall(0.9))
+    d_plain, d_guarded = plain.step(o), guarded.step(o)
+    assert d_guarded.guarded and not d_plain.guarded
+    assert d_guarded.velocity_ned[0] < d_plain.velocity_ned[0] - 0.05
+    assert d_guarded.acting == f"{name}-guarded"
+    assert not make_baseline(f"{name}-guarded", reference, BrainConfig(guard=None)).envelope

@@ -229,7 +229,10 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     )
     bench.add_argument("missions", nargs="*", metavar="MISSION_OR_DIR", help="mission files, or folders of *.yaml")
     bench.add_argument(
-        "--agents", default="dual,single,optim,apf", help="comma-separated, of dual, single, optim, apf (default all)"
+        "--agents",
+        default="dual,single,optim,apf",
+        help="comma-separated, of dual, single, optim, apf, optim-guarded, apf-guarded (the planners inside the "
+        "dual agent's brake guard); default dual,single,optim,apf",
     )
     bench.add_argument(
         "--fdm", choices=("simple", "jsbsim"), default="simple", help="vehicle model (default %(default)s)"

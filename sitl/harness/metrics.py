@@ -43,8 +43,8 @@ METRIC_KEYS = (
     "step_ms_p99",
 )
 RUN_KEYS = METRIC_KEYS + ("mission", "agent", "seed")
-Agent = Literal["dual", "single", "optim", "apf"]
-AGENTS: tuple[str, ...] = ("dual", "single", "optim", "apf")
+Agent = Literal["dual", "single", "optim", "apf", "optim-guarded", "apf-guarded"]
+AGENTS: tuple[str, ...] = ("dual", "single", "optim", "apf", "optim-guarded", "apf-guarded")
 
 
 @dataclass(frozen=True)

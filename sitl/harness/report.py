@@ -44,7 +44,13 @@ from sitl.world import World
 FIGSIZE_IN = (9.0, 4.5)  # at DPI: 900 x 450 px
 DPI = 100
 HOLD_COLOUR = "#f39c12"  # steps where no policy acted (no cloud yet, stale cloud): the dual path's third colour
-AGENT_COLOURS = {"single": "#17becf", "optim": "#9a7d0a", "apf": "#e377c2"}
+AGENT_COLOURS = {
+    "single": "#17becf",
+    "optim": "#9a7d0a",
+    "apf": "#e377c2",
+    "optim-guarded": "#c9a227",
+    "apf-guarded": "#f4a6d7",
+}
 PAPER_ROWS = (("paper: dual", "dual"), ("paper: single", "single"), ("paper: optim", "sota"))
 DASH = "-"
 
