@@ -12,7 +12,8 @@ other they add up; here they overlap, in lockstep rounds (`td3.train`):
 The collector acts with weights one round old (off-policy TD3 does not mind), and the run does not depend
 on which of the two finishes first: `InlineCollector` (the same work in the learner's process, one after
 the other) and `ProcessCollector` (a worker process, the two at once) give bit-identical runs on the same
-machine (tests/test_policies.py). Held-out evaluations run in the collector too, between its rounds.
+machine (tests/test_policies.py). Held-out evaluations run in a second worker of the same kind (td3's
+evaluator), so that they never hold the rounds up.
 
 The collector's random numbers (uniform actions before learning starts, the exploration noise) are its own,
 drawn from (seed, the step of its last reset): the learner's generator samples batches only.

@@ -323,6 +323,12 @@ class _Run:
             eval_seed=cfg.eval_seed,
         )
         self.collector = make_collector(cfg.collector, spec)
+        # Held-out evaluations in a worker of their own: an evaluation of 48 episodes takes as long as
+        # dozens of rounds, and in the collector it would hold the learner up that long. Each is recorded
+        # (logged, best.pt) at the next checkpoint, or at the end, whenever it finished: the run does not
+        # depend on when that was.
+        self.evaluator = make_collector(cfg.collector, spec)
+        self.pending_evals: list[dict] = []
         self.stage = stage_at(state["step"], cfg.stage_starts, env_cfg.kind)
         self.collector.submit(("reset", state["step"], self.stage))
         self.collector.take()
@@ -352,14 +358,13 @@ class _Run:
         if stage != self.stage:
             self.stage = stage
             print(f"step {state['step']}: curriculum stage {stage}", flush=True)
-        evaluation = self._submit_evaluation() if self.eval_due else None
+        if self.eval_due:
+            self._submit_evaluation()
         n = self.env_cfg.num_envs
         n_steps = min(cfg.round_steps, -(-(cfg.total_timesteps - state["step"]) // n))
         self.collector.submit(("collect", actor_weights(self.nets.actor), state["step"], n_steps, stage))
         self._learn()
         waited = time.perf_counter()
-        if evaluation is not None:
-            self._record_evaluation(evaluation, self.collector.take())
         self._store(self.collector.take())
         state["learner_wait_s"] += time.perf_counter() - waited
         state["wall_s"] = time.perf_counter() - self.t0
@@ -369,7 +374,7 @@ class _Run:
             self._print_progress(stage)
         if state["step"] >= self.next_eval:
             self.next_eval = (state["step"] // cfg.eval_every + 1) * cfg.eval_every
-            self.eval_due = True  # with the next round's collection (or at the end)
+            self.eval_due = True  # at the next round's start (or at the end)
         if state["step"] >= self.next_ckpt or state["step"] >= cfg.total_timesteps:
             self.next_ckpt = (state["step"] // cfg.checkpoint_every + 1) * cfg.checkpoint_every
             self._checkpoint()
@@ -380,9 +385,10 @@ class _Run:
         try:
             self.bar.close()
             self._learn()  # what the last round's transitions earned
+            self._record_evaluations()
             last = self.state.get("last_eval")
             if last is None or last["step"] != self.state["step"]:
-                self._record_evaluation(self._submit_evaluation(), self.collector.take())
+                self._submit_evaluation()
             self._checkpoint()
         finally:
             self.close()
@@ -390,13 +396,23 @@ class _Run:
 
     def close(self) -> None:
         self.collector.close()
+        self.evaluator.close()
 
-    def _submit_evaluation(self) -> dict:
-        """Ask the collector for a held-out evaluation of the actor now; what `_record_evaluation` needs."""
+    def _submit_evaluation(self) -> None:
+        """Ask the evaluator for a held-out evaluation of the actor now (`_record_evaluations` takes it)."""
         self.eval_due = False
         weights = actor_weights(self.nets.actor)
-        self.collector.submit(("evaluate", weights, self.stage))
-        return {"step": self.state["step"], "stage": self.stage, "weights": weights, "wall_s": self.state["wall_s"]}
+        self.evaluator.submit(("evaluate", weights, self.stage))
+        self.pending_evals.append(
+            {"step": self.state["step"], "stage": self.stage, "weights": weights, "wall_s": self.state["wall_s"]}
+        )
+
+    def _record_evaluations(self) -> None:
+        """Every evaluation submitted and not yet recorded, in order (waiting for those still running)."""
+        waited = time.perf_counter()
+        while self.pending_evals:
+            self._record_evaluation(self.pending_evals.pop(0), self.evaluator.take())
+        self.state["learner_wait_s"] += time.perf_counter() - waited
 
     def _store(self, batch: Batch) -> None:
         """The round's transitions into the replay buffer, its episodes into the log; the updates they earn."""
@@ -447,7 +463,8 @@ class _Run:
             _save_best(self.out / "best.pt", self.meta, actor, state)
 
     def _checkpoint(self) -> None:
-        """checkpoint.pt, progress.json and curves.png."""
+        """The evaluations finished since the last one, then checkpoint.pt, progress.json and curves.png."""
+        self._record_evaluations()
         out, state = self.out, self.state
         _save_checkpoint(
             out / "checkpoint.pt", self.meta, self.nets, self.rb, self.cfg.checkpoint_buffer, state, self.rng
