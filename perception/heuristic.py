@@ -294,7 +294,7 @@ def _blocked_states_3d(coordinates, offsets, velocities, range_m, radius_m, marg
         speed += vy * vy
         speed += vz * vz
         speed = np.sqrt(speed)
-        if not speed >= min_speed_mps:
+        if not (speed >= min_speed_mps and speed > 0.0):
             continue
         ux, uy, uz = vx / speed, vy / speed, vz / speed
         for i in range(coordinates.shape[1]):
@@ -351,12 +351,17 @@ def heuristic_3d(points_level: np.ndarray, velocity_ned: ArrayLike, config: Heur
     points = _as_array(points_level)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"heuristic_3d: points_level must have shape (M, 3), got {points.shape}")
-    speed_mps = float(np.linalg.norm(velocity))
-    if not speed_mps >= config.min_speed_mps:
+    vx, vy, vz = (float(v) for v in velocity)
+    speed_mps = vx * vx
+    speed_mps += vy * vy
+    speed_mps += vz * vz
+    speed_mps = math.sqrt(speed_mps)  # the sum in the kernel's order (`_blocked_states_3d`)
+    if not (speed_mps >= config.min_speed_mps and speed_mps > 0.0):
         return HeuristicResult(value=math.pi, blocked=False, heading_rad=None, regions=())
-    heading_rad = math.atan2(float(velocity[1]), float(velocity[0]))
+    heading_rad = math.atan2(vy, vx)
     reach = _reach(config)
-    clearances = _cone_clearances_3d(within_box(kernel_input(points), -reach, reach), velocity / speed_mps, config)
+    direction = np.array([vx / speed_mps, vy / speed_mps, vz / speed_mps])
+    clearances = _cone_clearances_3d(within_box(kernel_input(points), -reach, reach), direction, config)
     if clearances.size and float(clearances.min()) <= _EDGE_EPS_RAD:
         return HeuristicResult(value=-config.alpha_10 * speed_mps, blocked=True, heading_rad=heading_rad, regions=())
     clearance_rad = min(float(clearances.min()), math.pi) if clearances.size else math.pi

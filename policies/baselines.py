@@ -275,7 +275,9 @@ class _Baseline:
         self.reference = reference
         self.config = config or BrainConfig()
         self._timer = timer
-        self.envelope = bool(envelope) and self.config.guard is not None
+        if envelope and self.config.guard is None:
+            raise ValueError(f"{type(self).name}{GUARDED_SUFFIX}: the safety envelope needs BrainConfig.guard")
+        self.envelope = bool(envelope)
         if self.envelope:
             self.name = f"{type(self).name}{GUARDED_SUFFIX}"
         self.reset()
@@ -295,7 +297,7 @@ class _Baseline:
         cfg = self.config
         reason, age_s, level = refuse_or_perceive(obs, cfg)
         if level is None:
-            return self._hold(reason, start, age_s)
+            return self._hold(reason, start, age_s, float(obs.t_s))
         position = np.asarray(obs.position_ned, dtype=float).reshape(3)
         velocity = np.asarray(obs.velocity_ned, dtype=float).reshape(3)
         # the sectors of a stream's scan that did not arrive, from memory, as the dual agent sees them
@@ -338,9 +340,12 @@ class _Baseline:
     def _on_hold(self) -> None:
         """A subclass forgets here what a hold invalidates."""
 
-    def _hold(self, reason: str, start: float, age_s: float = math.nan) -> Decision:
-        """Brake to a hover: a zero velocity command (PX4 brakes within its acceleration limit)."""
+    def _hold(self, reason: str, start: float, age_s: float = math.nan, t_s: float = math.nan) -> Decision:
+        """Brake to a hover: a zero velocity command (PX4 brakes within its acceleration limit); inside the
+        envelope the guard's model of the commands in the pipeline notes the zero, as the dual agent's does."""
         self._command = np.zeros(3)
+        if self._guard_memory is not None and math.isfinite(t_s):
+            self._guard_memory.sent(t_s, self._command)
         self._on_hold()
         return Decision.hold(reason, self.config.yaw_rad, (self._timer() - start) * 1e3, age_s)
 

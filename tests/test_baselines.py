@@ -247,7 +247,7 @@ def test_max_speed_of_the_config_is_respected():
 def test_a_guarded_baseline_flies_inside_the_brake_guard(name):
     """NAME-guarded is the planner inside the dual agent's safety envelope: flying at 1.5 m/s at a wall
     0.9 m ahead, the guard cuts its command towards the wall (the step says guarded), where the planner
-    alone leaves more of it; with no guard configured there is no envelope to fly in."""
+    alone leaves more of it; with no guard configured there is no envelope to fly in: refused."""
     _, reference = line_mission()
     plain, guarded = make_baseline(name, reference), make_baseline(f"{name}-guarded", reference)
     for agent in (plain, guarded):
@@ -257,4 +257,5 @@ def test_a_guarded_baseline_flies_inside_the_brake_guard(name):
     assert d_guarded.guarded and not d_plain.guarded
     assert d_guarded.velocity_ned[0] < d_plain.velocity_ned[0] - 0.05
     assert d_guarded.acting == f"{name}-guarded"
-    assert not make_baseline(f"{name}-guarded", reference, BrainConfig(guard=None)).envelope
+    with pytest.raises(ValueError, match="needs BrainConfig.guard"):
+        make_baseline(f"{name}-guarded", reference, BrainConfig(guard=None))

@@ -471,11 +471,17 @@ def test_a_collector_that_fails_stops_the_run_with_its_error(tmp_path):
 
 
 def test_episodes_are_randomised_around_both_vehicles_with_wind_and_lossy_scans():
-    """Each episode draws its vehicle (time constant, dead time, acceleration limit), its wind and its
-    sensor loss within the configured ranges: both the simple model and the JSBSim vehicle's figures are
-    inside them, and some episodes have wind, gusts and scans with sectors missing, which the decision
-    core's sector memory sees as flight does."""
-    cfg = EnvConfig(kind="cva", num_envs=1, stage=2)
+    """Each episode of the shipped pi_cva configuration draws its vehicle (time constant, dead time,
+    acceleration limit), its wind and its sensor loss within the configured ranges: both the simple model
+    and the JSBSim vehicle's figures are inside them, and some episodes have wind, gusts and scans with
+    sectors missing, which the decision core's sector memory sees as flight does. EnvConfig's defaults
+    are the environment before that: no wind, whole scans, no crossing obstacle, the planar heuristic."""
+    from pathlib import Path
+
+    from policies.training.config import load_train_config
+
+    _, cfg = load_train_config(Path(__file__).resolve().parents[1] / "policies" / "configs" / "cva.yaml", "cva")
+    cfg = dataclasses.replace(cfg, num_envs=1, stage=2)
     assert cfg.time_constant_s[0] < 0.15 and 0.475 < cfg.time_constant_s[1]  # simple 0.15 s, JSBSim 0.475 s
     assert cfg.command_delay_steps[1] * 0.04 > 0.18  # JSBSim's dead time
     assert cfg.accel_limit_mps2[0] < 2.0 < cfg.accel_limit_mps2[1] and cfg.wind_mps[1] >= 5.0
@@ -494,6 +500,9 @@ def test_episodes_are_randomised_around_both_vehicles_with_wind_and_lossy_scans(
     assert all(cfg.time_constant_s[0] <= t <= cfg.time_constant_s[1] for t in taus)
     assert 0 < sum(w > 0 for w in winds) < 40 and max(winds) <= 5.0 and 0 < gusts
     assert 0 < sum(x > 0 for x in losses) < 40
+    plain = EnvConfig(kind="cva")
+    assert (plain.wind_probability, plain.sector_loss_probability, plain.moving_probability) == (0.0, 0.0, 0.0)
+    assert plain.heuristic_form == "azimuth" and plain.reward.alpha_dev == 0.0
     # a lossy episode: its scans carry a Coverage with sectors missing, and what was lost holds no point
     env = DualtrackVecEnv(dataclasses.replace(cfg, sector_loss_probability=1.0, sector_loss=(0.5, 0.5)), seed=2)
     env.reset(seed=2)
@@ -550,3 +559,33 @@ def test_a_model_card_records_the_training_commits_the_episodes_and_how_to_repro
     assert "episodes;" in text and "acceleration limit" in text and "wind" in text
     assert "| reproduce | `dualtrack train trt --config policies/configs/trt.yaml --seed 3`" in text
     assert [c["step"] for c in code] == [0, 240] and all(c["git_commit"] == commit for c in code)
+
+
+def test_an_evaluation_pending_at_a_checkpoint_is_made_on_resume_and_another_environment_is_refused(tmp_path):
+    """A checkpoint carries the evaluations not yet recorded (with their weights): a run stopped after it
+    and resumed records the same evaluation, number for number, as the run that went on. Resuming under
+    another environment configuration is refused, naming the fields."""
+    import csv
+    import shutil
+
+    # rounds of 50 steps x 2 vehicles: a checkpoint and an evaluation at 100 and 200
+    td3 = dataclasses.replace(TINY_TD3, total_timesteps=240, checkpoint_every=100, eval_every=100, collector="inline")
+    copies = tmp_path / "at100"
+
+    def keep_first(out):
+        if not copies.exists():
+            shutil.copytree(out, copies)
+
+    train(td3, TINY_ENV, tmp_path / "whole", progress=False, on_checkpoint=keep_first)
+    ck = torch.load(copies / "checkpoint.pt", weights_only=False)
+    assert ck["state"]["step"] == 100 and [r["step"] for r in ck["state"]["pending_evals"]] == [100]
+    (copies / "eval.csv").unlink(missing_ok=True)
+    train(td3, TINY_ENV, copies, resume=True, progress=False)
+
+    def evals(folder):
+        with (folder / "eval.csv").open() as f:
+            return {r["step"]: {k: v for k, v in r.items() if k != "wall_s"} for r in csv.DictReader(f)}
+
+    assert evals(copies)["100"] == evals(tmp_path / "whole")["100"]
+    with pytest.raises(ValueError, match="another environment .*wind_probability"):
+        train(td3, dataclasses.replace(TINY_ENV, wind_probability=0.5), copies, resume=True, progress=False)

@@ -54,6 +54,12 @@ def bench_command(args: argparse.Namespace) -> int:
         base = None if getattr(args, "governor", True) else without_governor(BrainConfig())
         if getattr(args, "learned_only", False):
             base = learned_only(BrainConfig())
+            guarded = [a for a in agents if a.endswith("-guarded")]
+            if guarded:
+                raise BenchInputError(
+                    f"--learned-only flies no brake guard, and {', '.join(guarded)} fly inside it: bench them "
+                    "without --learned-only"
+                )
         if getattr(args, "heuristic", None) is not None:
             base = with_heuristic_form(base or BrainConfig(), args.heuristic)
         maker = AgentMaker(agents, args.models, missions[0].mission, base)

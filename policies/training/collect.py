@@ -22,6 +22,7 @@ drawn from (seed, the step of its last reset): the learner's generator samples b
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
 from dataclasses import dataclass
 from typing import Any
 
@@ -72,8 +73,9 @@ class CollectorWorker:
     """
 
     def __init__(self, spec: CollectorSpec):
-        torch.set_num_threads(1)
-        _one_open3d_thread()
+        if multiprocessing.parent_process() is not None:  # a worker process: one thread; inline, the learner's
+            torch.set_num_threads(1)
+            _one_open3d_thread()
         self.spec = spec
         obs_dim = spec.env.observation.obs_dim(spec.env.kind)
         with torch.random.fork_rng(devices=[]):  # its initial weights are never used: leave torch's RNG as it was
@@ -143,7 +145,7 @@ class CollectorWorker:
 
 
 def _one_open3d_thread() -> None:
-    """The LiDAR's ray casting on one thread: the learner has the other core."""
+    """The LiDAR's ray casting on one thread: the learner has a core of its own."""
     from sitl.world import use_one_thread
 
     use_one_thread()

@@ -106,8 +106,8 @@ class RewardConfig:
     line from the start to the goal: the detour costs by its width and its length, so that the policy
     itself keeps M_dev low (the deviation governor of policies/governor.py enforces it by hand on the
     policies trained without). 0.3 m free: about the vehicle's collision distance, the width of a detour
-    no obstacle asks for. 2.0 a metre per step against the progress term's 8 per m/s. NOT yet measured
-    against 0 on the validation set.
+    no obstacle asks for. policies/configs/cva.yaml sets 2.0 a metre per step, against the progress term's
+    8 per m/s; 0 (the default) is the reward before it. NOT yet measured against 0 on the validation set.
     single_form: the single agent's reward. "paper" is r_3 as printed (+a14 l_m rewards clearance however
     large). "dual" gives it the dual agent's machinery (the fair baseline of issue 20): pi_trt's r_1 terms
     with their weights (a11..a13, +a15 following), plus pi_cva's obstacle terms in the progress form,
@@ -139,7 +139,7 @@ class RewardConfig:
     goal_bonus: float = 10.0
     beyond_goal_m: float | None = None
     step_penalty: float = 0.0
-    alpha_dev: float = 2.0
+    alpha_dev: float = 0.0
     deviation_free_m: float = 0.3
     single_form: str = "paper"
 
@@ -165,8 +165,10 @@ class EnvConfig:
     of its horizontal acceleration limit (MPC_ACC_HOR). The ranges hold both vehicles' responses with room
     on each side: the JSBSim vehicle under PX4's cascade answers a horizontal step after 0.18 s of dead
     time with a 0.475 s lag limited to 2.0 m/s^2, the simple model with tau 0.15 s and no dead time
-    (docs/BENCHMARKS.md, "The JSBSim vehicle's velocity response"): tau 0.08-0.7 s, 0-6 periods (0-0.24 s),
-    1.5-3.0 m/s^2.
+    (docs/BENCHMARKS.md, "The JSBSim vehicle's velocity response"): policies/configs/*.yaml draw tau
+    0.08-0.7 s, 0-6 periods (0-0.24 s) and 1.5-3.0 m/s^2. The defaults here (and of every field below) are
+    the environment as it was before that randomisation (no wind, whole scans, no crossing obstacle, the
+    planar heuristic, no deviation cost), so that an older configuration trains what it trained.
     wind_probability, wind_mps, turbulence_probability: the share of episodes with a steady horizontal
     wind, its speed range (direction uniform), and the share of those with gusts on top (the simple
     model's Gauss-Markov turbulence, 1 m/s per axis).
@@ -179,10 +181,12 @@ class EnvConfig:
     structure_share: in cva stage 4 and single stage 3, the share of episodes in a 3D world (a beam, a
     window, a bridge, a ceiling or a hoop across the line: `_structure`); the others are stage-3 cuboid
     worlds. heuristic_form: the collision heuristic of the reward's c(t) (perception.heuristic: "3d" or the
-    paper's "azimuth"), which must match the one the switch uses in flight.
-    moving_probability, moving_speed_mps: the share of cva/single episodes (from their second stage) with
-    one more obstacle that crosses the line to the goal, and its speed range (m/s); it crosses at a random
-    point of the middle of the line, timed to meet a vehicle flying at 0.5-1.5 m/s.
+    paper's "azimuth"); the switch should fly the form its pi_cva was trained with (BrainConfig.heuristic,
+    `--heuristic`).
+    moving_probability, moving_speed_mps: the share of cva/single episodes (from cva's second stage, single's
+    first: the worlds of cva stage 2 and on) with one more obstacle that crosses the line to the goal, and
+    its speed range (m/s); it crosses at a random point of the middle of the line, timed to meet a vehicle
+    flying at 0.5-1.5 m/s.
     cva_max_steps: the cva/single time limit in steps (the paper's 20 steps = 0.8 s cannot reach a goal
     4 m away at 1.5 m/s; 250 steps = 10 s can, with room to go around a cuboid). goal_radius_m: r_g.
     collision_m: training's collision distance (the paper's 0.35 m; flight counts 0.25 m); a vehicle
@@ -203,21 +207,21 @@ class EnvConfig:
     stage2_box_m: tuple[float, float, float] = (2.0, 2.0, 0.8)
     stage1_mix: float = 0.3
     extra_time_s: float = 3.0
-    time_constant_s: tuple[float, float] = (0.08, 0.7)
-    command_delay_steps: tuple[int, int] = (0, 6)
-    accel_limit_mps2: tuple[float, float] = (1.5, 3.0)
-    wind_probability: float = 0.5
+    time_constant_s: tuple[float, float] = (0.08, 0.6)
+    command_delay_steps: tuple[int, int] = (0, 4)
+    accel_limit_mps2: tuple[float, float] = (2.0, 2.0)
+    wind_probability: float = 0.0
     wind_mps: tuple[float, float] = (0.0, 5.0)
     turbulence_probability: float = 0.5
     velocity_noise_mps: float = 0.02
-    range_noise_m: tuple[float, float] = (0.0, 0.03)
-    dropout: tuple[float, float] = (0.0, 0.15)
+    range_noise_m: tuple[float, float] = (0.0, 0.02)
+    dropout: tuple[float, float] = (0.0, 0.1)
     sector_loss: tuple[float, float] = (0.0, 0.3)
-    sector_loss_probability: float = 0.3
-    moving_probability: float = 0.3
+    sector_loss_probability: float = 0.0
+    moving_probability: float = 0.0
     moving_speed_mps: tuple[float, float] = (0.1, 0.5)
     structure_share: float = 0.5
-    heuristic_form: str = "3d"
+    heuristic_form: str = "azimuth"
     cva_max_steps: int = 250
     goal_radius_m: float = 0.2
     collision_m: float = 0.35
@@ -434,8 +438,9 @@ class DualtrackVecEnv:
             reference, start, world = self._obstacle_task(rng, stage)
             goal = reference.goal
             max_steps = cfg.cva_max_steps
-        _spawn(model, start, cfg.spawn_tolerance_m)  # in still air: the wind starts with the episode
-        model.set_wind(wind_ned, turbulence)
+        model.set_wind(np.zeros(3), False)  # the climb to the start in still air (a JSBSim model is reused)
+        _spawn(model, start, cfg.spawn_tolerance_m)
+        model.set_wind(wind_ned, turbulence)  # the wind starts with the episode
         lidar = None
         sector_loss = 0.0
         if self.kind != "trt":
@@ -722,6 +727,7 @@ def _obstacles(rng: np.random.Generator, world_stage: int, start: np.ndarray, go
 
 
 STRUCTURES = ("beam", "window", "bridge", "ceiling", "hoop")
+UNDER_GAP_M = 1.4  # the lowest underside of a beam or a bridge: 0.35 + 0.35 m of margins and a 0.7 m band
 
 
 def _structure(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray) -> list:
@@ -736,8 +742,9 @@ def _structure(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray) ->
     - ceiling: a slab 10 x 10 m, 0.5-1.0 m above the line's higher end, with two cuboids under it: round the cuboids,
       and the ceiling, which blocks nothing the vehicle flies towards, is not in the way;
     - hoop: a ring (radius 0.6-0.9 m) standing on the line: through, or round.
-    Boxes and the hoop face along the line (yaw); the heights are clipped so that every gap the vehicle
-    must use is at least 0.9 m."""
+    Boxes and the hoop face along the line (yaw); a beam's or a bridge's underside is at least UNDER_GAP_M
+    above the ground, so that the way under leaves a band at least 0.35 m high between the lowest a vehicle
+    may fly (min_height_m 0.35 m) and the collision distance (0.35 m) below it."""
     line = goal - start
     heading = math.atan2(line[1], line[0])
     u = rng.uniform(0.4, 0.6)
@@ -757,7 +764,7 @@ def _structure(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray) ->
 
     if kind == "beam":
         thick, high = rng.uniform(0.2, 0.5, 2)
-        mid = max(altitude + rng.uniform(-0.3, 0.3), 0.9 + 0.5 * high)
+        mid = max(altitude + rng.uniform(-0.3, 0.3), UNDER_GAP_M + 0.5 * high)
         return [box(c, mid - 0.5 * high, mid + 0.5 * high, thick, 8.0)]
     if kind == "window":
         w, h = rng.uniform(1.0, 1.6, 2)
@@ -776,7 +783,7 @@ def _structure(rng: np.random.Generator, start: np.ndarray, goal: np.ndarray) ->
         return parts
     if kind == "bridge":
         depth = rng.uniform(1.0, 3.0)
-        bottom = max(0.9, altitude - rng.uniform(0.3, 0.6))
+        bottom = max(UNDER_GAP_M, altitude - rng.uniform(0.3, 0.6))
         return [box(c, bottom, 5.0, depth, 8.0)]
     if kind == "ceiling":
         height = max(-float(start[2]), -float(goal[2])) + rng.uniform(0.5, 1.0)

@@ -127,7 +127,8 @@ def card(onnx_path: Path, run: Path, worlds: Path | None, status: str, config_fi
         f"| reward | `{json.dumps(env.get('reward', {}))}` |",
         f"| code | {code_line(train.get('code', []), meta)} |",
         f"| reproduce | `dualtrack train {kind} --config {config_file} --seed {td3.get('seed', '?')}` at the "
-        "training commit (bit-identical on the same machine and library versions: tests/test_policies.py) |",
+        "training commit (a run never resumed is bit-identical on the same machine and library versions: "
+        "tests/test_policies.py) |",
         f"| curves | `{onnx_path.stem}_curves.png` |",
         "",
         "## Evaluation: held-out episodes during training",

@@ -35,7 +35,6 @@ import dataclasses
 import itertools
 import json
 import math
-import multiprocessing
 import sys
 import tempfile
 import time
@@ -220,11 +219,9 @@ class TrainWorker:
 
         out.mkdir(parents=True, exist_ok=True)
         start = time.perf_counter()
-        td3 = item.td3
-        if multiprocessing.current_process().daemon:
-            # a pool's worker may not start processes: the run's vehicles step in it (the same run, bit for
-            # bit; the sweep has the cores busy with its other runs)
-            td3 = dataclasses.replace(td3, collector="inline")
+        # A sweep spreads its runs over the cores (or a pool's worker, which may not start processes): each
+        # run's vehicles and evaluations step in its own process (the same run, bit for bit).
+        td3 = dataclasses.replace(item.td3, collector="inline")
         with (out / LOG_FILE).open("a") as log, contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
             summary = train(td3, item.env, out, resume=item.resume, progress=False, on_checkpoint=send)
         return run_row(item, summary, time.perf_counter() - start)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import math
 import os
 import random
 import sys
@@ -169,6 +170,11 @@ def train(
     step): the summary's `last_eval`. init_checkpoint: cfg.init_from already loaded and checked
     (`check_init_from`), so that a caller that checked it first does not load it twice; None: loaded here.
     on_checkpoint(out_dir): called after each checkpoint is written (a sweep on Ray sends the folder home)."""
+    if cfg.round_steps < 1 or cfg.round_steps * env_cfg.num_envs > cfg.buffer_size:
+        raise ValueError(
+            f"td3.round_steps must be >= 1 and round_steps x num_envs at most buffer_size, got {cfg.round_steps} "
+            f"x {env_cfg.num_envs} (buffer {cfg.buffer_size})"
+        )
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.torch_threads)
@@ -274,6 +280,13 @@ def _resume(ckpt_path: Path, env_cfg: EnvConfig, nets: _Networks, rb: ReplayBuff
     # fields added to the observation config since (with their defaults) do not make it another layout
     if ck["meta"]["kind"] != env_cfg.kind or _obs_config_from_meta(ck["meta"]) != env_cfg.observation:
         raise ValueError(f"--resume: {ckpt_path} was trained for another kind or observation layout")
+    saved_env, env_now = dict(ck["meta"].get("env") or {}), config_to_dict(env_cfg)
+    if saved_env != env_now:  # a field added since, or a configuration edited: another environment
+        keys = sorted(k for k in set(saved_env) | set(env_now) if saved_env.get(k) != env_now.get(k))
+        raise ValueError(
+            f"--resume: {ckpt_path} was trained in another environment (env: {', '.join(keys)[:200]}); resume it "
+            "with the configuration and the code it started with"
+        )
     nets.load(ck, _CHECKPOINT_KEYS)
     rb.restore(ck["replay"])
     state.update(ck["state"])
@@ -322,16 +335,26 @@ class _Run:
             eval_episodes=cfg.eval_episodes,
             eval_seed=cfg.eval_seed,
         )
-        self.collector = make_collector(cfg.collector, spec)
-        # Held-out evaluations in a worker of their own: an evaluation of 48 episodes takes as long as
-        # dozens of rounds, and in the collector it would hold the learner up that long. Each is recorded
-        # (logged, best.pt) at the next checkpoint, or at the end, whenever it finished: the run does not
-        # depend on when that was.
-        self.evaluator = make_collector(cfg.collector, spec)
+        self.collector = self.evaluator = None
+        try:
+            self.collector = make_collector(cfg.collector, spec)
+            # Held-out evaluations in a worker of their own: an evaluation of 48 episodes takes as long as
+            # dozens of rounds, and in the collector it would hold the learner up that long. Each is recorded
+            # (logged, best.pt) at the first checkpoint after the one it was submitted at, or at the end,
+            # whenever it finished: the run does not depend on when that was. A checkpoint carries those not
+            # yet recorded (with their weights), and a resumed run submits them again.
+            self.evaluator = make_collector(cfg.collector, spec)
+            self.stage = stage_at(state["step"], cfg.stage_starts, env_cfg.kind)
+            self.collector.submit(("reset", state["step"], self.stage))
+            self.collector.take()
+        except BaseException:
+            self.close()
+            raise
         self.pending_evals: list[dict] = []
-        self.stage = stage_at(state["step"], cfg.stage_starts, env_cfg.kind)
-        self.collector.submit(("reset", state["step"], self.stage))
-        self.collector.take()
+        for request in state.pop("pending_evals", []):  # a resumed run's evaluations not yet recorded
+            self.evaluator.submit(("evaluate", request["weights"], request["stage"]))
+            self.pending_evals.append(request)
+        self.last_stage = min(1 + len(cfg.stage_starts), n_stages(env_cfg.kind))  # the run's own last stage
         self.episodes_csv = _CsvLog(out / "episodes.csv")
         self.eval_csv = _CsvLog(out / "eval.csv")
         state.setdefault("update_debt", 0.0)
@@ -340,7 +363,6 @@ class _Run:
         self.next_ckpt = (state["step"] // cfg.checkpoint_every + 1) * cfg.checkpoint_every
         self.next_eval = (state["step"] // cfg.eval_every + 1) * cfg.eval_every
         self.next_log = (state["step"] // cfg.log_every + 1) * cfg.log_every
-        self.eval_due = False
         self.recent_returns: list[float] = []
         self.recent_errors: list[float] = []
         self.losses = {"qf_loss": float("nan"), "actor_loss": float("nan")}
@@ -358,8 +380,6 @@ class _Run:
         if stage != self.stage:
             self.stage = stage
             print(f"step {state['step']}: curriculum stage {stage}", flush=True)
-        if self.eval_due:
-            self._submit_evaluation()
         n = self.env_cfg.num_envs
         n_steps = min(cfg.round_steps, -(-(cfg.total_timesteps - state["step"]) // n))
         self.collector.submit(("collect", actor_weights(self.nets.actor), state["step"], n_steps, stage))
@@ -374,7 +394,7 @@ class _Run:
             self._print_progress(stage)
         if state["step"] >= self.next_eval:
             self.next_eval = (state["step"] // cfg.eval_every + 1) * cfg.eval_every
-            self.eval_due = True  # at the next round's start (or at the end)
+            self._submit_evaluation()
         if state["step"] >= self.next_ckpt or state["step"] >= cfg.total_timesteps:
             self.next_ckpt = (state["step"] // cfg.checkpoint_every + 1) * cfg.checkpoint_every
             self._checkpoint()
@@ -385,32 +405,32 @@ class _Run:
         try:
             self.bar.close()
             self._learn()  # what the last round's transitions earned
-            self._record_evaluations()
-            last = self.state.get("last_eval")
-            if last is None or last["step"] != self.state["step"]:
+            submitted = [r["step"] for r in self.pending_evals] + [(self.state.get("last_eval") or {}).get("step")]
+            if self.state["step"] not in submitted:
                 self._submit_evaluation()
-            self._checkpoint()
+            self._checkpoint(final=True)
         finally:
             self.close()
         return json.loads((self.out / "progress.json").read_text())
 
     def close(self) -> None:
-        self.collector.close()
-        self.evaluator.close()
+        for worker in (self.collector, self.evaluator):
+            if worker is not None:
+                worker.close()
 
     def _submit_evaluation(self) -> None:
         """Ask the evaluator for a held-out evaluation of the actor now (`_record_evaluations` takes it)."""
-        self.eval_due = False
         weights = actor_weights(self.nets.actor)
         self.evaluator.submit(("evaluate", weights, self.stage))
         self.pending_evals.append(
             {"step": self.state["step"], "stage": self.stage, "weights": weights, "wall_s": self.state["wall_s"]}
         )
 
-    def _record_evaluations(self) -> None:
-        """Every evaluation submitted and not yet recorded, in order (waiting for those still running)."""
+    def _record_evaluations(self, before_step: float = math.inf) -> None:
+        """The evaluations submitted before `before_step` and not yet recorded, in order (waiting for those
+        still running)."""
         waited = time.perf_counter()
-        while self.pending_evals:
+        while self.pending_evals and self.pending_evals[0]["step"] < before_step:
             self._record_evaluation(self.pending_evals.pop(0), self.evaluator.take())
         self.state["learner_wait_s"] += time.perf_counter() - waited
 
@@ -456,18 +476,18 @@ class _Run:
         self.eval_csv.write({"step": step, "wall_s": round(request["wall_s"], 1), "stage": stage, **summary})
         print(f"eval step {step} stage {stage}: {json.dumps(summary)}", flush=True)
         state["last_eval"] = {"step": step, "stage": stage, **summary}
-        if stage == n_stages(self.env_cfg.kind) and _better(summary, state["best_eval"]):
+        if stage == self.last_stage and _better(summary, state["best_eval"]):
             state["best_eval"] = {"step": step, **summary}
-            actor = Actor(self.nets.actor.net[0].in_features, self.act_dim, tuple(self.cfg.hidden_sizes))
-            actor.load_state_dict(request["weights"])
-            _save_best(self.out / "best.pt", self.meta, actor, state)
+            _save_best(self.out / "best.pt", self.meta, request["weights"], {**state, "step": step})
 
-    def _checkpoint(self) -> None:
-        """The evaluations finished since the last one, then checkpoint.pt, progress.json and curves.png."""
-        self._record_evaluations()
+    def _checkpoint(self, final: bool = False) -> None:
+        """The evaluations submitted before this step (all of them at the end), then checkpoint.pt (with the
+        evaluations still to record), progress.json and curves.png."""
         out, state = self.out, self.state
+        self._record_evaluations(math.inf if final else state["step"])
+        saved = {**state, "pending_evals": [dict(r) for r in self.pending_evals]}
         _save_checkpoint(
-            out / "checkpoint.pt", self.meta, self.nets, self.rb, self.cfg.checkpoint_buffer, state, self.rng
+            out / "checkpoint.pt", self.meta, self.nets, self.rb, self.cfg.checkpoint_buffer, saved, self.rng
         )
         _write_progress(out, state, self.recent_returns, self.recent_errors)
         plot_curves(out)
@@ -546,10 +566,11 @@ def _better(summary: dict, best: dict | None) -> bool:
     return key > (best["success"], -best["collided"], best["return"])
 
 
-def _save_best(path: Path, meta: dict, actor: Actor, state: dict) -> None:
-    """best.pt: the actor of the best held-out evaluation in the last curriculum stage (load_actor reads it)."""
+def _save_best(path: Path, meta: dict, actor_weights: dict, state: dict) -> None:
+    """best.pt: the actor's weights of the best held-out evaluation in the run's last curriculum stage, with
+    the state at that evaluation's step (load_actor reads it)."""
     tmp = path.with_suffix(".tmp")
-    torch.save({"meta": meta, "actor": actor.state_dict(), "state": dict(state)}, tmp)
+    torch.save({"meta": meta, "actor": actor_weights, "state": dict(state)}, tmp)
     os.replace(tmp, path)
 
 

@@ -296,11 +296,13 @@ def _structures(rng: np.random.Generator, p: Mapping[str, Any]) -> tuple | None:
     - beam: a bar 0.2-0.5 m deep and high, centred 1.7-2.3 m up: over or under;
     - window: a wall 0.2 m thick from the ground to 5 m with a hole 1.0-1.6 m wide and high, its centre
       -0.8..+0.8 m east of the line and 1.8-2.4 m up: through;
-    - bridge: a deck 1-3 m deep from 1.1-1.6 m up to 5 m: under.
-    The structures stand at evenly spaced stations (+-1 m) between 4 m from the start and 4 m from the goal;
-    the upright obstacles (boxes and cylinders of 0.4-1.2 m) keep 1.5 m along the line from every
-    structure, the usual 1 m from the start and the goal, and the top view's 1 m gap (the structures,
-    which leave a way over, under or through by construction, are not in the top-view check)."""
+    - bridge: a deck 1-3 m deep from 1.4-1.8 m up to 5 m: under (a band of at least 0.7 m between the
+      lowest a vehicle may fly, 0.35 m, and the collision distance below the deck).
+    The structures stand at evenly spaced stations (+-1 m) between 4 m from the start and 4 m from the goal,
+    with at least 2 m between two of them (face to face; a draw that breaks it is redrawn); the upright
+    obstacles (boxes and cylinders of 0.4-1.2 m) keep 1.5 m along the line from every structure's face, the
+    usual 1 m from the start and the goal, and the top view's 1 m gap (the structures, which leave a way
+    over, under or through by construction, are not in the top-view check)."""
     length, width = float(p["length"]), float(p["width"])
     n = int(p["structures"])
     points = np.array([[0.0, 0.0, ALTITUDE_Z_M], [length, 0.0, ALTITUDE_Z_M]])
@@ -309,12 +311,14 @@ def _structures(rng: np.random.Generator, p: Mapping[str, Any]) -> tuple | None:
     stations = np.linspace(4.0, length - 4.0, n + 2)[1:-1] if n > 1 else np.array([length / 2.0])
     stations = np.clip(stations + rng.uniform(-1.0, 1.0, n), 4.0, length - 4.0)
     structures: list[dict] = []
+    half_depths = []
     for x in stations:
         kind = STRUCTURE_KINDS[int(rng.integers(len(STRUCTURE_KINDS)))]
         if kind == "beam":
             depth, high = rng.uniform(0.2, 0.5, 2)
             mid = rng.uniform(1.7, 2.3)
             structures.append(_slab(x, 0.0, mid - high / 2.0, mid + high / 2.0, depth, span))
+            half_depths.append(depth / 2.0)
         elif kind == "window":
             w, h = rng.uniform(1.0, 1.6, 2)
             east = rng.uniform(-0.8, 0.8)
@@ -327,9 +331,15 @@ def _structures(rng: np.random.Generator, p: Mapping[str, Any]) -> tuple | None:
                 _slab(x, east, 0.0, sill, 0.2, w),
                 _slab(x, east, top, OBSTACLE_HEIGHT_M, 0.2, w),
             ]
+            half_depths.append(0.1)
         else:
             depth = rng.uniform(1.0, 3.0)
-            structures.append(_slab(x, 0.0, rng.uniform(1.1, 1.6), OBSTACLE_HEIGHT_M, depth, span))
+            structures.append(_slab(x, 0.0, rng.uniform(1.4, 1.8), OBSTACLE_HEIGHT_M, depth, span))
+            half_depths.append(depth / 2.0)
+    half_depths = np.array(half_depths)
+    # 2 m of open way between two structures, face to face, so that each is passed on its own
+    if n > 1 and np.any(np.diff(stations) < half_depths[:-1] + half_depths[1:] + 2.0):
+        return None
     count = round(float(p["density"]) * length * width / 100.0)
     _check_count(count)
     uprights = []
@@ -338,7 +348,8 @@ def _structures(rng: np.random.Generator, p: Mapping[str, Any]) -> tuple | None:
             xy = np.array([rng.uniform(0.0, length), rng.uniform(-width / 2.0, width / 2.0)])
             size = rng.uniform(0.4, 1.2, 2)
             candidate = _box(xy, size, rng.uniform(0.0, math.pi)) if rng.random() < 0.5 else _cylinder(xy, size[0] / 2)
-            clear_of_structures = np.min(np.abs(stations - xy[0])) >= 1.5 + 0.9  # 0.9: the largest half-diagonal
+            # 1.5 m from every structure's face (0.9 m: the largest half-diagonal of an upright)
+            clear_of_structures = np.min(np.abs(stations - xy[0]) - half_depths) >= 1.5 + 0.9
             if np.min(_surface_distance(candidate, ends)) >= KEEPOUT_M and clear_of_structures:
                 break
         else:  # pragma: no cover
