@@ -43,14 +43,14 @@ def _read_csv(path: Path) -> list[dict]:
 
 
 def cpu_model() -> str:
-    """This machine's CPU model, from /proc/cpuinfo ("unknown CPU" elsewhere)."""
+    """This machine's CPU model, from /proc/cpuinfo (platform.processor(), or "unknown CPU", elsewhere)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
                 return line.split(":", 1)[1].strip()
     except OSError:
         pass
-    return "unknown CPU"
+    return platform.processor() or "unknown CPU"
 
 
 def randomisation(env: dict) -> str:

@@ -36,6 +36,7 @@ from flight.cloud_wire import MAC_BYTES, Reassembler, encode_scan  # noqa: E402
 from flight.mission import load_mission  # noqa: E402
 from perception.cloud import Cloud  # noqa: E402
 from perception.frames import euler_to_quat_wxyz  # noqa: E402
+from policies.training.model_card import cpu_model  # noqa: E402
 from sitl.lidar import LidarConfig, LidarSimulator  # noqa: E402
 from sitl.world import World  # noqa: E402
 
@@ -53,16 +54,6 @@ def measure(fn: Callable[[int], object], seconds: float, warmup: int = 20) -> di
         i += 1
     ms = np.asarray(times_s) * 1e3
     return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99))}
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def blake2b(signed: bytes) -> bytes:
