@@ -548,8 +548,8 @@ def test_a_model_card_records_the_training_commits_the_episodes_and_how_to_repro
     resume), whether its tree was dirty, the episodes, the randomisation and the command that reproduces it."""
     import json as _json
 
-    from policies.training.export import git_commit
     from policies.training.model_card import _meta, card
+    from policies.training.provenance import git_commit
 
     out, path, _ = trained
     text = card(path, out, None, "Status: a test.", "policies/configs/trt.yaml")

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -30,6 +29,7 @@ import torch
 
 from flight.exit_codes import EXIT_BAD_INPUT, EXIT_OK
 from policies.observations import ACT_DIM, KINDS, ObservationConfig
+from policies.training.provenance import git_commit
 
 META_PREFIX = "dualtrack."
 META_KEYS = (
@@ -43,21 +43,6 @@ META_KEYS = (
     "git_commit",
     "git_dirty",
 )
-
-
-def git_commit(repo_dir: str | Path | None = None) -> tuple[str, bool]:
-    """(commit hash, dirty) of the checkout holding this file; ("unknown", False) without git."""
-    cwd = Path(repo_dir) if repo_dir else Path(__file__).resolve().parent
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True, text=True, check=True, timeout=10
-        ).stdout.strip()
-        status = subprocess.run(
-            ["git", "status", "--porcelain"], cwd=cwd, capture_output=True, text=True, check=True, timeout=30
-        ).stdout
-        return commit, bool(status.strip())
-    except (OSError, subprocess.SubprocessError):
-        return "unknown", False
 
 
 def policy_metadata(kind: str, config: ObservationConfig, train_config: dict) -> dict[str, str]:

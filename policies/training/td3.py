@@ -36,8 +36,8 @@ import torch.nn.functional as F
 
 from policies.training.collect import Batch, CollectorSpec, actor_weights, make_collector
 from policies.training.envs import DualtrackVecEnv, EnvConfig, n_stages, planar_stages
-from policies.training.export import git_commit
 from policies.training.networks import Actor, QNetwork
+from policies.training.provenance import git_commit
 
 
 @dataclass(frozen=True)
