@@ -176,7 +176,7 @@ def obstacle_regions(points_level: np.ndarray, config: HeuristicConfig | None = 
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"obstacle_regions: points_level must have shape (M, 3), got {points.shape}")
     # Only points in the box around the trigger range and the band can make a region.
-    reach = np.array([config.trigger_range_m, config.trigger_range_m, config.vertical_band_m])
+    reach = _reach(config)
     occupied = _occupancy(within_box(kernel_input(points), -reach, reach), config)
     return _runs(occupied, _TWO_PI / config.n_azimuth_bins)
 

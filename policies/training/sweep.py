@@ -168,7 +168,7 @@ def _check_same_run(folder: Path, td3, env) -> None:
     configuration but for the length (td3.total_timesteps, which --steps may extend) and td3.collector (which
     gives the same run in or beside the learner's process). SweepError otherwise:
     a grid or configuration edited since would continue another run's checkpoint under this run's name."""
-    from policies.training.td3 import config_to_dict
+    from policies.training.td3 import config_differences, config_to_dict
 
     try:
         saved = json.loads((folder / "config.json").read_text())
@@ -176,12 +176,9 @@ def _check_same_run(folder: Path, td3, env) -> None:
         raise SweepError(f"{folder}: has a checkpoint but no readable config.json; not resumed") from None
     planned = {"td3": config_to_dict(td3), "env": config_to_dict(env)}
     for section in ("td3", "env"):
-        have, want = dict(saved.get(section) or {}), dict(planned[section])
-        for key in ("total_timesteps", "collector"):  # the length, and where the vehicles step (the same run)
-            have.pop(key, None)
-            want.pop(key, None)
-        if have != want:
-            keys = sorted(k for k in set(have) | set(want) if have.get(k) != want.get(k))
+        # the length, and where the vehicles step (the same run), may differ
+        keys = config_differences(saved.get(section), planned[section], ignore=("total_timesteps", "collector"))
+        if keys:
             raise SweepError(
                 f"{folder} was trained with another configuration ({section}: {', '.join(keys)[:200]}); "
                 "resume it with the configuration it started with, or choose another --out"

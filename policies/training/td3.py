@@ -156,6 +156,13 @@ def config_to_dict(obj) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(obj), default=str))
 
 
+def config_differences(saved: dict | None, wanted: dict, ignore: tuple[str, ...] = ()) -> list[str]:
+    """The top-level keys (sorted) whose values differ between a configuration saved with a run (config_to_dict
+    of it; None: nothing saved) and the one wanted now, but for `ignore`; [] when they are the same."""
+    have, want = dict(saved or {}), dict(wanted)
+    return sorted(k for k in (set(have) | set(want)) - set(ignore) if have.get(k) != want.get(k))
+
+
 def train(
     cfg: TD3Config,
     env_cfg: EnvConfig,
@@ -280,9 +287,8 @@ def _resume(ckpt_path: Path, env_cfg: EnvConfig, nets: _Networks, rb: ReplayBuff
     # fields added to the observation config since (with their defaults) do not make it another layout
     if ck["meta"]["kind"] != env_cfg.kind or _obs_config_from_meta(ck["meta"]) != env_cfg.observation:
         raise ValueError(f"--resume: {ckpt_path} was trained for another kind or observation layout")
-    saved_env, env_now = dict(ck["meta"].get("env") or {}), config_to_dict(env_cfg)
-    if saved_env != env_now:  # a field added since, or a configuration edited: another environment
-        keys = sorted(k for k in set(saved_env) | set(env_now) if saved_env.get(k) != env_now.get(k))
+    keys = config_differences(ck["meta"].get("env"), config_to_dict(env_cfg))
+    if keys:  # a field added since, or a configuration edited: another environment
         raise ValueError(
             f"--resume: {ckpt_path} was trained in another environment (env: {', '.join(keys)[:200]}); resume it "
             "with the configuration and the code it started with"
@@ -367,10 +373,6 @@ class _Run:
         self.recent_errors: list[float] = []
         self.losses = {"qf_loss": float("nan"), "actor_loss": float("nan")}
         self.bar = _Bar(cfg.total_timesteps, state["step"], enabled=progress)
-
-    def act_deterministic(self, obs: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return self.nets.actor(torch.from_numpy(np.asarray(obs, np.float32))).numpy()
 
     def round(self) -> None:
         """One round: the collector steps every vehicle round_steps times (fewer at the end) with the actor

@@ -363,10 +363,11 @@ class AgentMaker:
 @dataclass(frozen=True)
 class BenchPayload:
     """What a bench worker needs, as values and bytes (it may be on another machine): the missions with
-    their meshes, the agents, the policy files, the decision core's base configuration, the vehicle model
-    and the start jitter."""
+    their meshes and where they came from, the agents, the policy files, the decision core's base
+    configuration, the vehicle model and the start jitter."""
 
     missions: tuple[MissionBundle, ...]
+    sources: tuple[str, ...]  # each mission's BenchMission.source, for its runs
     agents: tuple[str, ...]
     policy_files: tuple[tuple[str, bytes], ...]
     base: BrainConfig | None
@@ -385,16 +386,10 @@ class RunItem:
 
 @dataclass(frozen=True)
 class RunOutcome:
-    """What a worker sends back of one run (a BenchRun but for what the caller knows: source, vehicle)."""
+    """What a worker sends back of one run: the run, and seed 0's flown track for the figures."""
 
-    metrics: dict
-    end_reason: str
-    wall_s: float
-    flight_time_s: float
-    track: FlownTrack | None  # seed 0's, for the figures
-    steps: int = 0
-    guarded_steps: int = 0
-    governed_steps: int = 0
+    run: BenchRun
+    track: FlownTrack | None
 
 
 class BenchWorker:
@@ -445,7 +440,7 @@ class BenchWorker:
             agent_name=item.agent,
             world=self.world(item.mission),
         )
-        return _outcome(flown, item.seed)
+        return _outcome(flown, item.seed, self.payload.sources[item.mission], self.payload.fdm)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -484,21 +479,22 @@ def _progress(enabled: bool, total: int) -> Iterator:
         yield lambda description: bar.update(task, advance=1, description=description)
 
 
-def _outcome(flown: EpisodeResult, seed: int) -> RunOutcome:
+def _outcome(flown: EpisodeResult, seed: int, source: str, fdm: str) -> RunOutcome:
     metrics = flown.metrics.to_dict()
     if tuple(metrics) != RUN_KEYS:  # the contract, in its order: never write another shape
         raise RuntimeError(f"run metrics have keys {tuple(metrics)}, the contract is {RUN_KEYS}")
-    track = _track(flown) if seed == 0 else None
-    return RunOutcome(
+    run = BenchRun(
         metrics,
         flown.end_reason,
+        source,
+        fdm,
         flown.wall_s,
         flown.flight_time_s,
-        track,
         steps=len(flown.policy),
         guarded_steps=flown.guarded_steps,
         governed_steps=flown.governed_steps,
     )
+    return RunOutcome(run, _track(flown) if seed == 0 else None)
 
 
 def bench_items(missions: Sequence[BenchMission], agents: Sequence[str], seeds: int) -> list[RunItem]:
@@ -555,21 +551,10 @@ def run_bench(
 
 
 def _add_run(result: BenchResult, item: RunItem, outcome: RunOutcome) -> BenchRun:
-    bench_mission = result.missions[item.mission]
-    run = BenchRun(
-        outcome.metrics,
-        outcome.end_reason,
-        bench_mission.source,
-        result.fdm,
-        outcome.wall_s,
-        outcome.flight_time_s,
-        steps=outcome.steps,
-        guarded_steps=outcome.guarded_steps,
-        governed_steps=outcome.governed_steps,
-    )
+    """The outcome's run, its track kept for the figures."""
     if outcome.track is not None:
-        result.tracks[(bench_mission.name, item.agent)] = outcome.track
-    return run
+        result.tracks[(result.missions[item.mission].name, item.agent)] = outcome.track
+    return outcome.run
 
 
 def _run_serial(result: BenchResult, maker: AgentMaker, jitter_m: float, advance) -> None:
@@ -582,7 +567,8 @@ def _run_serial(result: BenchResult, maker: AgentMaker, jitter_m: float, advance
             agent = maker.make(name, mission, reference)
             for seed in range(result.seeds):
                 flown = fly(mission, agent, result.fdm, seed, start_jitter_m=jitter_m, agent_name=name, world=world)
-                result.runs.append(_add_run(result, RunItem(m, name, seed), _outcome(flown, seed)))
+                outcome = _outcome(flown, seed, item.source, result.fdm)
+                result.runs.append(_add_run(result, RunItem(m, name, seed), outcome))
                 advance(f"{mission.name} {name} seed {seed}: {flown.end_reason}")
 
 
@@ -598,6 +584,7 @@ def _run_workers(
     """On worker processes or Ray: the payload built once, the outcomes put back in the bench's order."""
     payload = BenchPayload(
         missions=tuple(MissionBundle.of(m.mission) for m in result.missions),
+        sources=tuple(m.source for m in result.missions),
         agents=tuple(result.agents),
         policy_files=maker.policy_files(),
         base=maker.base,
@@ -620,7 +607,7 @@ def _run_workers(
                 item = items[index]
                 done[index] = outcome
                 mission = result.missions[item.mission].name
-                advance(f"{mission} {item.agent} seed {item.seed}: {outcome.end_reason}")
+                advance(f"{mission} {item.agent} seed {item.seed}: {outcome.run.end_reason}")
     finally:  # in the bench's order, whatever finished (all of it, unless interrupted or failed)
         result.runs.extend(_add_run(result, items[i], done[i]) for i in sorted(done))
 

@@ -105,13 +105,13 @@ LOOP_TRANSITIONS = {"trt": 40_000, "cva": 12_000}
 def loop_rate(kind: str, collector: str) -> dict:
     """One short training run of the shipped configuration (see the module docstring): its progress.json."""
     import dataclasses
-    import json
     import tempfile
 
     from policies.training.config import load_train_config
     from policies.training.td3 import train
 
     td3, env = load_train_config(REPO / "policies" / "configs" / f"{kind}.yaml", kind)
+    planned_total = td3.total_timesteps
     total = LOOP_WARMUP + LOOP_TRANSITIONS[kind]
     td3 = dataclasses.replace(
         td3, total_timesteps=total, learning_starts=LOOP_WARMUP, demo_transitions=0, collector=collector,
@@ -120,11 +120,7 @@ def loop_rate(kind: str, collector: str) -> dict:
     )  # fmt: skip
     with tempfile.TemporaryDirectory() as out:
         summary = train(td3, env, out, progress=False)
-        summary["planned_total"] = load_train_config(REPO / "policies" / "configs" / f"{kind}.yaml", kind)[
-            0
-        ].total_timesteps
-        (Path(out) / "progress.json").write_text(json.dumps(summary))
-    return summary
+    return {**summary, "planned_total": planned_total}
 
 
 def loop_table() -> None:

@@ -43,19 +43,9 @@ REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))  # runnable as a plain script from anywhere
 
 from flight.mavlink_gate import Signer, _x25  # noqa: E402
+from policies.training.model_card import cpu_model  # noqa: E402
 
 PHASES = ("quiet", "mavlink", "cloud", "both")
-
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def thread_cpu_s(native_id: int) -> float:
