@@ -38,7 +38,8 @@ def test_the_sets_share_no_world_and_no_retired_seed():
         for first, last in SETS[a].seed_ranges():
             assert not any(first <= hi and lo <= last for lo, hi in RETIRED), a
     assert {s.role for s in SETS.values()} == {"validation", "test"}
-    assert len(worlds("validation")) == len(worlds("test")) == 200 and len(worlds("test-clutter")) == 100
+    assert len(worlds("validation")) == len(worlds("test")) == 200 and len(worlds("test-clutter")) == 200
+    assert len(worlds("validation-clutter")) == 200
 
 
 def test_the_paper_missions_are_a_test_set_and_every_set_can_be_built():

@@ -7,7 +7,8 @@ td3:
   gamma: 0.98
   batch_size: 256
   learning_starts: 10000
-  updates_per_transition: 0.25   # the learner's core sets the pace (docs/BENCHMARKS.md, "Training throughput")
+  updates_per_transition: 0.15   # the learner's core sets the pace: 0.15 fits 3.1M transitions in 60 min (docs/BENCHMARKS.md,
+                                 # "The training loop"); 465k updates, 1.8x the interim tracker's 260k
   exploration_noise: 0.1
   hidden_sizes: [128, 128]
   torch_threads: 1

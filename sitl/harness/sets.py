@@ -60,8 +60,8 @@ SETS: dict[str, WorldSet] = {
         WorldSet(
             "validation-clutter",
             "validation",
-            (f"mixed:seed=21000,count=100,{PAPER_CLUTTER}",),
-            description="100 mixed worlds at the paper's clutter",
+            (f"mixed:seed=21000,count=200,{PAPER_CLUTTER}",),
+            description="200 mixed worlds at the paper's clutter (issue 20's measure)",
         ),
         WorldSet(
             "validation-3d",
@@ -78,8 +78,8 @@ SETS: dict[str, WorldSet] = {
         WorldSet(
             "test-clutter",
             "test",
-            (f"mixed:seed=31000,count=100,{PAPER_CLUTTER}",),
-            description="100 mixed worlds at the paper's clutter",
+            (f"mixed:seed=31000,count=200,{PAPER_CLUTTER}",),
+            description="200 mixed worlds at the paper's clutter (issue 20's measure)",
         ),
         WorldSet(
             "test-3d",
