@@ -35,14 +35,22 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
-    from flight.mission import load_mission
+    from flight.mission import MissionError, load_mission
     from policies.reference import Reference
     from sitl.world import World
 
-    for path in args.missions:
-        mission = load_mission(path)
+    bad = 0
+    for path in args.missions:  # every file is reported, the bad ones on stderr; exit 2 if any is bad
+        try:
+            mission = load_mission(path)
+        except MissionError as exc:
+            print(f"error: invalid mission: {exc}", file=sys.stderr)  # one line (flight.mission)
+            bad += 1
+            continue
         print(_summary(mission, World.from_mission(mission), Reference.from_mission(mission)))
-    return EXIT_OK
+    if bad and len(args.missions) > 1:
+        print(f"dualtrack check: {bad} of {len(args.missions)} files are invalid", file=sys.stderr)
+    return EXIT_BAD_INPUT if bad else EXIT_OK
 
 
 def _cmd_sitl(args: argparse.Namespace) -> int:
@@ -127,6 +135,7 @@ def _summary(mission, world, reference) -> str:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = StrictParser(prog="dualtrack", description="Dual-agent trajectory tracking through clutter, over PX4.")
+    parser.add_argument("--version", action="version", version=f"dualtrack {version()}", help="print the version, exit")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=StrictParser)
     for add in (_add_show, _add_check, _add_keygen, _add_sitl, _add_fly, _add_replay, _add_bench):
         add(sub)
@@ -134,7 +143,20 @@ def build_parser() -> argparse.ArgumentParser:
     from policies.training.train_cli import add_train_parser  # light: torch loads only when training starts
 
     add_train_parser(sub)
+    for command in sub.choices.values():  # a wrong option is reported with its own command's usage (main)
+        command.set_defaults(_command_parser=command)
     return parser
+
+
+def version() -> str:
+    """The installed distribution's version (pyproject.toml), or "unknown" when run from an uninstalled tree."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as distribution_version
+
+    try:
+        return distribution_version("dualtrack")
+    except PackageNotFoundError:
+        return "unknown"
 
 
 def _add_show(sub: argparse._SubParsersAction) -> None:
@@ -299,7 +321,10 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 def main(argv: list[str] | None = None) -> int:
     from flight.mission import MissionError
 
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # argparse would print the top level's usage; the command's own is what helps
+        args._command_parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     try:
         return int(args.func(args))
     except MissionError as exc:

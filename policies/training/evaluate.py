@@ -49,11 +49,13 @@ def evaluate_file(
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m policies.training.evaluate", description=__doc__.splitlines()[0])
     p.add_argument("policy", help="ONNX policy file")
-    p.add_argument("--kind", choices=KINDS, required=True)
-    p.add_argument("--stage", type=int, default=1)
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--seed", type=int, default=20_000)
-    p.add_argument("--vehicle", choices=("simple", "jsbsim"), default="simple")
+    p.add_argument("--kind", choices=KINDS, required=True, help="which policy the file is")
+    p.add_argument("--stage", type=int, default=1, help="curriculum stage of the episodes (default %(default)s)")
+    p.add_argument("--episodes", type=int, default=50, help="held-out episodes (default %(default)s)")
+    p.add_argument("--seed", type=int, default=20_000, help="the episodes' first seed (default %(default)s)")
+    p.add_argument(
+        "--vehicle", choices=("simple", "jsbsim"), default="simple", help="vehicle model (default %(default)s)"
+    )
     args = p.parse_args(argv)
     try:
         result = evaluate_file(args.policy, args.kind, args.stage, args.episodes, args.seed, args.vehicle)

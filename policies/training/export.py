@@ -108,8 +108,8 @@ def export_checkpoint(checkpoint: str | Path, path: str | Path) -> Path:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="export a TD3 checkpoint's actor to ONNX")
-    parser.add_argument("checkpoint")
-    parser.add_argument("out")
+    parser.add_argument("checkpoint", help="a training checkpoint (checkpoint.pt or best.pt)")
+    parser.add_argument("out", help="the ONNX file to write")
     args = parser.parse_args(argv)
     if not Path(args.checkpoint).exists():
         print(f"error: no checkpoint {args.checkpoint}", file=sys.stderr)

@@ -164,7 +164,7 @@ def card(onnx_path: Path, run: Path, worlds: Path | None, status: str, config_fi
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--onnx", required=True)
+    parser.add_argument("--onnx", required=True, help="the exported policy the card describes")
     parser.add_argument("--run", required=True, help="the training run's folder (progress.json, eval.csv, curves.png)")
     parser.add_argument("--worlds", default=None, help="evaluate_worlds JSON of an agent with this policy")
     parser.add_argument("--status", default="", help="what the file is good for, in words")

@@ -104,15 +104,29 @@ def evaluate_worlds(
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--worlds", type=int, default=200)
+    parser.add_argument(
+        "--worlds", type=int, default=200, help="worlds to fly, forest and mixed in turn (default %(default)s)"
+    )
     parser.add_argument("--agents", default="dual,single", help="comma-separated: dual, single")
     parser.add_argument(
         "--first-seed", type=int, default=20000, help="default: the validation set (sitl/harness/sets.py)"
     )
     parser.add_argument("--models", default=None, help="folder of trt.onnx, cva.onnx, single.onnx")
-    parser.add_argument("--fdm", choices=("simple", "jsbsim"), default="simple")
-    parser.add_argument("--switch", choices=("lookahead", "naive"), default="lookahead")
-    parser.add_argument("--lookahead-w", type=int, default=BrainConfig().lookahead_w)
+    parser.add_argument(
+        "--fdm", choices=("simple", "jsbsim"), default="simple", help="vehicle model (default %(default)s)"
+    )
+    parser.add_argument(
+        "--switch",
+        choices=("lookahead", "naive"),
+        default="lookahead",
+        help="the switch: the paper's look-ahead over w steps, or naive (S_col now only); default %(default)s",
+    )
+    parser.add_argument(
+        "--lookahead-w",
+        type=int,
+        default=BrainConfig().lookahead_w,
+        help="the switch's look-ahead w, 0.04 s steps (default %(default)s, BrainConfig.lookahead_w)",
+    )
     parser.add_argument(
         "--switch-radius",
         type=float,
@@ -148,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
         "decision core's",
     )
     parser.add_argument("--json", default=None, help="write every run's metrics and the summaries here")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--no-progress", action="store_true", help="no progress line on stderr")
     args = parser.parse_args(argv)
     agents = [a.strip() for a in args.agents.split(",") if a.strip()]
     bad = [a for a in agents if a not in AGENTS]
