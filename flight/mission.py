@@ -29,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from flight import safe_yaml
 from flight.safe_yaml import SafeYamlError, bounded_path, one_line, short_repr
+from flight.sensors import PAPER, PRESETS, merged_sensor, parse_sensor_option, with_preset
 from perception.frames import enu_to_ned, yaw_matrix_ned
 
 # ---------------------------------------------------------------------------------------------------
@@ -44,6 +45,12 @@ MAX_YAW_RAD = 100.0  # about 16 turns; more is a typo
 MAX_MESH_SCALE = 1_000.0
 MAX_RATE_HZ = 100.0
 MAX_RANGE_NOISE_M = 10.0
+MAX_CHANNELS = 256  # sensor.channels: the most of any LiDAR sold (Ouster's and Hesai's 128, twice)
+MAX_COLUMNS = 4_096  # sensor.columns (Ouster's 2048 mode, twice)
+MAX_RAYS = 524_288  # channels x columns: an OS0-128 in its 2048 mode is 262,144
+MAX_RANGE_M = 1_000.0  # sensor.max_range_m
+MAX_MIN_RANGE_M = 10.0  # sensor.min_range_m
+MAX_MOUNT_OFFSET_M = 10.0  # |each coordinate| of sensor.mount.translation_m
 MAX_REFERENCE_POINTS = 10_000
 MAX_REFERENCE_LENGTH_M = 2_000.0  # the sum of the chords: a polyline's length, a lower bound of a spline's
 MAX_OBSTACLES = 1_000
@@ -127,6 +134,12 @@ MeshScale = _real(gt=0.0, le=MAX_MESH_SCALE)
 RateHz = _real(gt=0.0, le=MAX_RATE_HZ)
 RangeNoise = _real(ge=0.0, le=MAX_RANGE_NOISE_M)
 Vec3 = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
+Elevation = _real(ge=-90.0, le=90.0)
+MountOffset = _real(ge=-MAX_MOUNT_OFFSET_M, le=MAX_MOUNT_OFFSET_M)
+MountAngle = _real(ge=-360.0, le=360.0)
+MinRange = _real(ge=0.0, le=MAX_MIN_RANGE_M)
+MaxRange = _real(gt=0.0, le=MAX_RANGE_M)
+SensorPreset = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
 Velocity3 = Annotated[list[SpeedComponent], Field(min_length=3, max_length=3)]
 Size3 = Annotated[list[Length], Field(min_length=3, max_length=3)]
 
@@ -233,10 +246,61 @@ class VehicleSpec(_Strict):
     max_accel_mps2: Accel = 2.0
 
 
+class MountSpec(_Strict):
+    """Where the LiDAR sits: its origin in the body frame (FRD, metres) and the sensor-to-body rotation as
+    roll, pitch, yaw in degrees (ZYX, as PX4's Euler angles). [180, 0, 0] is a sensor mounted upside down."""
+
+    translation_m: Annotated[list[MountOffset], Field(min_length=3, max_length=3)] = [0.0, 0.0, 0.0]
+    rpy_deg: Annotated[list[MountAngle], Field(min_length=3, max_length=3)] = [0.0, 0.0, 0.0]
+
+
 class SensorSpec(_Strict):
-    rate_hz: RateHz = 10.0
+    """The LiDAR (flight/sensors.py): a preset of a real sensor, or its keys one by one; the keys given
+    override the preset's. The default is the paper's sensor."""
+
+    preset: SensorPreset | None = None
+    rate_hz: RateHz = PAPER["rate_hz"]
     range_noise_m: RangeNoise = 0.0  # standard deviation of the range noise
     dropout: Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0.0, lt=1.0)] = 0.0
+    channels: Annotated[int, Field(strict=True, ge=1, le=MAX_CHANNELS)] = PAPER["channels"]
+    vertical_min_deg: Elevation = PAPER["vertical_min_deg"]  # the lowest beam
+    vertical_max_deg: Elevation = PAPER["vertical_max_deg"]  # the highest beam
+    columns: Annotated[int, Field(strict=True, ge=1, le=MAX_COLUMNS)] = PAPER["columns"]  # over 360 deg
+    min_range_m: MinRange = PAPER["min_range_m"]
+    max_range_m: MaxRange = PAPER["max_range_m"]
+    mount: MountSpec = Field(default_factory=MountSpec)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _preset(cls, data: Any) -> Any:
+        return with_preset(data) if isinstance(data, dict) else data
+
+    @model_validator(mode="after")
+    def _consistent(self) -> SensorSpec:
+        if self.min_range_m >= self.max_range_m:
+            raise _FieldError(
+                ("sensor", "min_range_m"), f"{self.min_range_m:g} m is not below max_range_m {self.max_range_m:g} m"
+            )
+        if self.channels > 1 and self.vertical_min_deg >= self.vertical_max_deg:
+            raise _FieldError(
+                ("sensor", "vertical_min_deg"),
+                f"{self.vertical_min_deg:g} deg is not below vertical_max_deg {self.vertical_max_deg:g} deg "
+                f"({self.channels} channels)",
+            )
+        if self.channels == 1 and self.vertical_min_deg != self.vertical_max_deg:
+            raise _FieldError(
+                ("sensor", "channels"), "one channel has one elevation: vertical_min_deg = vertical_max_deg"
+            )
+        if self.channels * self.columns > MAX_RAYS:
+            raise _FieldError(
+                ("sensor", "channels"),
+                f"{self.channels} x {self.columns} rays a scan: more than the limit of {MAX_RAYS:,}",
+            )
+        return self
+
+    @property
+    def n_rays(self) -> int:
+        return self.channels * self.columns
 
 
 class Mission(_Strict):
@@ -388,6 +452,28 @@ def parse_mission(text: str, source: str = "<mission>", base_dir: str | Path | N
     except (MemoryError, RecursionError, OverflowError) as exc:  # the caps should make these impossible
         raise MissionError(source, [Problem("", f"the mission is too large to check ({type(exc).__name__})")]) from None
     return mission
+
+
+class _SensorOnly(_Strict):
+    sensor: SensorSpec
+
+
+def with_sensor(mission: Mission, option: str | None) -> Mission:
+    """The mission flown with `--sensor OPTION` (flight/sensors.py: a preset, key=value items, or both; a
+    preset replaces the mission's scan, keeping its range noise and dropout). None or "" is the mission as
+    it is. MissionError from "--sensor", one line, if the option or the sensor it makes is bad."""
+    if not option:
+        return mission
+    try:
+        given = parse_sensor_option(option)
+    except ValueError as exc:
+        raise MissionError("--sensor", [Problem("", str(exc))]) from None
+    section = merged_sensor(mission.sensor.model_dump(), given)
+    try:
+        sensor = _SensorOnly.model_validate({"sensor": section}).sensor
+    except ValidationError as exc:
+        raise MissionError("--sensor", _problems_from_validation(exc, {"sensor": section}, {})) from None
+    return mission.model_copy(update={"sensor": sensor})
 
 
 def check_mesh_file(path: Path, max_bytes: int = MAX_MESH_FILE_BYTES) -> tuple[int, int]:
@@ -625,6 +711,7 @@ _ALLOWED_KEYS = {
     ("reference",): ReferenceSpec,
     ("vehicle",): VehicleSpec,
     ("sensor",): SensorSpec,
+    ("sensor", "mount"): MountSpec,
 }
 _OBSTACLE_MODELS = {"box": Box, "cylinder": Cylinder, "sphere": Sphere, "hoop": Hoop, "mesh": Mesh}
 
@@ -677,6 +764,8 @@ def _describe(err: dict, loc: tuple, data: dict) -> str:
         return "required but missing"
     if kind == "finite_number":
         return f"expected a finite number, got {short_repr(got)}"
+    if kind in ("int_type", "int_parsing", "int_from_float"):
+        return f"expected a whole number, got {_kind(got)} {short_repr(got)}"
     if kind in ("float_type", "float_parsing"):
         return f"expected a number, got {_kind(got)} {short_repr(got)}"
     if kind in ("greater_than", "greater_than_equal", "less_than", "less_than_equal"):

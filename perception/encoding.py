@@ -123,6 +123,22 @@ def encode_nearest_range(points_level: np.ndarray, config: EncodingConfig | None
     return image.reshape(config.shape).astype(np.float32)
 
 
+def rows_seen(elevations_rad, config: EncodingConfig | None = None) -> np.ndarray:
+    """Which elevation rows of the range image (lowest first) a sensor's beams reach: bool
+    (n_elevation_bins,), True where at least one of `elevations_rad` (the beams' elevations in the level
+    frame, a level vehicle) falls in the row. A row no beam reaches always reads "nothing within range":
+    the policy is blind there (docs/companion.md, "Sensors")."""
+    config = config or EncodingConfig()
+    e = np.asarray(elevations_rad, dtype=float).ravel()
+    height_rad = (config.elevation_max_rad - config.elevation_min_rad) / config.n_elevation_bins
+    row = np.floor((e - config.elevation_min_rad) / height_rad).astype(int)
+    row[e == config.elevation_max_rad] = config.n_elevation_bins - 1  # the top row is closed
+    inside = (row >= 0) & (row < config.n_elevation_bins)
+    seen = np.zeros(config.n_elevation_bins, dtype=bool)
+    seen[row[inside]] = True
+    return seen
+
+
 @functools.lru_cache(maxsize=8)
 def _grid(config: EncodingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The cell edges of a range image, as the kernel compares them (see `_nearest_range`).

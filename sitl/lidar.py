@@ -24,7 +24,7 @@ import numpy as np
 
 from flight.mission import Mission
 from perception.cloud import Cloud, SensorMount
-from perception.frames import quat_wxyz_to_matrix
+from perception.frames import euler_to_quat_wxyz, quat_wxyz_to_matrix
 from sitl.world import World
 
 
@@ -60,8 +60,9 @@ class LidarConfig:
             raise ValueError("horizontal_fov_deg must be in (0, 360] and horizontal_resolution_deg positive")
         if self.vertical_max_deg <= self.vertical_min_deg or self.vertical_resolution_deg <= 0.0:
             raise ValueError("vertical_max_deg must exceed vertical_min_deg and vertical_resolution_deg be positive")
-        if not -90.0 <= self.vertical_min_deg < self.vertical_max_deg <= 90.0:
-            raise ValueError("the vertical field must lie within [-90, 90] deg")
+        rows = self.elevations_deg  # a field's edges may pass +-90 by half a row: its beams may not
+        if not -90.0 - 1e-9 <= rows[0] <= rows[-1] <= 90.0 + 1e-9:
+            raise ValueError("the beams' elevations must lie within [-90, 90] deg")
         if not 0.0 <= self.min_range_m < self.max_range_m:
             raise ValueError("need 0 <= min_range_m < max_range_m")
         if self.rate_hz <= 0.0 or self.range_noise_m < 0.0 or not 0.0 <= self.dropout < 1.0:
@@ -69,9 +70,21 @@ class LidarConfig:
 
     @classmethod
     def from_mission(cls, mission: Mission) -> LidarConfig:
-        """The paper's scan pattern with the rate, range noise and dropout of the mission's `sensor:`."""
+        """The mission's `sensor:` (flight/sensors.py; the paper's sensor by default): its `channels` beams
+        from vertical_min_deg to vertical_max_deg, both included, are the centres of as many bins."""
         s = mission.sensor
-        return cls(rate_hz=float(s.rate_hz), range_noise_m=float(s.range_noise_m), dropout=float(s.dropout))
+        step = (s.vertical_max_deg - s.vertical_min_deg) / (s.channels - 1) if s.channels > 1 else 1.0
+        return cls(
+            horizontal_resolution_deg=360.0 / s.columns,
+            vertical_min_deg=s.vertical_min_deg - step / 2.0,
+            vertical_max_deg=s.vertical_max_deg + step / 2.0,
+            vertical_resolution_deg=step,
+            min_range_m=float(s.min_range_m),
+            max_range_m=float(s.max_range_m),
+            rate_hz=float(s.rate_hz),
+            range_noise_m=float(s.range_noise_m),
+            dropout=float(s.dropout),
+        )
 
     @property
     def period_s(self) -> float:
@@ -108,6 +121,16 @@ class LidarConfig:
             axis=-1,
         )
         return d.reshape(-1, 3)
+
+
+def mount_from_mission(mission: Mission) -> SensorMount:
+    """The mission's `sensor.mount` as a SensorMount: the body-frame origin and the sensor-to-body rotation
+    of its roll, pitch and yaw (degrees, ZYX)."""
+    m = mission.sensor.mount
+    q = euler_to_quat_wxyz(*(math.radians(a) for a in m.rpy_deg))
+    return SensorMount(
+        translation_m=tuple(float(v) for v in m.translation_m), quaternion_wxyz=tuple(float(v) for v in q)
+    )
 
 
 class LidarSimulator:

@@ -142,7 +142,7 @@ class Simulator:
     so that a bad address fails before anything runs."""
 
     def __init__(self, mission: Mission, config: SitlConfig):
-        from sitl.lidar import LidarConfig, LidarSimulator
+        from sitl.lidar import LidarConfig, LidarSimulator, mount_from_mission
 
         if config.mavlink_key is not None and (
             not isinstance(config.mavlink_key, bytes)
@@ -158,7 +158,9 @@ class Simulator:
         self.model.reset(home_ned, 0.0)
         self.model.set_wind(np.asarray(config.wind_ned_mps, dtype=float), config.gusts)
         self.px4 = Px4(self.model, self.world, Home(position_ned=home_ned))
-        self.lidar = LidarSimulator(self.world, LidarConfig.from_mission(mission), seed=config.seed)
+        self.lidar = LidarSimulator(
+            self.world, LidarConfig.from_mission(mission), mount_from_mission(mission), seed=config.seed
+        )
         self.scan_period_s = 1.0 / mission.sensor.rate_hz
         self.dt_s = 1.0 / (config.physics_hz or (250.0 if config.fdm == "jsbsim" else 100.0))
         self.mav_link = UdpEndpoint(

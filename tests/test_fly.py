@@ -11,12 +11,14 @@ mission is curriculum_trt_lines (a 6.7 m line at 1 m/s from a 2 m start, empty w
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from flight.log.reader import read_log
@@ -243,3 +245,43 @@ def test_the_example_cloud_sender_speaks_the_cloud_stream(tmp_path, sectors):
     assert clouds[0].mount.translation_m == pytest.approx((0.1, 0.0, -0.05))
     stats = reassembler.stats
     assert stats.malformed == stats.wrong_version == stats.scans_partial == 0 and stats.scans_completed == 3
+
+
+def test_fly_flies_another_sensor_and_its_mount_reaches_the_flight_log(tmp_path, standins):
+    """`--sensor` goes to the SITL, which scans with it; the mount travels with every cloud to the flight process."""
+    from flight.log.reader import read_clouds
+
+    out = tmp_path / "run"
+    sensor = "velodyne-vlp16,mount_rpy_deg=0:0:90,mount_translation_m=0.1:0:-0.05"
+    result = dualtrack(
+        "fly", str(MISSION_FILE), "--fdm", "simple", "--models", str(standins), "--out", str(out), "--sensor", sensor,
+        timeout_s=150.0,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    clouds = read_clouds(out / "flight.mcap")
+    assert len(clouds) > 50
+    half = math.sqrt(0.5)
+    for cloud in clouds:
+        assert np.allclose(cloud.mount.translation_m, (0.1, 0.0, -0.05), atol=1e-6)  # float32 on the wire
+        assert np.allclose(cloud.mount.quaternion_wxyz, (half, 0.0, 0.0, half), atol=1e-6)
+    points = np.vstack([c.points_sensor for c in clouds[-10:]]).astype(float)
+    elevation_deg = np.degrees(np.arcsin(-points[:, 2] / np.linalg.norm(points, axis=1)))
+    assert (
+        len(points) > 1000
+    )  # an empty world: the ground only, seen by the beams below (and, tilted, just above) 0 deg
+    # every return is on one of the VLP-16's beams, 2 deg apart at odd degrees, and no nearer than 0.5 m
+    assert np.allclose(elevation_deg, 2.0 * np.round((elevation_deg - 1.0) / 2.0) + 1.0, atol=0.01)
+    assert np.linalg.norm(points, axis=1).min() >= 0.5 - 1e-3
+
+
+def test_a_bad_sensor_option_exits_2_before_anything_starts(tmp_path, standins):
+    for command in (
+        ["fly", str(MISSION_FILE), "--models", str(standins), "--out", str(tmp_path / "r")],
+        ["sitl", str(MISSION_FILE)],
+    ):
+        result = dualtrack(*command, "--sensor", "ouster-os9-64")
+        assert result.returncode == 2 and result.stderr.startswith("error: invalid mission: --sensor: sensor.preset:")
+        assert not (tmp_path / "r").exists()
+    result = dualtrack("bench", str(MISSION_FILE), "--agents", "apf", "--sensor", "channels=0")
+    assert result.returncode == 2
+    assert "dualtrack bench: error: invalid sensor: --sensor: sensor.channels: expected a number >= 1" in result.stderr

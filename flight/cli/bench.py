@@ -6,10 +6,12 @@ workers are stopped, and the runs that finished are written, the JSON saying how
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
 from flight.exit_codes import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
+from flight.mission import MissionError, with_sensor
 from policies.brain import BrainConfig, learned_only, with_heuristic_form, without_governor
 from policies.runtime import PolicyLoadError
 from sitl.harness.bench import (
@@ -50,7 +52,7 @@ def bench_command(args: argparse.Namespace) -> int:
         _check_outputs(args)
         jobs = _jobs(args)
         paths, specs = _with_sets(args)
-        missions = collect_missions(paths, specs)
+        missions = with_sensor_all(collect_missions(paths, specs), getattr(args, "sensor", None))
         base = None if getattr(args, "governor", True) else without_governor(BrainConfig())
         if getattr(args, "learned_only", False):
             base = learned_only(BrainConfig())
@@ -108,6 +110,16 @@ def bench_command(args: argparse.Namespace) -> int:
                 print(f"the report holds the {len(reported.missions)} missions whose runs all finished")
             print(f"wrote {write_report(reported, args.report, generated_figures=figures)}")
     return EXIT_INTERRUPTED if result.interrupted else EXIT_OK
+
+
+def with_sensor_all(missions: list, option: str | None) -> list:
+    """Every mission flown with `--sensor OPTION` (flight.mission.with_sensor); BenchInputError if it is bad."""
+    if not option:
+        return missions
+    try:
+        return [dataclasses.replace(m, mission=with_sensor(m.mission, option)) for m in missions]
+    except MissionError as exc:
+        raise BenchInputError(f"invalid sensor: {exc}") from None
 
 
 def _with_sets(args: argparse.Namespace) -> tuple[list[str], list[str]]:

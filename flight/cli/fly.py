@@ -112,6 +112,8 @@ def _sitl_fault_args(args: argparse.Namespace) -> list[str]:
         out += ["--wind-mps", args.wind_mps]
     if args.gusts:
         out.append("--gusts")
+    if getattr(args, "sensor", None):
+        out += ["--sensor", args.sensor]  # checked with the mission (fly_command)
     return out
 
 
@@ -457,9 +459,9 @@ def _m(value: float | None) -> str:
 
 
 def fly_command(args: argparse.Namespace) -> int:
-    from flight.mission import load_mission
+    from flight.mission import load_mission, with_sensor
 
-    mission = load_mission(args.mission)  # MissionError: exit 2 in flight.cli.main.main
+    mission = with_sensor(load_mission(args.mission), args.sensor)  # MissionError: exit 2 in flight.cli.main.main
     try:
         sitl_args = _sitl_fault_args(args)
         _check_models(mission, args.models)

@@ -54,9 +54,9 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_sitl(args: argparse.Namespace) -> int:
-    from flight.mission import load_mission
+    from flight.mission import load_mission, with_sensor
 
-    mission = load_mission(args.mission)
+    mission = with_sensor(load_mission(args.mission), args.sensor)  # MissionError: exit 2 in main
     from sitl.runner import config_from_args, run_sitl
 
     try:
@@ -95,6 +95,18 @@ def _add_sitl_faults(parser: argparse.ArgumentParser) -> None:
     faults.add_argument("--cloud-delay-ms", type=float, default=0.0, metavar="D", help="delay cloud datagrams")
     faults.add_argument("--wind-mps", metavar="N,E,D", help="steady wind, m/s (NED)")
     faults.add_argument("--gusts", action="store_true", help="turbulence on")
+
+
+def _add_sensor(parser: argparse.ArgumentParser) -> None:
+    """`--sensor`: the LiDAR flown, over the mission's `sensor:` (sitl, fly, bench)."""
+    parser.add_argument(
+        "--sensor",
+        metavar="SPEC",
+        help="the LiDAR, over the mission's sensor: section: a preset (paper, ouster-os0-32, ouster-os0-64, "
+        "ouster-os0-128, ouster-os1-64, livox-mid360, velodyne-vlp16), key=value items (channels, "
+        "vertical_min_deg, vertical_max_deg, columns, min_range_m, max_range_m, rate_hz, range_noise_m, dropout, "
+        "mount_translation_m=X:Y:Z, mount_rpy_deg=R:P:Y), or a preset then items (flight/sensors.py)",
+    )
 
 
 def _cmd_keygen(args: argparse.Namespace) -> int:
@@ -207,6 +219,7 @@ def _add_sitl(sub: argparse._SubParsersAction) -> None:
         help="the cloud stream's MAC key (64 hex characters, a file only its owner can read): sign every cloud "
         "datagram (default: unsigned, read only by a flight process run with --insecure-cloud)",
     )
+    _add_sensor(sitl)
     _add_sitl_faults(sitl)
     sitl.set_defaults(func=_cmd_sitl)
 
@@ -222,6 +235,7 @@ def _add_fly(sub: argparse._SubParsersAction) -> None:
         "--fdm", choices=("jsbsim", "simple"), default="jsbsim", help="vehicle model (default %(default)s)"
     )
     fly.add_argument("--models", metavar="DIR", help="folder of trt.onnx and cva.onnx (default the shipped ones)")
+    _add_sensor(fly)
     _add_sitl_faults(fly)
     fly.set_defaults(func=_cmd_fly)
 
@@ -314,6 +328,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
         help="fly the runs as Ray tasks: local (a Ray instance started here), auto (the cluster this machine is a "
         "node of) or the head's HOST:PORT; needs the [cluster] extra (docs/cluster.md)",
     )
+    _add_sensor(bench)
     bench.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     bench.set_defaults(func=_cmd_bench)
 

@@ -58,7 +58,7 @@ from perception.frames import wrap_pi
 from policies.brain import Decision, Observation, StepTimings
 from policies.reference import Reference
 from sitl.harness.metrics import RunMetrics, compute_metrics
-from sitl.lidar import LidarConfig, LidarSimulator
+from sitl.lidar import LidarConfig, LidarSimulator, mount_from_mission
 from sitl.runner import FDMS, make_model
 from sitl.vehicle import Setpoint, VehicleState
 from sitl.world import World
@@ -210,7 +210,9 @@ def fly(
 
     world = world if world is not None else World.from_mission(mission)
     reference = Reference.from_mission(mission)
-    lidar = LidarSimulator(world, LidarConfig.from_mission(mission), seed=derive_seeds(seed)[1])
+    lidar = LidarSimulator(
+        world, LidarConfig.from_mission(mission), mount_from_mission(mission), seed=derive_seeds(seed)[1]
+    )
     model = make_model(fdm)
     home = spawn_position(mission, seed, start_jitter_m)
     episode = _Episode(mission, agent, world, lidar, model, home, dt_s, substeps)

@@ -55,6 +55,7 @@ import numpy as np
 
 from flight.exit_codes import EXIT_BAD_INPUT, EXIT_OK
 from flight.mission import Mission, Obstacle
+from flight.sensors import sensor_section
 from policies.reference import Reference
 
 ALTITUDE_Z_M = -2.0  # the reference's z: 2 m altitude
@@ -640,7 +641,7 @@ def mission_to_yaml(mission: Mission, header: str | None = None) -> str:
     else:
         lines.append("obstacles: []")
     lines.append(f"vehicle: {_yaml_value(data['vehicle'])}")
-    lines.append(f"sensor: {_yaml_value(data['sensor'])}")
+    lines.append(f"sensor: {_yaml_value(sensor_section(data['sensor']))}")
     return "\n".join(lines) + "\n"
 
 

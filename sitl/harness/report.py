@@ -313,6 +313,29 @@ def write_report(
     return path
 
 
+def sensor_description(sensor) -> str:
+    """A mission's LiDAR in words: its preset (or "custom"), beams, field of view, ranges and rate."""
+    name = sensor.preset or ("the paper's" if sensor == type(sensor)() else "custom")
+    mount = (
+        ""
+        if sensor.mount == type(sensor.mount)()
+        else f", mounted at {sensor.mount.translation_m} m, {sensor.mount.rpy_deg} deg"
+    )
+    return (
+        f"{name}: {sensor.channels} x {sensor.columns} rays over {sensor.vertical_min_deg:g} to "
+        f"{sensor.vertical_max_deg:g} deg, {sensor.min_range_m:g}-{sensor.max_range_m:g} m, "
+        f"{sensor.rate_hz:g} Hz{mount}"
+    )
+
+
+def _sensor_sentence(result: BenchResult) -> str:
+    if not result.missions:
+        return ""
+    sensors = sorted({sensor_description(m.mission.sensor) for m in result.missions})
+    paper = sensor_description(type(result.missions[0].mission.sensor)())
+    return "" if sensors == [paper] else f" LiDAR: {'; '.join(sensors)}."
+
+
 def _report_header(result: BenchResult) -> list[str]:
     """results.md's title, what was flown and the realtime factor."""
     return [
@@ -334,7 +357,8 @@ def _report_header(result: BenchResult) -> list[str]:
             "(`--heuristic`)."
             if getattr(result, "heuristic_form", "azimuth") != "azimuth"
             else ""
-        ),
+        )
+        + _sensor_sentence(result),
         "",
         f"Realtime factor: **{result.realtime_factor:.1f}x** ({result.simulated_s:.1f} simulated s, climbs "
         f"included, in {result.wall_s:.1f} wall s of flying).",
