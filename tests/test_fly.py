@@ -107,8 +107,9 @@ def test_fly_flies_the_mission_and_writes_log_plot_and_metrics(flown):
     assert (out / "sitl" / "truth.csv").exists()
     log = read_log(out / "flight.mcap")
     assert log.complete and log.messages["/brain/decision"] and log.dualtrack["git_revision"]
-    for name in ("flight.mcap", "trajectory.png", "metrics.json"):
+    for name in ("flight.mcap", "trajectory.png", "timeseries.png", "metrics.json"):
         assert str(out / name) in result.stdout  # the summary says where everything is
+    assert (out / "timeseries.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "SUCCESS" in result.stdout and "L_traj" in result.stdout and "min clearance" in result.stdout
     assert processes_mentioning(str(out)) == []  # both children ended
 
@@ -285,3 +286,25 @@ def test_a_bad_sensor_option_exits_2_before_anything_starts(tmp_path, standins):
     result = dualtrack("bench", str(MISSION_FILE), "--agents", "apf", "--sensor", "channels=0")
     assert result.returncode == 2
     assert "dualtrack bench: error: invalid sensor: --sensor: sensor.channels: expected a number >= 1" in result.stderr
+
+
+def test_the_flights_time_series_come_from_its_log_and_truth(flown):
+    """What timeseries.png draws: one sample per tracked decision, the command and the telemetry's velocity,
+    the deviation from the reference at the logged reference time, and the true clearance."""
+    from flight.cli.fly import evaluate, flight_timeseries
+    from flight.mission import load_mission
+
+    _, out = flown
+    mission = load_mission(MISSION_FILE)
+    series = flight_timeseries(mission, out, evaluate(mission, out, 0), None)
+    decisions = [d for d in read_log(out / "flight.mcap").topic("/brain/decision") if d["acting"] != "transit"]
+    assert 0.0 <= series.t_s[0] < 0.1 and np.all(np.diff(series.t_s) > 0.0)
+    assert 0.8 * len(decisions) <= len(series.t_s) <= len(decisions)
+    assert set(series.acting) <= {"trt", "cva", "hold"} and series.acting.count("trt") > 0.9 * len(series.acting)
+    assert series.deviation_m[0] < 0.3 and series.deviation_m.max() < 1.0 and np.all(np.isinf(series.clearance_m))
+    assert np.all(series.path_distance_m <= series.deviation_m + 1e-9)  # the path's nearest point, or q(t)
+    assert series.path_distance_m.max() == pytest.approx(evaluate(mission, out, 0).metrics.M_dev_m, abs=0.1)
+    along = series.command_ned[:, 0]
+    assert 0.5 < np.median(along) < 1.5  # the 6.7 m line north at 1 m/s
+    assert np.abs(series.velocity_ned[-20:, 0] - series.command_ned[-20:, 0]).max() < 0.5
+    assert series.failure is None and not series.guarded.any() and not series.governed.any()

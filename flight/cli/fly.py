@@ -25,7 +25,10 @@ processes, over real MAVLink and the real cloud stream on loopback, then the met
    the goal, the crash (the SITL's "crash" event: the run ends there, as the bench's episodes do) or the
    end of tracking; the acting policy of every Brain step (for `switches`) and the step
    times from the logged decisions (DIR/flight.mcap). DIR/trajectory.png: the true path over the world and
-   the reference, coloured by the acting policy (sitl.harness.plot.plot_mission). A summary is printed.
+   the reference, coloured by the acting policy (sitl.harness.plot.plot_mission). DIR/timeseries.png: the
+   command and velocity per axis, the true clearance, the deviation from the reference and who acted
+   (policy, guard, governor) over time, a failed run marked where and why (sitl.harness.timeseries).
+   A summary is printed.
 
 Exit status: 0 the mission succeeded (the metrics' success: at the goal before the timeout, no collision)
 and the flight process exited 0 with no PX4 failsafe; 1 the mission failed (a collision, the timeout, a
@@ -382,6 +385,8 @@ class FlightResult:
     positions_ned: np.ndarray  # the plotted true path, from the start point to the end of tracking
     policy: list[str]
     climb_ned: np.ndarray
+    end_s: float = 0.0  # where the metrics end: the last tracking tick, or the crash
+    crash_s: float | None = None
 
 
 def evaluate(mission, out: Path, seed: int) -> FlightResult:
@@ -430,7 +435,48 @@ def evaluate(mission, out: Path, seed: int) -> FlightResult:
         labels = [policy[i] if i >= 0 else "climb" for i in idx]
     else:
         labels = ["hold"] * len(tt)
-    return FlightResult(metrics, failsafes, t0, tp, labels, climb)
+    return FlightResult(metrics, failsafes, t0, tp, labels, climb, t_end, crashes[0] if crashes else None)
+
+
+def flight_timeseries(mission, out: Path, result: FlightResult, failure: str | None):
+    """The time series of the tracked flight (sitl.harness.timeseries) from DIR/flight.mcap (commands,
+    telemetry, who acted) and the ground truth's clearance; None when the log has no tracked decision."""
+    from flight.log.reader import read_log
+    from flight.log.schemas import T_DECISION, T_TELEMETRY
+    from policies.reference import Reference
+    from sitl.harness.timeseries import TimeSeries
+    from sitl.truth_log import read_truth
+
+    if result.track_t0_s is None:
+        return None
+    log = read_log(out, [T_DECISION, T_TELEMETRY])
+    telemetry = {m["tick"]: m for m in log.topic(T_TELEMETRY)}
+    t0, end = result.track_t0_s, result.end_s
+    steps = [
+        (d, telemetry[d["tick"]])
+        for d in log.topic(T_DECISION)
+        if d["tick"] in telemetry and d["acting"] != "transit" and t0 - 1e-9 <= float(d["t_s"]) <= end + 1e-9
+    ]
+    if not steps:
+        return None
+    t = np.array([float(d["t_s"]) for d, _ in steps])
+    position = np.array([[float(v) for v in m["position_ned"]] for _, m in steps])
+    reference = Reference.from_mission(mission)
+    q = reference.position(np.array([float(m["reference_time_s"]) for _, m in steps]))
+    truth = read_truth(out / "sitl")
+    return TimeSeries(
+        t_s=t - t0,
+        command_ned=np.array([[float(v) for v in d["velocity_ned"]] for d, _ in steps]),
+        velocity_ned=np.array([[float(v) for v in m["velocity_ned"]] for _, m in steps]),
+        acting=tuple(d["acting"] for d, _ in steps),
+        guarded=np.array([bool(d.get("guarded")) for d, _ in steps]),
+        governed=np.array([bool(d.get("governed")) for d, _ in steps]),
+        deviation_m=np.linalg.norm(position - q, axis=1),
+        path_distance_m=reference.distance_to_path(position),
+        clearance_m=np.interp(t, truth.t_s, truth.clearance_m) if len(truth.t_s) else None,
+        failure=failure,
+        failure_t_s=None if result.crash_s is None else result.crash_s - t0,
+    )
 
 
 def plot(mission, result: FlightResult, out_png: Path, fdm: str, ok: bool) -> Path:
@@ -522,6 +568,16 @@ def _report(run: FlightRun, mission, out: Path, args: argparse.Namespace) -> int
     metrics_path = out / "metrics.json"
     metrics_path.write_text(m.to_json() + "\n", encoding="utf-8")
     png = plot(mission, result, out / "trajectory.png", run.fdm, ok)
+    series_png = None
+    try:
+        from sitl.harness.timeseries import plot_timeseries
+
+        series = flight_timeseries(mission, out, result, None if ok else "; ".join(reasons))
+        if series is not None:
+            title = f"{mission.name}: dualtrack fly ({run.fdm}),"
+            series_png = plot_timeseries(series, out / "timeseries.png", title)
+    except (OSError, ValueError, KeyError) as exc:  # a log too broken to plot: the flight's result stands
+        print(f"fly: no time series: {exc}", file=sys.stderr)
     steps = "-" if m.step_ms_p50 is None else f"{m.step_ms_p50:.2f} / {m.step_ms_p99:.2f} ms"
     print(f"fly: {mission.name}: {'SUCCESS' if ok else 'FAILED (' + '; '.join(reasons) + ')'}")
     print(
@@ -530,6 +586,8 @@ def _report(run: FlightRun, mission, out: Path, args: argparse.Namespace) -> int
     )
     print(f"fly:   log      {out / 'flight.mcap'}  (check it: dualtrack replay {out / 'flight.mcap'})")
     print(f"fly:   plot     {png}")
+    if series_png is not None:
+        print(f"fly:   series   {series_png}  (command and velocity, clearance, deviation, who acted)")
     print(f"fly:   metrics  {metrics_path}")
     print(
         f"fly:   truth    {out / 'sitl' / 'truth.csv'}; outputs {out / 'flight_output.txt'}, {out / 'sitl_output.txt'}"
