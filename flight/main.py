@@ -122,6 +122,9 @@ class _ConfigFile(BaseModel):
     autopilot_component_id: Annotated[int, Field(ge=1, le=255)] = 1
     autopilot_endpoint: str | None = None  # udpin: "HOST:PORT", the only endpoint the gate believes
     cloud_sender: str | None = None  # "HOST:PORT" or "HOST": the only cloud sender pinned (docs/cloud-stream.md)
+    zenoh_connect: list[str] | None = None  # with cloud: zenoh:KEY, the endpoints to connect to
+    zenoh_listen: list[str] | None = None
+    cloud_mount: str | None = None  # "X,Y,Z,ROLL,PITCH,YAW" (m, deg), for sources that do not carry it
     limits: _LimitsFile = Field(default_factory=_LimitsFile)
 
 
@@ -148,6 +151,18 @@ class FlightSettings:
     autopilot_component_id: int = 1
     autopilot_endpoint: tuple[str, int] | None = None
     cloud_sender: tuple[str, int | None] | None = None  # (host, port or None: any port)
+    # --cloud zenoh:KEY (flight/cloud_zenoh.py): the zenoh endpoints, and the sensor's mounting (None: the
+    # mission's sensor.mount), which a PointCloud2 does not carry
+    zenoh_connect: tuple[str, ...] = ()
+    zenoh_listen: tuple[str, ...] = ()
+    cloud_mount: tuple[float, ...] | None = None
+
+    @property
+    def zenoh_key(self) -> str | None:
+        """The zenoh key of a `zenoh:KEY` cloud source, else None (the UDP cloud stream)."""
+        from flight.cloud_zenoh import is_zenoh_url, parse_zenoh_url
+
+        return parse_zenoh_url(self.cloud) if is_zenoh_url(self.cloud) else None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -156,7 +171,31 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--mission", metavar="M", help="mission file (YAML)")
     p.add_argument("--mavlink", metavar="URL", help=f"MAVLink address (default {DEFAULT_MAVLINK})")
-    p.add_argument("--cloud", metavar="URL", help=f"LiDAR cloud stream address (default {DEFAULT_CLOUD})")
+    p.add_argument(
+        "--cloud",
+        metavar="URL",
+        help=f"where the LiDAR's clouds come from: udpin://HOST:PORT, the cloud stream (default {DEFAULT_CLOUD}), "
+        "or zenoh:KEY, a ROS 2 PointCloud2 topic over zenoh (zenoh-bridge-ros2dds; flight/cloud_zenoh.py)",
+    )
+    p.add_argument(
+        "--zenoh-connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="with --cloud zenoh:KEY: a zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (the default, "
+        "zenoh-bridge-ros2dds's); repeatable",
+    )
+    p.add_argument(
+        "--zenoh-listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="with --cloud zenoh:KEY: a zenoh endpoint to listen on for publishers (default none); repeatable",
+    )
+    p.add_argument(
+        "--cloud-mount",
+        metavar="X,Y,Z,R,P,Y",
+        help="with --cloud zenoh:KEY: the LiDAR's origin on the body (FRD, m) and its sensor-to-body roll, pitch, "
+        "yaw (deg), which a PointCloud2 does not carry (default the mission's sensor.mount)",
+    )
     p.add_argument(
         "--mavlink-key-file",
         metavar="FILE",
@@ -231,8 +270,11 @@ def resolve_settings(args: argparse.Namespace) -> FlightSettings:
     mavlink = args.mavlink or cfg.mavlink or DEFAULT_MAVLINK
     cloud = args.cloud or cfg.cloud or DEFAULT_CLOUD
     check_mavlink_url(mavlink)
-    if not parse_udp_url(cloud).listens:
-        raise UrlError(f"--cloud {cloud!r}: the flight process listens for the cloud; expected udpin://HOST:PORT")
+    zenoh = _zenoh_settings(args, cfg, cloud)
+    if zenoh is None and not parse_udp_url(cloud).listens:
+        raise UrlError(
+            f"--cloud {cloud!r}: the flight process listens for the cloud; expected udpin://HOST:PORT or zenoh:KEY"
+        )
     log_dir = expand_log_dir(Path(args.log) if args.log else from_file(cfg.log) or default_log_dir())
     models = Path(args.models) if args.models else from_file(cfg.models)
     if args.max_start_distance is not None and not (
@@ -257,13 +299,55 @@ def resolve_settings(args: argparse.Namespace) -> FlightSettings:
         if args.max_start_distance is not None
         else cfg.max_start_distance_m,
         mavlink_key=_mavlink_key(args, cfg, mavlink, from_file),
-        cloud_key=_cloud_key(args, cfg, from_file),
+        cloud_key=_cloud_key(args, cfg, from_file, zenoh=zenoh is not None),
         insecure_cloud=bool(args.insecure_cloud),
         autopilot_system_id=cfg.autopilot_system_id,
         autopilot_component_id=cfg.autopilot_component_id,
         autopilot_endpoint=_endpoint(cfg.autopilot_endpoint, mavlink),
         cloud_sender=_cloud_sender(cfg.cloud_sender),
+        **(zenoh or {}),
     )
+
+
+def _zenoh_settings(args: argparse.Namespace, cfg: _ConfigFile, cloud: str) -> dict | None:
+    """The zenoh source's settings (FlightSettings' zenoh_* and cloud_mount) for --cloud zenoh:KEY; None for
+    the UDP stream, where the zenoh options are refused. Raises ConfigError."""
+    from flight.cloud_zenoh import DEFAULT_CONNECT, is_zenoh_url, parse_zenoh_url
+
+    connect = args.zenoh_connect or cfg.zenoh_connect
+    listen = args.zenoh_listen or cfg.zenoh_listen
+    mount = args.cloud_mount or cfg.cloud_mount
+    if not is_zenoh_url(cloud):
+        given = [
+            name
+            for name, v in (("--zenoh-connect", connect), ("--zenoh-listen", listen), ("--cloud-mount", mount))
+            if v
+        ]
+        if given:
+            raise ConfigError(f"{', '.join(given)}: only with --cloud zenoh:KEY (the cloud stream carries its mount)")
+        return None
+    try:
+        parse_zenoh_url(cloud)
+    except ValueError as exc:
+        raise ConfigError(f"--cloud {exc}") from None
+    for endpoint in [*(connect or []), *(listen or [])]:
+        if not isinstance(endpoint, str) or "/" not in endpoint or len(endpoint) > 200:
+            raise ConfigError(
+                f"zenoh endpoint {str(endpoint)[:80]!r}: expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447"
+            )
+    numbers = None
+    if mount:
+        try:
+            numbers = tuple(float(v) for v in mount.split(","))
+        except ValueError:
+            numbers = ()
+        if len(numbers) != 6 or not all(math.isfinite(v) for v in numbers) or max(map(abs, numbers[:3])) > 10.0:
+            raise ConfigError(f"--cloud-mount {mount[:80]!r}: expected X,Y,Z,ROLL,PITCH,YAW (m within +-10, degrees)")
+    return {
+        "zenoh_connect": tuple(connect) if connect else (() if listen else DEFAULT_CONNECT),
+        "zenoh_listen": tuple(listen or ()),
+        "cloud_mount": numbers,
+    }
 
 
 def _ipv4_endpoint(text: str, name: str, example: str, port_required: bool) -> tuple[str, int | None]:
@@ -330,10 +414,18 @@ def _mavlink_key(args: argparse.Namespace, cfg: _ConfigFile, mavlink: str, from_
     return key
 
 
-def _cloud_key(args: argparse.Namespace, cfg: _ConfigFile, from_file) -> bytes | None:
+def _cloud_key(args: argparse.Namespace, cfg: _ConfigFile, from_file, zenoh: bool = False) -> bytes | None:
     """The cloud stream's key (--cloud-key-file, `cloud_key_file:` or `cloud_key:`); None only with
-    --insecure-cloud. Raises KeyFileError or ConfigError."""
+    --insecure-cloud. A zenoh source has no MAC to check: it needs --insecure-cloud, and no key. Raises
+    KeyFileError or ConfigError."""
     key = _key(args.cloud_key_file, cfg.cloud_key, from_file(cfg.cloud_key_file), "cloud_key", args.config)
+    if zenoh:
+        if key is not None or not args.insecure_cloud:
+            raise ConfigError(
+                "--cloud zenoh:KEY: a ROS 2 PointCloud2 carries no MAC, so dualtrack cannot tell who sent it: run "
+                "with --insecure-cloud and no cloud key, and secure the zenoh session (docs/companion.md)"
+            )
+        return None
     if key is not None and args.insecure_cloud:
         raise ConfigError("--insecure-cloud and a cloud key: give one or the other")
     if key is None and not args.insecure_cloud:
@@ -506,7 +598,7 @@ class Flight:
                 mavlink_gate=self.link.gate.stats.as_dict() if self.link.gate is not None else None,
             )
             if stats is not None:
-                print(f"flight: {cloud_stream_summary(stats)}", flush=True)
+                print(f"flight: {cloud_summary(stats)}", flush=True)
             if self.link.gate is not None:
                 print(f"flight: {mavlink_gate_summary(self.link.gate.stats)}", flush=True)
             await self.link.close()
@@ -539,6 +631,8 @@ class Flight:
         from flight.keys import describe
 
         s = self.settings
+        if s.zenoh_key is not None:
+            return await self._subscribe_to_zenoh()
         try:
             self.clouds = await CloudReceiver.open(
                 s.cloud,
@@ -566,6 +660,46 @@ class Flight:
                 f"WARNING: --insecure-cloud: the cloud stream on {s.cloud} is read without authentication; anyone "
                 "who can reach that port can feed the vehicle obstacles, or none"
             )
+        return True
+
+    async def _subscribe_to_zenoh(self) -> bool:
+        """--cloud zenoh:KEY: subscribe to the PointCloud2 topic (flight/cloud_zenoh.py); False, said, when no
+        zenoh session can be opened."""
+        from flight.cloud_zenoh import ZenohCloudSource, ZenohUnavailable
+        from perception.cloud import SensorMount
+
+        s = self.settings
+        if s.cloud_mount is not None:
+            mount = SensorMount.from_rpy_deg(s.cloud_mount[:3], s.cloud_mount[3:])
+        else:
+            m = self.mission.sensor.mount
+            mount = SensorMount.from_rpy_deg(m.translation_m, m.rpy_deg)
+        try:
+            self.clouds = await ZenohCloudSource.open(
+                s.zenoh_key,
+                vehicle_clock=self.link.clock.now,
+                mount=mount,
+                max_age_s=self.brain.config.stale_cloud_s,
+                future_tolerance_s=CLOUD_FUTURE_TOLERANCE_S,
+                connect=s.zenoh_connect,
+                listen=s.zenoh_listen,
+                on_event=self.log.log_event,
+            )
+        except (OSError, ValueError, ZenohUnavailable) as exc:
+            self.warn(f"error: cannot subscribe to the cloud on {s.cloud}: {exc}")
+            return False
+        self.log.log_event(
+            "cloud_listening",
+            url=s.cloud,
+            zenoh_connect=list(s.zenoh_connect),
+            zenoh_listen=list(s.zenoh_listen),
+            mount={"translation_m": list(mount.translation_m), "quaternion_wxyz": list(mount.quaternion_wxyz)},
+            insecure=True,
+        )
+        self.warn(
+            f"WARNING: --insecure-cloud: clouds from {s.cloud} (zenoh {', '.join(s.zenoh_connect + s.zenoh_listen)}) "
+            "are believed unauthenticated: whoever can publish on that key can feed the vehicle obstacles, or none"
+        )
         return True
 
     async def _connect_until_healthy(self) -> None:
@@ -647,6 +781,16 @@ class Flight:
         from flight.keys import describe
 
         s, cs = self.settings, self.clouds.stats
+        if s.zenoh_key is not None:
+            from flight.cloud_zenoh import zenoh_stream_summary
+
+            if cs.samples:
+                last = f" (the last refused: {self.clouds.last_error})" if self.clouds.last_error else ""
+                raise FlightFailure(
+                    f"{exc}: {zenoh_stream_summary(cs)}{last}; a PointCloud2 must hold float x, y, z and be stamped "
+                    "with this computer's clock (ROS time, not use_sim_time) (docs/companion.md)"
+                ) from None
+            return
         if cs.wrong_version:
             raise FlightFailure(
                 f"{exc}: {cs.wrong_version} datagrams of another version of the cloud stream "
@@ -894,6 +1038,13 @@ def mavlink_gate_summary(stats) -> str:
     ]
     parts = [f"{n} {what}" for n, what in refused if n]
     return line + ("; refused " + ", ".join(parts) if parts else "; nothing refused")
+
+
+def cloud_summary(stats) -> str:
+    """One line for the pilot on the cloud source: the UDP stream's (below) or zenoh's."""
+    from flight.cloud_zenoh import ZenohStats, zenoh_stream_summary
+
+    return zenoh_stream_summary(stats) if isinstance(stats, ZenohStats) else cloud_stream_summary(stats)
 
 
 def cloud_stream_summary(stats) -> str:

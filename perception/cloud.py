@@ -8,6 +8,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from perception.frames import euler_to_quat_wxyz
+
 
 @dataclass(frozen=True)
 class SensorMount:
@@ -17,6 +19,13 @@ class SensorMount:
 
     translation_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     quaternion_wxyz: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+
+    @classmethod
+    def from_rpy_deg(cls, translation_m, rpy_deg) -> SensorMount:
+        """A mount at `translation_m` (body FRD, m) turned by roll, pitch, yaw `rpy_deg` (degrees, ZYX as
+        PX4's Euler angles, sensor to body): (0, 0, 0) is the identity, (180, 0, 0) upside down."""
+        q = euler_to_quat_wxyz(*(math.radians(float(a)) for a in rpy_deg))
+        return cls(tuple(float(v) for v in translation_m), tuple(float(v) for v in q))
 
 
 def sector_of(points: np.ndarray, count: int) -> np.ndarray:

@@ -24,7 +24,7 @@ import numpy as np
 
 from flight.mission import Mission
 from perception.cloud import Cloud, SensorMount
-from perception.frames import euler_to_quat_wxyz, quat_wxyz_to_matrix
+from perception.frames import quat_wxyz_to_matrix
 from sitl.world import World
 
 
@@ -126,11 +126,7 @@ class LidarConfig:
 def mount_from_mission(mission: Mission) -> SensorMount:
     """The mission's `sensor.mount` as a SensorMount: the body-frame origin and the sensor-to-body rotation
     of its roll, pitch and yaw (degrees, ZYX)."""
-    m = mission.sensor.mount
-    q = euler_to_quat_wxyz(*(math.radians(a) for a in m.rpy_deg))
-    return SensorMount(
-        translation_m=tuple(float(v) for v in m.translation_m), quaternion_wxyz=tuple(float(v) for v in q)
-    )
+    return SensorMount.from_rpy_deg(mission.sensor.mount.translation_m, mission.sensor.mount.rpy_deg)
 
 
 class LidarSimulator:

@@ -122,6 +122,42 @@ class SitlConfig:
     # The cloud stream's MAC key (32 bytes): every cloud datagram is signed with it (docs/cloud-stream.md).
     # None: sent unsigned, which only a flight process run with --insecure-cloud reads. Never logged.
     cloud_key: bytes | None = field(default=None, repr=False)
+    # cloud_url zenoh:KEY (flight/cloud_zenoh.py): each scan a ROS 2 PointCloud2 on KEY, from a zenoh peer
+    # listening on / connecting to these endpoints (a LiDAR's ROS 2 driver behind zenoh-bridge-ros2dds)
+    zenoh_listen: tuple[str, ...] = ()
+    zenoh_connect: tuple[str, ...] = ()
+
+
+class _ZenohCloudLink:
+    """The cloud over zenoh (SitlConfig.cloud_url zenoh:KEY): each scan published whole, stamped with the
+    system clock at its capture, as a ROS 2 driver stamps; `loss` drops whole scans (seeded)."""
+
+    def __init__(self, config: SitlConfig):
+        from flight.cloud_zenoh import ZenohCloudPublisher, parse_zenoh_url
+
+        if config.cloud_faults.delay_s:
+            raise ValueError("--cloud-delay-ms is not simulated over zenoh (only --cloud-loss, of whole scans)")
+        if config.cloud_key is not None:
+            raise ValueError("--cloud-key-file: a PointCloud2 over zenoh carries no MAC (docs/companion.md)")
+        self.publisher = ZenohCloudPublisher(
+            parse_zenoh_url(config.cloud_url), config.zenoh_listen, config.zenoh_connect
+        )
+        self.loss = config.cloud_faults.loss
+        self._rng = np.random.default_rng(config.seed + 1)
+        self.dropped = 0
+
+    def send_scan(self, cloud, lag_s: float) -> None:
+        """Publish `cloud`, taken `lag_s` seconds of simulation ago (the stamp is the wall clock then)."""
+        if self.loss and self._rng.random() < self.loss:
+            self.dropped += 1
+            return
+        self.publisher.publish(cloud, time.time() - lag_s)
+
+    def poll(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self.publisher.close()
 
 
 def make_model(fdm: str) -> VehicleModel:
@@ -172,7 +208,12 @@ class Simulator:
             peer_silence_s=PEER_SILENCE_S,
             auto_peers=False,  # admitted by _datagram, on a valid (signed) message
         )
-        self.cloud_link = UdpEndpoint(parse_udp_url(config.cloud_url), config.cloud_faults, seed=config.seed + 1)
+        from flight.cloud_zenoh import is_zenoh_url
+
+        if is_zenoh_url(config.cloud_url):
+            self.cloud_link = _ZenohCloudLink(config)
+        else:
+            self.cloud_link = UdpEndpoint(parse_udp_url(config.cloud_url), config.cloud_faults, seed=config.seed + 1)
         self.garbage_datagrams = 0  # not MAVLink: wrong first byte, or nothing pymavlink could parse
         self.rejected_messages = 0
         self.unsigned_messages = 0  # with a key: messages without a signature, dropped
@@ -225,7 +266,13 @@ class Simulator:
         second. Returns the seconds it took."""
         begin = time.monotonic()
         s = self.px4.state
-        encode_scan(self.lidar.scan(s.position_ned, s.quaternion_wxyz, 0.0, 0), key=self.config.cloud_key)
+        cloud = self.lidar.scan(s.position_ned, s.quaternion_wxyz, 0.0, 0)
+        if isinstance(self.cloud_link, _ZenohCloudLink):
+            from flight.cloud_ros import encode_pointcloud2
+
+            encode_pointcloud2(cloud.points_sensor, 0.0)
+        else:
+            encode_scan(cloud, key=self.config.cloud_key)
         self.world.clearance(s.position_ned, 0.0)
         return time.monotonic() - begin
 
@@ -326,8 +373,11 @@ class Simulator:
     def _scan(self) -> None:
         s = self.px4.state
         cloud = self.lidar.scan(s.position_ned, s.quaternion_wxyz, self.t_s, self._scan_id)
-        for datagram in encode_scan(cloud, key=self.config.cloud_key):
-            self.cloud_link.send(datagram)
+        if isinstance(self.cloud_link, _ZenohCloudLink):
+            self.cloud_link.send_scan(cloud, 0.0)  # cast at its capture instant: stamped now
+        else:
+            for datagram in encode_scan(cloud, key=self.config.cloud_key):
+                self.cloud_link.send(datagram)
         self.scan_sent_monotonic_s.append(time.monotonic())
         self._scan_id += 1
 
@@ -423,7 +473,22 @@ def config_from_args(args) -> SitlConfig:
     if len(wind) != 3 or not all(math.isfinite(w) for w in wind):
         raise ValueError(f"--wind-mps: expected N,E,D in m/s, got {args.wind_mps!r}")
     parse_udp_url(args.mavlink)
-    parse_udp_url(args.cloud)
+    from flight.cloud_zenoh import is_zenoh_url, parse_zenoh_url
+
+    listen, connect = (
+        tuple(getattr(args, "zenoh_listen", None) or ()),
+        tuple(getattr(args, "zenoh_connect", None) or ()),
+    )
+    if is_zenoh_url(args.cloud):
+        parse_zenoh_url(args.cloud)  # ValueError, one line
+        if args.cloud_delay_ms:
+            raise ValueError("--cloud-delay-ms is not simulated over zenoh (only --cloud-loss, of whole scans)")
+        if not (listen or connect):
+            raise ValueError("--cloud zenoh:KEY needs --zenoh-listen or --zenoh-connect (e.g. tcp/127.0.0.1:7447)")
+    else:
+        parse_udp_url(args.cloud)
+        if listen or connect:
+            raise ValueError("--zenoh-listen and --zenoh-connect go with --cloud zenoh:KEY only")
     key_file = getattr(args, "mavlink_key_file", None)
     mavlink_key = load_key_file(key_file) if key_file else None  # KeyFileError is a ValueError: exit 2
     return SitlConfig(
@@ -437,4 +502,6 @@ def config_from_args(args) -> SitlConfig:
         gusts=args.gusts,
         seed=args.seed,
         mavlink_key=mavlink_key,
+        zenoh_listen=listen,
+        zenoh_connect=connect,
     )

@@ -96,6 +96,18 @@ def _free_udp_ports(n: int) -> list[int]:
             s.close()
 
 
+def _free_tcp_port() -> int:
+    """A TCP port free on loopback now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+ZENOH_KEY = (
+    "dualtrack/lidar/points"  # `--cloud-transport zenoh`'s topic, as zenoh-bridge-ros2dds names /dualtrack/lidar/points
+)
+
+
 def _sitl_fault_args(args: argparse.Namespace) -> list[str]:
     """The SITL's --seed and fault options, as given, validated as `dualtrack sitl` does."""
     from sitl.runner import config_from_args
@@ -223,6 +235,7 @@ class FlightRun:
     sitl_args: list[str]
     seed: int
     echo: bool = True
+    cloud_transport: str = "udp"  # or "zenoh": the SITL publishes PointCloud2 over zenoh, the flight subscribes
     children: list[Child] = field(default_factory=list)
     flight_rc: int | None = None
     problems: list[str] = field(default_factory=list)
@@ -292,7 +305,20 @@ class FlightRun:
         keys = Path(tempfile.mkdtemp(prefix="dualtrack-keys-"))
         mavlink_key = str(write_key_file(keys / "mavlink.key", new_key()))
         cloud_key = str(write_key_file(keys / "cloud.key", new_key()))
-        key_args = ["--mavlink-key-file", mavlink_key, "--cloud-key-file", cloud_key]
+        if self.cloud_transport == "zenoh":
+            # A ROS 2 driver's PointCloud2 through zenoh: no MAC to sign it with (flight/cloud_zenoh.py); the
+            # SITL listens on a free loopback TCP port, the flight process connects and reads it insecurely.
+            endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
+            key_args = ["--mavlink-key-file", mavlink_key]
+            sitl_cloud = ["--cloud", f"zenoh:{ZENOH_KEY}", "--zenoh-listen", endpoint]
+            m = self.mission.sensor.mount
+            mount = ",".join(repr(float(v)) for v in (*m.translation_m, *m.rpy_deg))
+            flight_cloud = ["--cloud", f"zenoh:{ZENOH_KEY}", "--zenoh-connect", endpoint, "--insecure-cloud"]
+            flight_cloud += ["--cloud-mount", mount]
+        else:
+            key_args = ["--mavlink-key-file", mavlink_key, "--cloud-key-file", cloud_key]
+            sitl_cloud = ["--cloud", f"udpout://127.0.0.1:{cloud_port}"]
+            flight_cloud = ["--cloud", f"udpin://127.0.0.1:{cloud_port}"]
         sitl_cmd = [
             *_dualtrack_command(),
             "sitl",
@@ -301,8 +327,7 @@ class FlightRun:
             self.fdm,
             "--mavlink",
             f"udpout://127.0.0.1:{mavlink_port}",
-            "--cloud",
-            f"udpout://127.0.0.1:{cloud_port}",
+            *sitl_cloud,
             "--log",
             str((self.out / "sitl").resolve()),
             *key_args,
@@ -316,8 +341,7 @@ class FlightRun:
             mission,
             "--mavlink",
             f"udpin://127.0.0.1:{mavlink_port}",
-            "--cloud",
-            f"udpin://127.0.0.1:{cloud_port}",
+            *flight_cloud,
             "--log",
             str(self.out.resolve()),
             *key_args,
@@ -510,6 +534,8 @@ def fly_command(args: argparse.Namespace) -> int:
     mission = with_sensor(load_mission(args.mission), args.sensor)  # MissionError: exit 2 in flight.cli.main.main
     try:
         sitl_args = _sitl_fault_args(args)
+        if args.cloud_transport == "zenoh" and args.cloud_delay_ms:
+            raise BadInput("--cloud-delay-ms is not simulated over zenoh (only --cloud-loss, of whole scans)")
         _check_models(mission, args.models)
         out = _out_dir(args, mission)
         out.mkdir(parents=True, exist_ok=True)
@@ -520,7 +546,16 @@ def fly_command(args: argparse.Namespace) -> int:
         print(f"dualtrack fly: error: cannot create the output folder: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
-    run = FlightRun(Path(args.mission), mission, out, args.fdm, args.models, sitl_args, int(args.seed))
+    run = FlightRun(
+        Path(args.mission),
+        mission,
+        out,
+        args.fdm,
+        args.models,
+        sitl_args,
+        int(args.seed),
+        cloud_transport=args.cloud_transport,
+    )
     print(f"fly: {mission.name}: output in {out}", flush=True)
     previous = {}
 

@@ -202,7 +202,24 @@ def _add_sitl(sub: argparse._SubParsersAction) -> None:
     sitl = sub.add_parser("sitl", help="the simulated PX4 vehicle, in real time, over MAVLink (until stopped)")
     sitl.add_argument("mission", help="mission file (YAML): the world, the start and the sensor")
     sitl.add_argument("--mavlink", default="udpout://127.0.0.1:14540", help="MAVLink address (default %(default)s)")
-    sitl.add_argument("--cloud", default="udpout://127.0.0.1:15000", help="LiDAR stream address (default %(default)s)")
+    sitl.add_argument(
+        "--cloud",
+        default="udpout://127.0.0.1:15000",
+        help="where the LiDAR's scans go: udpout://HOST:PORT, the cloud stream (default %(default)s), or zenoh:KEY, "
+        "a ROS 2 PointCloud2 topic over zenoh as a LiDAR's ROS 2 driver behind zenoh-bridge-ros2dds publishes it",
+    )
+    sitl.add_argument(
+        "--zenoh-listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="with --cloud zenoh:KEY: listen on this zenoh endpoint, e.g. tcp/127.0.0.1:7447; repeatable",
+    )
+    sitl.add_argument(
+        "--zenoh-connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="with --cloud zenoh:KEY: connect to this zenoh endpoint (a router or the flight process); repeatable",
+    )
     sitl.add_argument(
         "--fdm", choices=("jsbsim", "simple"), default="jsbsim", help="vehicle model (default %(default)s)"
     )
@@ -235,6 +252,13 @@ def _add_fly(sub: argparse._SubParsersAction) -> None:
         "--fdm", choices=("jsbsim", "simple"), default="jsbsim", help="vehicle model (default %(default)s)"
     )
     fly.add_argument("--models", metavar="DIR", help="folder of trt.onnx and cva.onnx (default the shipped ones)")
+    fly.add_argument(
+        "--cloud-transport",
+        choices=("udp", "zenoh"),
+        default="udp",
+        help="how the SITL's scans reach the flight process: udp, the signed cloud stream (default), or zenoh, a "
+        "ROS 2 PointCloud2 topic over zenoh, as a ROS 2 LiDAR driver behind zenoh-bridge-ros2dds (unauthenticated)",
+    )
     _add_sensor(fly)
     _add_sitl_faults(fly)
     fly.set_defaults(func=_cmd_fly)
