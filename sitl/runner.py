@@ -126,6 +126,33 @@ class SitlConfig:
     # listening on / connecting to these endpoints (a LiDAR's ROS 2 driver behind zenoh-bridge-ros2dds)
     zenoh_listen: tuple[str, ...] = ()
     zenoh_connect: tuple[str, ...] = ()
+    # A MAVLink telemetry log (QGroundControl's and MAVProxy's .tlog): every message sent and every one
+    # accepted, each after its 8-byte big-endian time in microseconds since the Unix epoch.
+    tlog_path: str | None = None
+
+
+class TelemetryLog:
+    """A .tlog file (the format QGroundControl, MAVProxy and MAVExplorer read): each MAVLink frame after its
+    wall-clock time, a big-endian uint64 of microseconds since the Unix epoch. Created new (never over a
+    file), mode 0640; written through a buffer, flushed every second and at close."""
+
+    def __init__(self, path: str | Path):
+        import os
+
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o640)
+        self._file = os.fdopen(fd, "wb", buffering=1 << 16)
+        self.frames = 0
+        self._last_flush = time.monotonic()
+
+    def write(self, frame: bytes) -> None:
+        self._file.write((time.time_ns() // 1000).to_bytes(8, "big") + frame)
+        self.frames += 1
+        if time.monotonic() - self._last_flush > 1.0:
+            self._file.flush()
+            self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        self._file.close()
 
 
 class _ZenohCloudLink:
@@ -235,6 +262,7 @@ class Simulator:
         # flight saw a stale cloud (a loaded machine can starve the simulator as well as the flight).
         self.scan_sent_monotonic_s: collections.deque[float] = collections.deque(maxlen=SCAN_TIMES_KEPT)
         self.truth = None
+        self.tlog = TelemetryLog(config.tlog_path) if config.tlog_path else None
         if config.log_dir:
             meta = {
                 "mission": mission.name,
@@ -351,6 +379,8 @@ class Simulator:
             if kind.startswith("UNKNOWN_"):
                 continue  # not ours to answer, and no proof it is MAVLink at all (pymavlink checks no CRC)
             self.mav_link.admit(addr)
+            if self.tlog is not None:
+                self.tlog.write(bytes(msg.get_msgbuf()))
             try:
                 self.px4.handle(msg, addr, self.t_s)
             except Exception as exc:  # a message we cannot act on never stops the vehicle
@@ -368,7 +398,10 @@ class Simulator:
         if self._signing is not None:  # signing timestamps follow the wall clock (never back)
             self._signing.timestamp = max(self._signing.timestamp, signing_timestamp_now())
         for msg, to in self.px4.drain():
-            self.mav_link.send(msg.pack(self.px4.mav), to)
+            frame = msg.pack(self.px4.mav)
+            self.mav_link.send(frame, to)
+            if self.tlog is not None:
+                self.tlog.write(frame)
 
     def _scan(self) -> None:
         s = self.px4.state
@@ -440,6 +473,9 @@ class Simulator:
             self.truth = None
         self.mav_link.close()
         self.cloud_link.close()
+        if self.tlog is not None:
+            self.tlog.close()
+            self.tlog = None
 
 
 def run_sitl(mission: Mission, config: SitlConfig) -> int:
@@ -489,6 +525,9 @@ def config_from_args(args) -> SitlConfig:
         parse_udp_url(args.cloud)
         if listen or connect:
             raise ValueError("--zenoh-listen and --zenoh-connect go with --cloud zenoh:KEY only")
+    tlog = getattr(args, "tlog", None)
+    if tlog and (Path(tlog).exists() or Path(tlog).is_symlink() or not Path(tlog).parent.is_dir()):
+        raise ValueError(f"--tlog {tlog}: must name a new file in an existing folder")
     key_file = getattr(args, "mavlink_key_file", None)
     mavlink_key = load_key_file(key_file) if key_file else None  # KeyFileError is a ValueError: exit 2
     return SitlConfig(
@@ -504,4 +543,5 @@ def config_from_args(args) -> SitlConfig:
         mavlink_key=mavlink_key,
         zenoh_listen=listen,
         zenoh_connect=connect,
+        tlog_path=str(Path(args.tlog)) if getattr(args, "tlog", None) else None,
     )

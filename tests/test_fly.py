@@ -308,3 +308,22 @@ def test_the_flights_time_series_come_from_its_log_and_truth(flown):
     assert 0.5 < np.median(along) < 1.5  # the 6.7 m line north at 1 m/s
     assert np.abs(series.velocity_ned[-20:, 0] - series.command_ned[-20:, 0]).max() < 0.5
     assert series.failure is None and not series.guarded.any() and not series.governed.any()
+
+
+def test_the_sitls_tlog_reads_back_as_mavlink_with_times(flown):
+    """DIR/vehicle.tlog, the SITL's MAVLink both ways, reads with pymavlink's tlog reader (what MAVExplorer and
+    MAVProxy use; QGroundControl reads the same format): heartbeats, positions, the setpoints, in time order."""
+    from pymavlink import mavutil
+
+    result, out = flown
+    assert str(out / "vehicle.tlog") in result.stdout
+    log = mavutil.mavlink_connection(str(out / "vehicle.tlog"))
+    kinds, stamps = {}, []
+    while (msg := log.recv_match()) is not None:
+        kinds[msg.get_type()] = kinds.get(msg.get_type(), 0) + 1
+        stamps.append(msg._timestamp)
+    assert kinds.get("HEARTBEAT", 0) > 20 and kinds.get("LOCAL_POSITION_NED", 0) > 100
+    assert kinds.get("SET_POSITION_TARGET_LOCAL_NED", 0) > 100  # the flight process's setpoints, accepted
+    assert kinds.get("BAD_DATA", 0) == 0
+    assert np.all(np.diff(stamps) >= 0.0) and 5.0 < stamps[-1] - stamps[0] < 120.0
+    assert abs(stamps[0] - (out / "vehicle.tlog").stat().st_mtime) < 300.0  # Unix time, not time since boot

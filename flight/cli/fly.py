@@ -103,6 +103,7 @@ def _free_tcp_port() -> int:
         return s.getsockname()[1]
 
 
+TLOG_FILE = "vehicle.tlog"  # the SITL's MAVLink telemetry log (QGroundControl, MAVExplorer)
 ZENOH_KEY = (
     "dualtrack/lidar/points"  # `--cloud-transport zenoh`'s topic, as zenoh-bridge-ros2dds names /dualtrack/lidar/points
 )
@@ -155,7 +156,7 @@ def _out_dir(args: argparse.Namespace, mission) -> Path:
         out = Path("runs") / "fly" / f"{mission.name}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {out}: exists and is not a folder")
-    for name in (FLIGHT_FILE, "metrics.json", "sitl"):
+    for name in (FLIGHT_FILE, "metrics.json", "sitl", TLOG_FILE):
         if (out / name).exists():
             raise BadInput(f"--out {out}: already holds a flight ({out / name}); give --out a new folder")
     return out
@@ -330,6 +331,8 @@ class FlightRun:
             *sitl_cloud,
             "--log",
             str((self.out / "sitl").resolve()),
+            "--tlog",
+            str((self.out / TLOG_FILE).resolve()),
             *key_args,
             *self.sitl_args,
         ]
@@ -620,6 +623,7 @@ def _report(run: FlightRun, mission, out: Path, args: argparse.Namespace) -> int
         f"min clearance {_m(m.min_clearance_m)}, switches {m.switches}, step p50 / p99 {steps}"
     )
     print(f"fly:   log      {out / 'flight.mcap'}  (check it: dualtrack replay {out / 'flight.mcap'})")
+    print(f"fly:   tlog     {out / TLOG_FILE}  (the vehicle's MAVLink: QGroundControl, MAVExplorer)")
     print(f"fly:   plot     {png}")
     if series_png is not None:
         print(f"fly:   series   {series_png}  (command and velocity, clearance, deviation, who acted)")

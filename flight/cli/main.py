@@ -225,6 +225,12 @@ def _add_sitl(sub: argparse._SubParsersAction) -> None:
     )
     sitl.add_argument("--log", metavar="DIR", help="write the ground truth (state, clearance, events) to DIR")
     sitl.add_argument(
+        "--tlog",
+        metavar="FILE",
+        help="write a MAVLink telemetry log (.tlog: every message sent and accepted, as QGroundControl, MAVProxy "
+        "and MAVExplorer read it) to FILE, a new file",
+    )
+    sitl.add_argument(
         "--mavlink-key-file",
         metavar="PATH",
         help="MAVLink 2 signing key (64 hex characters, a file only its owner can read): sign every message, "
