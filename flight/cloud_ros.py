@@ -28,6 +28,7 @@ import numpy as np
 PC2_TYPE = "sensor_msgs/msg/PointCloud2"
 MAX_PAYLOAD_BYTES = 64 << 20  # an OS0-128 in 2048 x 10 mode with every field is about 25 MB
 MAX_POINTS = 1 << 20  # the cloud stream's max_points_per_scan
+MAX_FIELDS = 32  # PointFields (an Ouster driver's are 9; rosbags would build millions from a hostile count)
 FLOAT32, FLOAT64 = 7, 8  # sensor_msgs/msg/PointField datatypes
 FLU_TO_FRD = np.array([1.0, -1.0, -1.0], dtype=np.float32)
 
@@ -52,7 +53,7 @@ class DecodedCloud:
 
 
 @functools.lru_cache(maxsize=1)
-def _typestore():
+def typestore():
     try:
         from rosbags.typesys import Stores, get_typestore
     except ImportError as exc:  # the [ros] extra is not installed
@@ -64,13 +65,36 @@ def decode_pointcloud2(payload: bytes | bytearray | memoryview) -> DecodedCloud:
     """A CDR PointCloud2 (with its encapsulation header) as FRD points. Raises PointCloud2Error only."""
     if len(payload) > MAX_PAYLOAD_BYTES:
         raise PointCloud2Error("too_big", f"{len(payload):,} bytes: more than the limit of {MAX_PAYLOAD_BYTES:,}")
+    _check_counts(bytes(payload[:4096]))
     try:
-        msg = _typestore().deserialize_cdr(bytes(payload), PC2_TYPE)
+        msg = typestore().deserialize_cdr(bytes(payload), PC2_TYPE)
     except ImportError:
         raise
     except Exception as exc:  # rosbags raises what its parser meets: any of it is "not a PointCloud2"
         raise PointCloud2Error("undecodable", f"not a CDR {PC2_TYPE}: {str(exc)[:160]}") from None
     return _points(msg)
+
+
+def _check_counts(head: bytes) -> None:
+    """The counts at the head of the CDR (height, width, the number of fields), checked before rosbags reads
+    further: a hostile count would have it build millions of objects. Layout after the 4-byte encapsulation
+    header: int32 sec, uint32 nanosec, string frame_id (uint32 length, bytes), then, aligned to 4, uint32
+    height, uint32 width, uint32 len(fields)."""
+    import struct
+
+    if len(head) < 16 or head[0] != 0 or head[1] not in (0, 1):
+        return  # not CDR as ROS 2 writes it: rosbags says so
+    order = "<" if head[1] == 1 else ">"
+    (length,) = struct.unpack_from(order + "I", head, 12)
+    at = 16 + length
+    at += -(at - 4) % 4
+    if at + 12 > len(head):
+        return  # a frame_id longer than the head: rosbags reads (and bounds) the rest
+    height, width, fields = struct.unpack_from(order + "III", head, at)
+    if fields > MAX_FIELDS:
+        raise PointCloud2Error("bad_layout", f"{fields:,} fields: more than the limit of {MAX_FIELDS}")
+    if height * width > MAX_POINTS:
+        raise PointCloud2Error("bad_layout", f"{width} x {height} points: more than the limit of {MAX_POINTS:,}")
 
 
 def _points(msg) -> DecodedCloud:
@@ -108,8 +132,7 @@ def _points(msg) -> DecodedCloud:
         return DecodedCloud(np.zeros((0, 3), np.float32), stamp_s, frame_id)
     dtype = np.dtype({"names": ["x", "y", "z"], "formats": [fields[k][1] for k in "xyz"],
                       "offsets": [fields[k][0] for k in "xyz"], "itemsize": step})  # fmt: skip
-    rows = [np.frombuffer(data, dtype=dtype, count=width, offset=r * row_step) for r in range(height)]
-    packed = np.concatenate(rows) if height > 1 else rows[0]
+    packed = np.ndarray((height, width), dtype=dtype, buffer=data, strides=(row_step, step)).reshape(-1)
     points = np.empty((n, 3), np.float32)
     for k, axis in enumerate("xyz"):
         points[:, k] = packed[axis]
@@ -120,7 +143,7 @@ def _points(msg) -> DecodedCloud:
 def encode_pointcloud2(points_frd: np.ndarray, stamp_s: float, frame_id: str = "lidar") -> bytes:
     """FRD points (N, 3) as a CDR PointCloud2 in the sensor's ROS frame (FLU), x, y, z FLOAT32, one row,
     stamped `stamp_s` seconds of ROS time: what a ROS 2 driver publishes (the SITL's zenoh publisher)."""
-    ts = _typestore()
+    ts = typestore()
     pc2, field, header, time = (ts.types[t] for t in (PC2_TYPE, "sensor_msgs/msg/PointField", "std_msgs/msg/Header",
                                                        "builtin_interfaces/msg/Time"))  # fmt: skip
     flu = np.ascontiguousarray(np.asarray(points_frd, np.float32) * FLU_TO_FRD)

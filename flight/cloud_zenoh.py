@@ -4,7 +4,8 @@ the message's CDR), and the SITL's publisher of the same (`dualtrack sitl --clou
 
 A real setup (docs/companion.md, "ROS 2 drivers through zenoh"): the LiDAR's ROS 2 driver publishes
 PointCloud2 on the companion computer; `zenoh-bridge-ros2dds` there carries the topic to zenoh and listens
-on tcp/127.0.0.1:7447 (its default endpoint, the default here); the flight process connects to it.
+on tcp/127.0.0.1:7447 (zenoh's port; the bridge listens on every interface unless told otherwise, see
+docs/companion.md); the flight process connects to it (the default here).
 
 The source is the UDP cloud stream's counterpart for the flight loop (flight/cloud_rx.py): `latest`,
 `latest_received_s`, `scans`, `first_scan`, `stats`, `close()`. What it judges:
@@ -37,11 +38,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from flight.cloud_ros import PointCloud2Error, decode_pointcloud2, encode_pointcloud2
+from flight.cloud_ros import MAX_PAYLOAD_BYTES, PointCloud2Error, decode_pointcloud2, encode_pointcloud2, typestore
 from perception.cloud import Cloud, SensorMount
 
 SCHEME = "zenoh:"
-DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)  # zenoh-bridge-ros2dds's and zenohd's default listening endpoint
+DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)  # zenoh's port, where a bridge on this computer listens (by default on all)
 MAX_RATE_HZ = 50.0  # samples decoded a second, at most (a LiDAR sends 10-20)
 MAX_KEY_CHARS = 256
 
@@ -88,6 +89,8 @@ def zenoh_config(connect: tuple[str, ...] = (), listen: tuple[str, ...] = ()):
         config.insert_json5("listen/endpoints", json.dumps(list(listen)))
         config.insert_json5("scouting/multicast/enabled", "false")
         config.insert_json5("scouting/gossip/enabled", "false")
+        # zenoh's own default is 1 GiB: a bigger message is refused by zenoh, before any copy here
+        config.insert_json5("transport/link/rx/max_message_size", str(MAX_PAYLOAD_BYTES + 4096))
     except zenoh.ZError as exc:
         raise ValueError(f"zenoh endpoints {list(connect) + list(listen)}: {str(exc)[:200]}") from None
     return config
@@ -162,26 +165,33 @@ class ZenohCloudSource:
         source = cls(key, vehicle_clock, mount or SensorMount(), max_age_s, future_tolerance_s, on_event)
         source._loop = asyncio.get_running_loop()
         zenoh = zenoh_module()
+        try:
+            typestore()  # rosbags, now: not a cloud counted undecodable one by one until the timeout
+        except ImportError as exc:
+            raise ZenohUnavailable(str(exc)) from None
         config = zenoh_config(connect, listen)
         try:
             source._session = await asyncio.to_thread(zenoh.open, config)
+            source._subscriber = source._session.declare_subscriber(key, source._on_sample)
         except zenoh.ZError as exc:
-            raise OSError(f"zenoh: cannot open a session ({exc})") from None
-        source._subscriber = source._session.declare_subscriber(key, source._on_sample)
+            source.close()
+            raise OSError(f"zenoh: cannot subscribe to {key!r} ({str(exc)[:200]})") from None
         return source
 
     # zenoh's thread ------------------------------------------------------------------------------------
 
     def _on_sample(self, sample) -> None:
         try:
-            self._receive(sample.payload.to_bytes())
+            self._receive(sample.payload)
         except Exception as exc:  # nothing from the network may kill zenoh's thread or the flight
             with self._lock:
                 self.stats.undecodable += 1
                 self.last_error = f"{type(exc).__name__}: {str(exc)[:120]}"
 
-    def _receive(self, payload: bytes, arrival_s: float | None = None) -> None:
-        now = time.monotonic() if arrival_s is None else arrival_s
+    def _receive(self, payload) -> None:
+        """One sample's payload (zenoh.ZBytes, or bytes): counted, rate-limited and size-checked before it is
+        copied, decoded, and left in the mailbox with the two clocks read at its arrival."""
+        now, wall = time.monotonic(), self.wall_clock()  # together: the age is the same on both
         with self._lock:
             self.stats.samples += 1
             if now - self._window_start >= 1.0:
@@ -190,8 +200,11 @@ class ZenohCloudSource:
                 self.stats.rate_limited += 1
                 return
             self._in_window += 1
+            if len(payload) > MAX_PAYLOAD_BYTES:
+                self.stats.too_big += 1
+                return
         try:
-            decoded = decode_pointcloud2(payload)
+            decoded = decode_pointcloud2(payload if isinstance(payload, bytes) else payload.to_bytes())
         except PointCloud2Error as exc:
             with self._lock:
                 setattr(self.stats, exc.kind, getattr(self.stats, exc.kind) + 1)
@@ -200,7 +213,7 @@ class ZenohCloudSource:
         with self._lock:
             if self._mailbox is not None:
                 self.stats.superseded += 1
-            self._mailbox = (decoded, now, self.wall_clock())
+            self._mailbox = (decoded, now, wall)
             schedule = not self._scheduled
             self._scheduled = True
         if schedule and self._loop is not None and not self._loop.is_closed():

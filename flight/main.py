@@ -194,7 +194,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--cloud-mount",
         metavar="X,Y,Z,R,P,Y",
         help="with --cloud zenoh:KEY: the LiDAR's origin on the body (FRD, m) and its sensor-to-body roll, pitch, "
-        "yaw (deg), which a PointCloud2 does not carry (default the mission's sensor.mount)",
+        "yaw (deg), which a PointCloud2 does not carry (default the mission's sensor.mount); write "
+        "--cloud-mount=-0.05,0,0,0,0,0 when the first number is negative",
     )
     p.add_argument(
         "--mavlink-key-file",

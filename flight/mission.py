@@ -460,7 +460,7 @@ class _SensorOnly(_Strict):
 
 def with_sensor(mission: Mission, option: str | None) -> Mission:
     """The mission flown with `--sensor OPTION` (flight/sensors.py: a preset, key=value items, or both; a
-    preset replaces the mission's scan, keeping its range noise and dropout). None or "" is the mission as
+    preset replaces the mission's scan, keeping its range noise, dropout and mount). None or "" is the mission as
     it is. MissionError from "--sensor", one line, if the option or the sensor it makes is bad."""
     if not option:
         return mission

@@ -121,10 +121,10 @@ def parse_sensor_option(text: str) -> dict:
 
 def merged_sensor(section: dict, option: dict) -> dict:
     """The `sensor:` section that `--sensor` makes of a mission's: a preset in the option replaces the
-    section's scan (keeping its range noise and dropout); without one, the option's keys replace the
-    section's."""
+    section's scan (keeping its range noise, dropout and mount: where the sensor is bolted on); without
+    one, the option's keys replace the section's."""
     if "preset" in option:
-        kept = {k: section[k] for k in ("range_noise_m", "dropout") if k in section}
+        kept = {k: section[k] for k in ("range_noise_m", "dropout", "mount") if k in section}
         return {**kept, **option}
     merged = {**section, **option}
     if "mount" in option and "mount" in section:

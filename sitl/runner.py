@@ -24,6 +24,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from flight.cloud_wire import encode_scan
+from flight.exit_codes import EXIT_BAD_INPUT
 from flight.keys import KEY_BYTES, load_key_file, redacted
 from flight.mission import Mission
 from flight.udp_url import parse_udp_url
@@ -166,9 +167,14 @@ class _ZenohCloudLink:
             raise ValueError("--cloud-delay-ms is not simulated over zenoh (only --cloud-loss, of whole scans)")
         if config.cloud_key is not None:
             raise ValueError("--cloud-key-file: a PointCloud2 over zenoh carries no MAC (docs/companion.md)")
-        self.publisher = ZenohCloudPublisher(
-            parse_zenoh_url(config.cloud_url), config.zenoh_listen, config.zenoh_connect
-        )
+        from flight.cloud_zenoh import zenoh_module
+
+        try:
+            self.publisher = ZenohCloudPublisher(
+                parse_zenoh_url(config.cloud_url), config.zenoh_listen, config.zenoh_connect
+            )
+        except zenoh_module().ZError as exc:
+            raise OSError(f"zenoh: cannot publish on {config.cloud_url} ({str(exc)[:200]})") from None
         self.loss = config.cloud_faults.loss
         self._rng = np.random.default_rng(config.seed + 1)
         self.dropped = 0
@@ -479,8 +485,15 @@ class Simulator:
 
 
 def run_sitl(mission: Mission, config: SitlConfig) -> int:
-    """The `dualtrack sitl` command: run until SIGINT or SIGTERM, then stop cleanly."""
-    sim = Simulator(mission, config)
+    """The `dualtrack sitl` command: run until SIGINT or SIGTERM, then stop cleanly. Exit 2 when the vehicle
+    cannot start (a zenoh session that cannot open: a port in use, zenoh not installed)."""
+    from flight.cloud_zenoh import ZenohUnavailable
+
+    try:
+        sim = Simulator(mission, config)
+    except (OSError, ZenohUnavailable) as exc:
+        print(f"dualtrack sitl: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
 
     def on_signal(signum, frame):
         sim.stop()
@@ -521,6 +534,8 @@ def config_from_args(args) -> SitlConfig:
             raise ValueError("--cloud-delay-ms is not simulated over zenoh (only --cloud-loss, of whole scans)")
         if not (listen or connect):
             raise ValueError("--cloud zenoh:KEY needs --zenoh-listen or --zenoh-connect (e.g. tcp/127.0.0.1:7447)")
+        if getattr(args, "cloud_key_file", None):
+            raise ValueError("--cloud-key-file: a PointCloud2 over zenoh carries no MAC (docs/companion.md)")
     else:
         parse_udp_url(args.cloud)
         if listen or connect:

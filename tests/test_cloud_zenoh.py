@@ -292,3 +292,26 @@ def test_the_flight_process_refuses_a_bad_zenoh_source_before_anything_starts(ar
     )
     assert result.returncode == 2, result.stderr
     assert words in result.stderr and "Traceback" not in result.stderr
+
+
+def test_a_hostile_field_count_is_refused_before_rosbags_builds_it():
+    """rosbags would build one object per declared PointField (a byte each): the count is checked first."""
+    many = [(f"f{k}", 0, 7, 1) for k in range(40)]
+    with pytest.raises(PointCloud2Error, match="43 fields: more than the limit of 32") as caught:
+        decode_pointcloud2(cdr_pointcloud2(FLU, 1.0, fields=[*XYZ, *many]))
+    assert caught.value.kind == "bad_layout"
+
+
+def test_the_sitl_refuses_a_zenoh_port_in_use_with_status_2(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    holder = zenoh_session(listen=[endpoint])
+    try:
+        result = subprocess.run(
+            [str(DUALTRACK), "sitl", str(MISSIONS_DIR / "five_obstacles.yaml"), "--fdm", "simple",
+             "--cloud", "zenoh:points", "--zenoh-listen", endpoint],
+            cwd=REPO, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+    finally:
+        holder.close()
+    assert result.returncode == 2 and "dualtrack sitl: error: zenoh: cannot publish on zenoh:points" in result.stderr
+    assert "Traceback" not in result.stderr

@@ -282,6 +282,7 @@ def test_the_log_gives_back_exactly_what_the_brain_was_given(tmp_path):
         "/brain/input",
         "/brain/decision",
         "/events",
+        "/log",
     }
     assert set(TOPICS) - set(whole.messages) == {"/scene"}  # no mission given, no scene
     assert len(whole.messages["/lidar/points"]) == 2 and "git_revision" in whole.dualtrack
@@ -600,3 +601,33 @@ def test_sigint_holds_and_lands(tmp_path, models, cleanup):
     px4 = sitl.sim.px4
     assert [e.text for e in px4.events if e.kind == "mode"] == ["OFFBOARD", "AUTO.LOITER", "AUTO.LAND"]
     assert px4.landed == px4.landed.ON_GROUND and not px4.armed and not px4.crashed
+
+
+def test_the_log_follows_the_vehicle_stamps_clouds_at_capture_and_shows_events_in_foxgloves_log(tmp_path):
+    """Foxglove's view of a log: ned -> base_link every tick, base_link -> lidar with the mount, each cloud
+    stamped at its capture (0.1 s before the tick here), events on /log with their levels, the clocks."""
+    log = FlightLog.open(tmp_path, {"test": True})
+    mount = SensorMount((0.1, 0.0, -0.05), (1.0, 0.0, 0.0, 0.0))
+    cloud = Cloud(np.ones((4, 3), np.float32), capture_time_s=99.9, scan_id=3, mount=mount)
+    for k in range(5):
+        obs = Observation(100.0 + 0.04 * k, 0.04 * k, np.array([k, 0.0, -2.0]), np.zeros(3), np.eye(4)[0], cloud)
+        log.log_tick(obs, Decision(np.zeros(3), 0.0, "trt", 0.5), {"index": k}, brain="step")
+    log.log_event("watchdog", check="stall", age_ms=250.0)
+    log.log_event("message", text="armed")
+    log.close()
+    whole = read_log(tmp_path)
+    tf = [t for m in whole.topic("/tf") for t in m["transforms"]]
+    body = [t for t in tf if t["child_frame_id"] == "base_link"]
+    assert len(body) == 5 and [t["translation"]["x"] for t in body] == [0.0, 1.0, 2.0, 3.0, 4.0]
+    assert [t["translation"] for t in tf if t["child_frame_id"] == "lidar"] == [{"x": 0.1, "y": 0.0, "z": -0.05}]
+    (points,) = whole.topic("/lidar/points")
+    first_tick = whole.messages["/telemetry"][0]
+    stamp_ns = points["timestamp"]["sec"] * 10**9 + points["timestamp"]["nsec"]
+    assert points["frame_id"] == "lidar" and abs((first_tick.log_time_ns - stamp_ns) * 1e-9 - 0.1) < 1e-6
+    lines = whole.topic("/log")
+    assert [(x["level"], x["message"]) for x in lines] == [
+        (3, 'watchdog: {"check":"stall","age_ms":250.0}'),
+        (2, "message: armed"),
+    ]
+    offset = float(whole.metadata["clocks"]["unix_minus_vehicle_boot_s"])
+    assert abs(offset - (first_tick.log_time_ns * 1e-9 - 100.0)) < 1.0

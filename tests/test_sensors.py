@@ -107,6 +107,7 @@ def test_the_sensor_option():
     assert merged_sensor(noisy, {"preset": "velodyne-vlp16"}) == {
         "range_noise_m": 0.02,
         "dropout": 0.1,
+        "mount": {"rpy_deg": [0, 0, 90]},
         "preset": "velodyne-vlp16",
     }
     assert merged_sensor(noisy, {"mount": {"translation_m": [0.1, 0, 0]}})["mount"] == {

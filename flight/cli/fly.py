@@ -315,7 +315,7 @@ class FlightRun:
             m = self.mission.sensor.mount
             mount = ",".join(repr(float(v)) for v in (*m.translation_m, *m.rpy_deg))
             flight_cloud = ["--cloud", f"zenoh:{ZENOH_KEY}", "--zenoh-connect", endpoint, "--insecure-cloud"]
-            flight_cloud += ["--cloud-mount", mount]
+            flight_cloud.append(f"--cloud-mount={mount}")  # "=": a negative first number is not an option
         else:
             key_args = ["--mavlink-key-file", mavlink_key, "--cloud-key-file", cloud_key]
             sitl_cloud = ["--cloud", f"udpout://127.0.0.1:{cloud_port}"]

@@ -5,15 +5,18 @@ killed mid-flight leaves a readable log behind.
 The file (mcap 1.6.0's writer; chunked, zstd; JSON message encoding with JSON Schemas, so that Foxglove
 reads it as it is, without protobuf):
 
-- `/tf` (foxglove.FrameTransforms), once at the start: "enu" -> "ned", so that Foxglove shows NED upright;
+- `/tf` (foxglove.FrameTransforms): once at the start, "enu" -> "ned", so that Foxglove shows NED upright;
+  then every control tick, "ned" -> "base_link", the vehicle's estimate (position, body FRD attitude), so
+  that a 3D panel follows the vehicle; and with the first cloud of each mounting, "base_link" -> "lidar";
 - `/scene` (foxglove.SceneUpdate), once at the start: the reference as a line strip, the obstacles at t = 0
   (boxes as cubes, cylinders, spheres; hoops as thick line loops, meshes as triangle lists), the start
   and the goal;
 - `/vehicle/pose` (foxglove.PoseInFrame), every control tick: the vehicle's estimate, position NED and
   body (FRD) to NED attitude;
-- `/lidar/points` (foxglove.PointCloud), each new cloud once: the raw cloud in the sensor frame (float32
-  x, y, z, base64 `data`), posed in "ned" at the sensor's pose (the vehicle's estimate at the tick that
-  first saw it, composed with the mount);
+- `/lidar/points` (foxglove.PointCloud), each new cloud once: the raw cloud in the "lidar" frame (float32
+  x, y, z, base64 `data`), its `timestamp` the scan's capture time on the log's clock (the tick's log time
+  less the cloud's age on the vehicle's clock), so that Foxglove places it with the transforms of the
+  instant it was captured (the message's log time is when it was written);
 - `/telemetry` (dualtrack.Telemetry), every tick: the observation's summary, phase, how the Brain was
   used ("step", "reset+step", "transit", "reset+transit" or null), the watchdog flags and the command sent;
 - `/loop/timing` (dualtrack.LoopTiming), every tick: deadline, lateness, period, skipped ticks, work time;
@@ -22,7 +25,15 @@ reads it as it is, without protobuf):
   was given (null for a `Brain.step`);
 - `/brain/decision` (dualtrack.BrainDecision), every Brain step: velocity, yaw, acting policy, heuristic,
   reason, dropped points, cloud age, timings, whether the brake guard lowered the command;
-- `/events` (dualtrack.Event), each event: phases, watchdog trips, PX4's STATUSTEXT, counters, the exit.
+- `/events` (dualtrack.Event), each event: phases, watchdog trips, PX4's STATUSTEXT, counters, the exit;
+- `/log` (foxglove.Log), each event again as a line of Foxglove's Log panel, with a level (INFO; WARNING
+  for watchdogs, failsafes, warnings; ERROR for errors, a failed outcome, a non-zero exit).
+
+Clocks: every message's log time is the companion computer's clock (Unix ns); every /telemetry message
+also has `t_s`, the vehicle's boot clock (MAVLink time_boot_ms, the clock of PX4's ULog). The metadata
+record "clocks", written at close, holds `unix_minus_vehicle_boot_s`, the median of (log time - t_s) over
+the last minute of ticks, and its spread: a ULog's timestamps plus that offset overlay this log in
+Foxglove or PlotJuggler.
 
 Frames: "ned" is PX4's local NED frame (x north, y east, z down, metres), the frame of every position in
 this file; it is a right-handed frame like any other to Foxglove, and /tf places it under "enu" (x east,

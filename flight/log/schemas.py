@@ -17,7 +17,7 @@ import numpy as np
 FLIGHT_FILE = "flight.mcap"
 METADATA_NAME = "dualtrack"
 LOG_FORMAT = "dualtrack-flight-log/1"
-NED_FRAME, ENU_FRAME, LIDAR_FRAME = "ned", "enu", "lidar"
+NED_FRAME, ENU_FRAME, LIDAR_FRAME, BODY_FRAME = "ned", "enu", "lidar", "base_link"
 
 T_TF, T_SCENE, T_POSE, T_POINTS = "/tf", "/scene", "/vehicle/pose", "/lidar/points"
 T_TELEMETRY, T_TIMING, T_INPUT, T_DECISION, T_EVENTS = (
@@ -27,7 +27,9 @@ T_TELEMETRY, T_TIMING, T_INPUT, T_DECISION, T_EVENTS = (
     "/brain/decision",
     "/events",
 )
-TOPICS = (T_TF, T_SCENE, T_POSE, T_POINTS, T_TELEMETRY, T_TIMING, T_INPUT, T_DECISION, T_EVENTS)
+T_LOG = "/log"
+TOPICS = (T_TF, T_SCENE, T_POSE, T_POINTS, T_TELEMETRY, T_TIMING, T_INPUT, T_DECISION, T_EVENTS, T_LOG)
+CLOCKS_METADATA = "clocks"  # the vehicle's boot clock against the log's (Unix) time, written at close
 POINT_DTYPE = np.dtype("<f4")
 FOXGLOVE_FLOAT32 = 7  # foxglove.NumericType.FLOAT32
 
@@ -194,6 +196,15 @@ def foxglove_schemas() -> dict[str, dict]:
         rotation=_QUATERNION,
     )
     transforms = _obj("foxglove.FrameTransforms", transforms=_array(transform))
+    log_level = {
+        "title": "foxglove.LogLevel",
+        "oneOf": [
+            {"title": n, "const": k} for k, n in enumerate(("UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"))
+        ],
+    }
+    log = _obj(
+        "foxglove.Log", timestamp=_TIME, level=log_level, message=_STRING, name=_STRING, file=_STRING, line=_INTEGER
+    )
     deletion = _obj("foxglove.SceneEntityDeletion", timestamp=_TIME, type=_INTEGER, id=_STRING)
     scene = _obj("foxglove.SceneUpdate", deletions=_array(deletion), entities=_array(_scene_entity()))
     return {
@@ -201,6 +212,7 @@ def foxglove_schemas() -> dict[str, dict]:
         "foxglove.PoseInFrame": pose_in_frame,
         "foxglove.FrameTransforms": transforms,
         "foxglove.SceneUpdate": scene,
+        "foxglove.Log": log,
     }
 
 
@@ -284,6 +296,7 @@ CHANNELS = (
     (T_INPUT, "dualtrack.BrainInput"),
     (T_DECISION, "dualtrack.BrainDecision"),
     (T_EVENTS, "dualtrack.Event"),
+    (T_LOG, "foxglove.Log"),
 )
 
 
@@ -306,3 +319,15 @@ def foxglove_pose(position, q_wxyz) -> dict:
 
 
 IDENTITY_POSE = foxglove_pose((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))
+
+
+def foxglove_transform(ns: int, parent: str, child: str, position, q_wxyz) -> dict:
+    """A foxglove.FrameTransform: `child`'s pose in `parent` at `ns`."""
+    pose = foxglove_pose(position, q_wxyz)
+    return {
+        "timestamp": foxglove_time(ns),
+        "parent_frame_id": parent,
+        "child_frame_id": child,
+        "translation": pose["position"],
+        "rotation": pose["orientation"],
+    }

@@ -14,6 +14,7 @@ from any thread (the stall watchdog's).
 from __future__ import annotations
 
 import base64
+import collections
 import hashlib
 import json
 import math
@@ -29,7 +30,9 @@ from mcap.writer import CompressionType, Writer
 
 from flight.log.scene import mission_scene
 from flight.log.schemas import (
+    BODY_FRAME,
     CHANNELS,
+    CLOCKS_METADATA,
     ENU_FRAME,
     FLIGHT_FILE,
     FOXGLOVE_FLOAT32,
@@ -42,6 +45,7 @@ from flight.log.schemas import (
     T_DECISION,
     T_EVENTS,
     T_INPUT,
+    T_LOG,
     T_POINTS,
     T_POSE,
     T_SCENE,
@@ -52,14 +56,48 @@ from flight.log.schemas import (
     foxglove_pose,
     foxglove_schemas,
     foxglove_time,
+    foxglove_transform,
     own_schemas,
     vec,
 )
 from perception.cloud import Cloud
-from perception.frames import quat_multiply
 from policies.brain import Decision, Observation
 
 FLUSH_INTERVAL_S = 0.2  # a killed process loses at most this much of ticks (events are flushed at once)
+CLOCK_OFFSETS_KEPT = 1500  # the last minute of ticks: the "clocks" metadata's median
+LOG_LINE_CHARS = 400  # an event's fields in its /log line (the whole event is on /events)
+# Events that mean something went wrong: foxglove.Log levels (2 INFO, 3 WARNING, 4 ERROR)
+WARNING_EVENTS = frozenset({"watchdog", "failsafe", "statustext", "cloud_sender_pinned", "compiled_in_flight", "hold"})
+ERROR_EVENTS = frozenset({"error", "stalled"})
+
+
+def capture_ns(cloud: Cloud, obs: Observation, ns: int) -> int:
+    """A cloud's capture time on the log's clock (Unix ns): `ns`, the tick's log time, less the cloud's age at
+    the tick on the vehicle's clock (obs.t_s - capture_time_s); `ns` itself when either is not finite, and
+    never later than `ns` nor more than MAX_CLOUD_AGE_S earlier."""
+    age_s = float(obs.t_s) - float(cloud.capture_time_s)
+    if not math.isfinite(age_s):
+        return ns
+    return ns - int(round(min(max(age_s, 0.0), MAX_CLOUD_AGE_S) * 1e9))
+
+
+MAX_CLOUD_AGE_S = 10.0
+
+
+def event_level(name: str, fields: dict) -> int:
+    """A /events event's foxglove.Log level: ERROR for failures (an exit with a non-zero code, an outcome that
+    is not the goal), WARNING for watchdogs, failsafes and the like, INFO for the rest."""
+    if name == "error" and str(fields.get("text", "")).startswith("WARNING"):
+        return 3
+    if name in ERROR_EVENTS or (name == "exit" and fields.get("code") not in (0, None)):
+        return 4
+    if name == "outcome" and fields.get("kind") not in ("goal", None):
+        return 4
+    if name in WARNING_EVENTS or fields.get("insecure") is True or "warning" in name:
+        return 3
+    return 2
+
+
 CHUNK_SIZE_BYTES = 1024 * 1024
 
 
@@ -140,6 +178,9 @@ class FlightLog:
         self._last_flush = time.monotonic()
         self._last_points_cloud: Cloud | None = None  # the last cloud written to /lidar/points
         self._last_input_cloud: Cloud | None = None  # the last cloud written to /brain/input
+        self._last_mount = None  # the last base_link -> lidar transform written to /tf
+        # log time (Unix s) less the vehicle's boot clock (s), per tick: the "clocks" metadata at close
+        self._clock_offsets: collections.deque[float] = collections.deque(maxlen=CLOCK_OFFSETS_KEPT)
         self.ticks = 0
         self.closed = False
         self._write_provenance(meta, mission, models)
@@ -270,9 +311,23 @@ class FlightLog:
             tick = self.ticks
             ns = self._now_ns()
             pose_ok = np.all(np.isfinite(state["position_ned"])) and np.all(np.isfinite(state["quaternion_wxyz"]))
+            if math.isfinite(state["t_s"]):
+                self._clock_offsets.append(ns * 1e-9 - state["t_s"])
             if pose_ok:
                 pose = foxglove_pose(state["position_ned"], state["quaternion_wxyz"])
                 self._add(T_POSE, {"timestamp": foxglove_time(ns), "frame_id": NED_FRAME, "pose": pose}, ns)
+                # the vehicle in the world every tick, so that Foxglove can follow it and place each cloud
+                # where the vehicle was when it was captured
+                q = np.asarray(state["quaternion_wxyz"], dtype=float)
+                body = foxglove_transform(ns, NED_FRAME, BODY_FRAME, state["position_ned"], q / np.linalg.norm(q))
+                transforms = [body]
+                if cloud is not None and cloud.mount != self._last_mount:
+                    m = cloud.mount
+                    transforms.append(
+                        foxglove_transform(ns, BODY_FRAME, LIDAR_FRAME, m.translation_m, m.quaternion_wxyz)
+                    )
+                    self._last_mount = m
+                self._add(T_TF, {"transforms": transforms}, ns)
             self._add(
                 T_TELEMETRY,
                 {"tick": tick, **state, "cloud": summary, **fields, "command": command},
@@ -293,13 +348,29 @@ class FlightLog:
                 self._flush()
 
     def log_event(self, name: str, /, **fields: Any) -> None:
-        """One event: `name` and its fields, stamped with seconds since the log was opened (monotonic).
-        Written out at once (with whatever ticks were pending)."""
+        """One event: `name` and its fields, stamped with seconds since the log was opened (monotonic), on
+        /events; and the same as a line of Foxglove's Log panel on /log (foxglove.Log, its level from the
+        event: `event_level`). Written out at once (with whatever ticks were pending)."""
         record = {"t_s": round(time.monotonic() - self._t0, 4), "event": name, **fields}
         with self._lock:
             if self.closed:
                 return
-            self._add(T_EVENTS, record, self._now_ns())
+            ns = self._now_ns()
+            self._add(T_EVENTS, record, ns)
+            said = fields.get("text") if isinstance(fields.get("text"), str) else None  # a message, as printed
+            rest = {k: v for k, v in fields.items() if k != "text"} if said is not None else fields
+            text = (said + (" " if rest else "") if said is not None else "") + (
+                dumps(rest).decode("utf-8") if rest else ""
+            )
+            line = {
+                "timestamp": foxglove_time(ns),
+                "level": event_level(name, fields),
+                "message": f"{name}: {text[:LOG_LINE_CHARS]}{'...' if len(text) > LOG_LINE_CHARS else ''}",
+                "name": "dualtrack.flight",
+                "file": "",
+                "line": 0,
+            }
+            self._add(T_LOG, line, ns)
             self._flush()
 
     def close(self) -> None:
@@ -307,6 +378,18 @@ class FlightLog:
             if self.closed:
                 return
             self.closed = True
+            if self._clock_offsets:
+                offsets = np.asarray(self._clock_offsets)
+                self._writer.add_metadata(
+                    CLOCKS_METADATA,
+                    {
+                        # Unix time = vehicle boot clock + this (the median over the last ticks): a PX4 ULog's
+                        # boot-clock timestamps shifted by it overlay this log's (docs/companion.md)
+                        "unix_minus_vehicle_boot_s": repr(float(np.median(offsets))),
+                        "spread_s": repr(float(np.percentile(offsets, 95) - np.percentile(offsets, 5))),
+                        "ticks": str(len(offsets)),
+                    },
+                )
             self._writer.finish()
             self._file.close()
 
@@ -317,20 +400,13 @@ class FlightLog:
         return np.ascontiguousarray(cloud.points_sensor, dtype=POINT_DTYPE).reshape(-1, 3)
 
     def _point_cloud(self, cloud: Cloud, obs: Observation, pose_ok: bool, ns: int) -> dict:
-        """foxglove.PointCloud: the raw points in the sensor frame; its pose is the sensor's in NED at this
-        tick (the vehicle's estimate composed with the mount), or the "lidar" frame itself without one."""
-        m = cloud.mount
-        if pose_ok:
-            r = _quat_to_matrix(obs.quaternion_wxyz)
-            position = np.asarray(obs.position_ned, dtype=float) + r @ np.asarray(m.translation_m, dtype=float)
-            q = quat_multiply(np.asarray(obs.quaternion_wxyz, dtype=float), np.asarray(m.quaternion_wxyz, dtype=float))
-            frame, pose = NED_FRAME, foxglove_pose(position, q / np.linalg.norm(q))
-        else:
-            frame, pose = LIDAR_FRAME, IDENTITY_POSE
+        """foxglove.PointCloud: the raw points in the "lidar" frame, stamped at the scan's capture (on the
+        log's clock: `capture_ns`), so that Foxglove places them with /tf's ned -> base_link -> lidar
+        transforms of that instant, where the vehicle was when the sensor took them."""
         return {
-            "timestamp": foxglove_time(ns),
-            "frame_id": frame,
-            "pose": pose,
+            "timestamp": foxglove_time(capture_ns(cloud, obs, ns)),
+            "frame_id": LIDAR_FRAME,
+            "pose": IDENTITY_POSE,
             "point_stride": 12,
             "fields": [
                 {"name": "x", "offset": 0, "type": FOXGLOVE_FLOAT32},
@@ -361,12 +437,6 @@ class FlightLog:
             }
             self._last_input_cloud = cloud
         return {"tick": tick, "reset_before": reset_before, **state, "cloud": cloud_in}
-
-
-def _quat_to_matrix(q) -> np.ndarray:
-    from perception.frames import quat_wxyz_to_matrix
-
-    return quat_wxyz_to_matrix(q)
 
 
 def _decision_dict(d: Decision) -> dict:
