@@ -122,3 +122,28 @@ def test_without_open3d_a_mesh_mission_loads_and_its_meshes_are_not_drawn(tmp_pa
         else:
             assert "geometry" not in meta
             assert entity[{"box": "cubes", "cylinder": "cylinders", "sphere": "spheres", "hoop": "lines"}[kind]]
+
+
+def test_a_moving_obstacle_moves_in_the_logs_scene(tmp_path):
+    """A moving obstacle is drawn in a frame of its own, which /tf moves by velocity x t on the vehicle's
+    clock (the SITL's world time, the clock its obstacles move on): 0 at the start, v x t every tick."""
+    from flight.log.reader import read_log
+    from flight.log.writer import FlightLog
+    from policies.brain import Observation
+
+    mission = load_mission(MISSIONS_DIR / "dynamic_obstacle.yaml")
+    (index,) = [i for i, o in enumerate(mission.obstacles) if o.moving]
+    velocity = mission.obstacles[index].velocity_mps
+    log = FlightLog.open(tmp_path, {"test": True}, mission=mission)
+    for t_s in (10.0, 10.5, 11.0):
+        log.log_tick(Observation(t_s, 0.0, np.array([0.0, 0.0, -2.0]), np.zeros(3), np.eye(4)[0], None), None, {})
+    log.close()
+    whole = read_log(tmp_path)
+    (scene,) = whole.topic("/scene")
+    entity = next(e for e in scene["entities"] if e["id"] == f"obstacle_{index}")
+    assert entity["frame_id"] == f"obstacle_{index}"
+    assert all(e["frame_id"] == "ned" for e in scene["entities"] if e["id"] != f"obstacle_{index}")
+    moved = [t for m in whole.topic("/tf") for t in m["transforms"] if t["child_frame_id"] == f"obstacle_{index}"]
+    assert [t["parent_frame_id"] for t in moved] == ["ned"] * 4
+    for t, t_s in zip(moved, (0.0, 10.0, 10.5, 11.0), strict=True):
+        assert [t["translation"][a] for a in "xyz"] == pytest.approx([v * t_s for v in velocity])

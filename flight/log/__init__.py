@@ -10,7 +10,7 @@ reads it as it is, without protobuf):
   that a 3D panel follows the vehicle; and with the first cloud of each mounting, "base_link" -> "lidar";
 - `/scene` (foxglove.SceneUpdate), once at the start: the reference as a line strip, the obstacles at t = 0
   (boxes as cubes, cylinders, spheres; hoops as thick line loops, meshes as triangle lists), the start
-  and the goal;
+  and the goal; a moving obstacle in a frame of its own ("obstacle_i"), which /tf moves every tick;
 - `/vehicle/pose` (foxglove.PoseInFrame), every control tick: the vehicle's estimate, position NED and
   body (FRD) to NED attitude;
 - `/lidar/points` (foxglove.PointCloud), each new cloud once: the raw cloud in the "lidar" frame (float32

@@ -1,7 +1,9 @@
 """The flight log's /scene (foxglove.SceneUpdate), written once at the start: the mission's reference as a
 line strip, each obstacle where it is at t = 0 (boxes as cubes, cylinders, spheres; hoops as thick line
 loops, meshes as triangle lists; moving ones say their velocity in the entity's metadata), the start and
-the goal, all in the "ned" frame.
+the goal, all in the "ned" frame but for moving obstacles: obstacle i in the frame "obstacle_i"
+(`moving_frame`), which /tf moves by velocity x t every tick (t the vehicle's clock, the SITL's world
+time), so that Foxglove shows it where it is.
 
 A mesh obstacle's triangles are the world's own (flight.mission.placed_mesh, the function sitl/world.py
 builds its mesh from). Reading the file needs Open3D, which the flight-only install does not have: there
@@ -95,7 +97,15 @@ def _obstacle(stamp: dict, i: int, spec, mission) -> dict:
     if prims is None:
         meta.append({"key": "geometry", "value": NOT_DRAWN})
         prims = {}
-    return _entity(stamp, f"obstacle_{i}", metadata=meta, **prims)
+    entity = _entity(stamp, f"obstacle_{i}", metadata=meta, **prims)
+    if spec.moving:
+        entity["frame_id"] = moving_frame(i)
+    return entity
+
+
+def moving_frame(i: int) -> str:
+    """The frame of the mission's moving obstacle i: "ned" shifted by its velocity x t (flight/log/writer.py)."""
+    return f"obstacle_{i}"
 
 
 def _box(spec, colour: dict, mission) -> dict:

@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from flight.log.scene import mission_scene
+from flight.log.scene import mission_scene, moving_frame
 from flight.log.schemas import (
     BODY_FRAME,
     CHANNELS,
@@ -192,7 +192,11 @@ class FlightLog:
             "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
             "rotation": {"x": math.sqrt(0.5), "y": math.sqrt(0.5), "z": 0.0, "w": 0.0},  # x_ned -> y_enu, z -> -z
         }
-        self._add(T_TF, {"transforms": [enu_from_ned]}, ns)
+        # moving obstacles (flight/log/scene.py): index and velocity NED, m/s
+        self._moving = (
+            [(i, tuple(o.velocity_mps)) for i, o in enumerate(mission.obstacles) if o.moving] if mission else []
+        )
+        self._add(T_TF, {"transforms": [enu_from_ned, *self._moving_transforms(ns, 0.0)]}, ns)
         if mission is not None:
             self._add(T_SCENE, mission_scene(mission, ns), ns)
         self._flush()
@@ -327,7 +331,7 @@ class FlightLog:
                         foxglove_transform(ns, BODY_FRAME, LIDAR_FRAME, m.translation_m, m.quaternion_wxyz)
                     )
                     self._last_mount = m
-                self._add(T_TF, {"transforms": transforms}, ns)
+                self._add(T_TF, {"transforms": transforms + self._moving_transforms(ns, state["t_s"])}, ns)
             self._add(
                 T_TELEMETRY,
                 {"tick": tick, **state, "cloud": summary, **fields, "command": command},
@@ -398,6 +402,16 @@ class FlightLog:
     @staticmethod
     def _points(cloud: Cloud) -> np.ndarray:
         return np.ascontiguousarray(cloud.points_sensor, dtype=POINT_DTYPE).reshape(-1, 3)
+
+    def _moving_transforms(self, ns: int, t_s: float) -> list[dict]:
+        """ned -> obstacle_i for each moving obstacle: moved by its velocity x t_s (none while t_s is not finite)."""
+        if not math.isfinite(t_s):
+            return []
+        identity = (1.0, 0.0, 0.0, 0.0)
+        return [
+            foxglove_transform(ns, NED_FRAME, moving_frame(i), [v * t_s for v in velocity], identity)
+            for i, velocity in self._moving
+        ]
 
     def _point_cloud(self, cloud: Cloud, obs: Observation, pose_ok: bool, ns: int) -> dict:
         """foxglove.PointCloud: the raw points in the "lidar" frame, stamped at the scan's capture (on the
