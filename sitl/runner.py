@@ -143,17 +143,28 @@ class TelemetryLog:
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), 0o640)
         self._file = os.fdopen(fd, "wb", buffering=1 << 16)
         self.frames = 0
+        self.failed = False
         self._last_flush = time.monotonic()
 
     def write(self, frame: bytes) -> None:
-        self._file.write((time.time_ns() // 1000).to_bytes(8, "big") + frame)
-        self.frames += 1
-        if time.monotonic() - self._last_flush > 1.0:
-            self._file.flush()
-            self._last_flush = time.monotonic()
+        """One frame; a write that fails (a full disk) stops the log, said once, and never the vehicle."""
+        if self.failed:
+            return
+        try:
+            self._file.write((time.time_ns() // 1000).to_bytes(8, "big") + frame)
+            self.frames += 1
+            if time.monotonic() - self._last_flush > 1.0:
+                self._file.flush()
+                self._last_flush = time.monotonic()
+        except OSError as exc:
+            self.failed = True
+            print(f"dualtrack sitl: the tlog stopped: {exc}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
-        self._file.close()
+        try:
+            self._file.close()
+        except OSError:
+            pass
 
 
 class _ZenohCloudLink:
@@ -268,7 +279,7 @@ class Simulator:
         # flight saw a stale cloud (a loaded machine can starve the simulator as well as the flight).
         self.scan_sent_monotonic_s: collections.deque[float] = collections.deque(maxlen=SCAN_TIMES_KEPT)
         self.truth = None
-        self.tlog = TelemetryLog(config.tlog_path) if config.tlog_path else None
+        self.tlog = None  # opened last (below), so that a vehicle that fails to start leaves no file behind
         if config.log_dir:
             meta = {
                 "mission": mission.name,
@@ -292,6 +303,7 @@ class Simulator:
         # too, the machine paused (a starved or descheduled VM), not the flight alone.
         self.pauses_monotonic_s: collections.deque[tuple[float, float]] = collections.deque(maxlen=PAUSES_KEPT)
         self.warm_up_s = self._warm_up()
+        self.tlog = TelemetryLog(config.tlog_path) if config.tlog_path else None
 
     def _warm_up(self) -> float:
         """Cast one scan, encode it and query the world's clearance once, unsent and unlogged, before the

@@ -141,9 +141,9 @@ def test_a_moving_obstacle_moves_in_the_logs_scene(tmp_path):
     whole = read_log(tmp_path)
     (scene,) = whole.topic("/scene")
     entity = next(e for e in scene["entities"] if e["id"] == f"obstacle_{index}")
-    assert entity["frame_id"] == f"obstacle_{index}"
+    assert entity["frame_id"] == f"obstacle_{index}" and entity["frame_locked"] is True
     assert all(e["frame_id"] == "ned" for e in scene["entities"] if e["id"] != f"obstacle_{index}")
     moved = [t for m in whole.topic("/tf") for t in m["transforms"] if t["child_frame_id"] == f"obstacle_{index}"]
-    assert [t["parent_frame_id"] for t in moved] == ["ned"] * 4
-    for t, t_s in zip(moved, (0.0, 10.0, 10.5, 11.0), strict=True):
+    assert [t["parent_frame_id"] for t in moved] == ["ned"] * 3  # every 0.2 s or more of the vehicle's clock
+    for t, t_s in zip(moved, (10.0, 10.5, 11.0), strict=True):
         assert [t["translation"][a] for a in "xyz"] == pytest.approx([v * t_s for v in velocity])

@@ -157,7 +157,7 @@ def _out_dir(args: argparse.Namespace, mission) -> Path:
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {out}: exists and is not a folder")
     for name in (FLIGHT_FILE, "metrics.json", "sitl", TLOG_FILE):
-        if (out / name).exists():
+        if (out / name).exists() or (out / name).is_symlink():
             raise BadInput(f"--out {out}: already holds a flight ({out / name}); give --out a new folder")
     return out
 

@@ -37,7 +37,10 @@ Foxglove or PlotJuggler.
 
 Frames: "ned" is PX4's local NED frame (x north, y east, z down, metres), the frame of every position in
 this file; it is a right-handed frame like any other to Foxglove, and /tf places it under "enu" (x east,
-y north, z up) so that a 3D panel with display frame "enu" shows the world the right way up.
+y north, z up) so that a 3D panel with display frame "enu" shows the world the right way up. Under "ned",
+/tf holds "base_link" (the vehicle), under it "lidar" (the sensor), and "obstacle_i" for each moving
+obstacle (at most 100; their transforms at 5 Hz of the vehicle's clock, the scene's entities locked to
+them).
 
 The metadata record "dualtrack" holds the mission file's text, the model files' SHA-256 hashes, the
 package versions, the git revision and the flight process's settings (`meta_json`); the model files

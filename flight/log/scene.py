@@ -98,8 +98,9 @@ def _obstacle(stamp: dict, i: int, spec, mission) -> dict:
         meta.append({"key": "geometry", "value": NOT_DRAWN})
         prims = {}
     entity = _entity(stamp, f"obstacle_{i}", metadata=meta, **prims)
-    if spec.moving:
+    if spec.moving:  # drawn in its own frame, and locked to it: Foxglove moves it with that frame's /tf
         entity["frame_id"] = moving_frame(i)
+        entity["frame_locked"] = True
     return entity
 
 

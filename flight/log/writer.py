@@ -64,6 +64,8 @@ from perception.cloud import Cloud
 from policies.brain import Decision, Observation
 
 FLUSH_INTERVAL_S = 0.2  # a killed process loses at most this much of ticks (events are flushed at once)
+MOVING_PERIOD_S = 0.2  # the moving obstacles' transforms, at 5 Hz of the vehicle's clock
+MAX_MOVING_FRAMES = 100  # moving obstacles given a moving frame (the rest stay where they were at t = 0)
 CLOCK_OFFSETS_KEPT = 1500  # the last minute of ticks: the "clocks" metadata's median
 LOG_LINE_CHARS = 400  # an event's fields in its /log line (the whole event is on /events)
 # Events that mean something went wrong: foxglove.Log levels (2 INFO, 3 WARNING, 4 ERROR)
@@ -193,10 +195,10 @@ class FlightLog:
             "rotation": {"x": math.sqrt(0.5), "y": math.sqrt(0.5), "z": 0.0, "w": 0.0},  # x_ned -> y_enu, z -> -z
         }
         # moving obstacles (flight/log/scene.py): index and velocity NED, m/s
-        self._moving = (
-            [(i, tuple(o.velocity_mps)) for i, o in enumerate(mission.obstacles) if o.moving] if mission else []
-        )
-        self._add(T_TF, {"transforms": [enu_from_ned, *self._moving_transforms(ns, 0.0)]}, ns)
+        moving = [(i, tuple(o.velocity_mps)) for i, o in enumerate(mission.obstacles) if o.moving] if mission else []
+        self._moving = moving[:MAX_MOVING_FRAMES]
+        self._moving_at_s = -math.inf  # the vehicle time of their last transforms
+        self._add(T_TF, {"transforms": [enu_from_ned]}, ns)
         if mission is not None:
             self._add(T_SCENE, mission_scene(mission, ns), ns)
         self._flush()
@@ -331,7 +333,10 @@ class FlightLog:
                         foxglove_transform(ns, BODY_FRAME, LIDAR_FRAME, m.translation_m, m.quaternion_wxyz)
                     )
                     self._last_mount = m
-                self._add(T_TF, {"transforms": transforms + self._moving_transforms(ns, state["t_s"])}, ns)
+                self._add(T_TF, {"transforms": transforms}, ns)
+            if self._moving and abs(state["t_s"] - self._moving_at_s) >= MOVING_PERIOD_S:  # False for a NaN time
+                self._add(T_TF, {"transforms": self._moving_transforms(ns, state["t_s"])}, ns)
+                self._moving_at_s = state["t_s"]
             self._add(
                 T_TELEMETRY,
                 {"tick": tick, **state, "cloud": summary, **fields, "command": command},
