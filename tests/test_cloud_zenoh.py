@@ -204,7 +204,7 @@ def test_a_flight_flies_on_pointcloud2_the_test_publishes(tmp_path):
     """The SITL sends its scans on the UDP cloud stream to the test, which republishes each as its own CDR
     PointCloud2 (FLU, as a driver) over its own zenoh session: the flight process reads only that."""
     from flight.cli.fly import _free_udp_ports
-    from flight.cloud_wire import Reassembler
+    from flight.cloud_wire import Reassembler, decode_datagram
     from flight.log.reader import read_clouds
 
     mission = MISSIONS_DIR / "five_obstacles.yaml"
@@ -213,12 +213,16 @@ def test_a_flight_flies_on_pointcloud2_the_test_publishes(tmp_path):
     session = zenoh_session(listen=[endpoint])
     publisher = session.declare_publisher("lidar/points")
     stop = threading.Event()
-    published = []
+    published, incomplete = [], []
+
+    first_seen: dict[int, float] = {}  # scan id -> the wall time its first datagram arrived: its capture, as
+    # a driver stamps a scan with the time its first packet came (the SITL sends a scan as it casts it)
 
     def bridge():  # the driver and zenoh-bridge-ros2dds, played by the test
         import socket
 
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)  # a scan's burst is more than the default
         sock.bind(("127.0.0.1", cloud_port))
         sock.settimeout(0.05)
         reassembler = Reassembler(key=None, insecure=True)
@@ -229,13 +233,19 @@ def test_a_flight_flies_on_pointcloud2_the_test_publishes(tmp_path):
                 for cloud in reassembler.expire(time.monotonic()):
                     publish(cloud)
                 continue
+            chunk = decode_datagram(data, None)
+            if chunk is not None:
+                first_seen.setdefault(chunk.scan_id, time.time())
             for cloud in reassembler.feed(data, time.monotonic(), addr):
                 publish(cloud)
         sock.close()
 
     def publish(cloud):
+        if cloud.coverage is not None and not cloud.coverage.complete:
+            incomplete.append(cloud.scan_id)  # a driver publishes whole scans: a PointCloud2 has no coverage
+            return
         flu = cloud.points_sensor.astype(float) * np.array([1.0, -1.0, -1.0])
-        publisher.put(cdr_pointcloud2(flu, time.time(), "lidar_link"))
+        publisher.put(cdr_pointcloud2(flu, first_seen.pop(cloud.scan_id, time.time()), "lidar_link"))
         published.append(len(flu))
 
     thread = threading.Thread(target=bridge, daemon=True)
@@ -261,7 +271,7 @@ def test_a_flight_flies_on_pointcloud2_the_test_publishes(tmp_path):
     assert flight.returncode == 0, flight.stdout[-3000:] + flight.stderr[-3000:]
     assert "reached the goal of five_obstacles" in flight.stdout
     clouds = read_clouds(tmp_path / "flight.mcap")
-    assert len(clouds) > 100 and len(published) > 100
+    assert len(clouds) > 100 and len(published) > 100 and len(incomplete) < 0.05 * len(published)
     sizes = {len(c.points_sensor) for c in clouds}
     assert sizes <= set(published)  # every cloud flown on is one the test published
 
