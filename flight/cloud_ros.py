@@ -93,15 +93,18 @@ def _check_counts(head: bytes) -> None:
     height, width, fields = struct.unpack_from(order + "III", head, at)
     if fields > MAX_FIELDS:
         raise PointCloud2Error("bad_layout", f"{fields:,} fields: more than the limit of {MAX_FIELDS}")
-    if height * width > MAX_POINTS:
+    _check_points(width, height)
+
+
+def _check_points(width: int, height: int) -> None:
+    if width * height > MAX_POINTS:
         raise PointCloud2Error("bad_layout", f"{width} x {height} points: more than the limit of {MAX_POINTS:,}")
 
 
 def _points(msg) -> DecodedCloud:
     width, height, step, row_step = int(msg.width), int(msg.height), int(msg.point_step), int(msg.row_step)
+    _check_points(width, height)  # again: the head's check is skipped when a long frame_id hides the counts
     n = width * height
-    if n > MAX_POINTS:
-        raise PointCloud2Error("bad_layout", f"{width} x {height} points: more than the limit of {MAX_POINTS:,}")
     order = ">" if msg.is_bigendian else "<"
     fields = {}
     for f in msg.fields:

@@ -267,13 +267,19 @@ class ZenohCloudSource:
         return cloud
 
     def close(self) -> None:
-        for thing in (self._subscriber, self._session):
-            if thing is not None:
-                try:
-                    thing.undeclare() if thing is self._subscriber else thing.close()
-                except Exception:  # closing twice, or a session already gone: nothing left to free
-                    pass
+        if self._subscriber is not None:
+            _quietly(self._subscriber.undeclare)
+        if self._session is not None:
+            _quietly(self._session.close)
         self._subscriber = self._session = None
+
+
+def _quietly(close: Callable[[], object]) -> None:
+    """Close a zenoh entity; one already gone (a session closed under it) has nothing left to free."""
+    try:
+        close()
+    except Exception:  # zenoh raises its own error types for an entity already closed
+        pass
 
 
 def zenoh_stream_summary(stats: ZenohStats) -> str:
@@ -313,8 +319,5 @@ class ZenohCloudPublisher:
         self.published += 1
 
     def close(self) -> None:
-        try:
-            self.publisher.undeclare()
-            self.session.close()
-        except Exception:  # already closed
-            pass
+        _quietly(self.publisher.undeclare)
+        _quietly(self.session.close)

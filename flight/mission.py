@@ -291,7 +291,7 @@ class SensorSpec(_Strict):
             raise _FieldError(
                 ("sensor", "channels"), "one channel has one elevation: vertical_min_deg = vertical_max_deg"
             )
-        if self.channels * self.columns > MAX_RAYS:
+        if self.n_rays > MAX_RAYS:
             raise _FieldError(
                 ("sensor", "channels"),
                 f"{self.channels} x {self.columns} rays a scan: more than the limit of {MAX_RAYS:,}",

@@ -131,6 +131,23 @@ class SitlConfig:
     # accepted, each after its 8-byte big-endian time in microseconds since the Unix epoch.
     tlog_path: str | None = None
 
+    def __post_init__(self) -> None:
+        """The cloud's transport checked here, once, for the command line and for a config built in code:
+        ValueError, one line."""
+        from flight.cloud_zenoh import is_zenoh_url, parse_zenoh_url
+
+        if not is_zenoh_url(self.cloud_url):
+            if self.zenoh_listen or self.zenoh_connect:
+                raise ValueError("--zenoh-listen and --zenoh-connect go with --cloud zenoh:KEY only")
+            return
+        parse_zenoh_url(self.cloud_url)
+        if self.cloud_faults.delay_s:
+            raise ValueError("--cloud-delay-ms is not simulated over zenoh (only --cloud-loss, of whole scans)")
+        if not (self.zenoh_listen or self.zenoh_connect):
+            raise ValueError("--cloud zenoh:KEY needs --zenoh-listen or --zenoh-connect (e.g. tcp/127.0.0.1:7447)")
+        if self.cloud_key is not None:
+            raise ValueError("--cloud-key-file: a PointCloud2 over zenoh carries no MAC (docs/companion.md)")
+
 
 class TelemetryLog:
     """A .tlog file (the format QGroundControl, MAVProxy and MAVExplorer read): each MAVLink frame after its
@@ -167,18 +184,34 @@ class TelemetryLog:
             pass
 
 
+class _UdpCloudLink:
+    """The cloud stream (docs/cloud-stream.md): each scan as its datagrams, signed with the stream's key,
+    through the link's faults."""
+
+    def __init__(self, config: SitlConfig):
+        self.key = config.cloud_key
+        self.endpoint = UdpEndpoint(parse_udp_url(config.cloud_url), config.cloud_faults, seed=config.seed + 1)
+
+    def encode(self, cloud) -> list[bytes]:
+        return encode_scan(cloud, key=self.key)
+
+    def send_scan(self, cloud) -> None:
+        for datagram in self.encode(cloud):
+            self.endpoint.send(datagram)
+
+    def poll(self) -> None:
+        self.endpoint.poll()  # flushes delayed datagrams
+
+    def close(self) -> None:
+        self.endpoint.close()
+
+
 class _ZenohCloudLink:
     """The cloud over zenoh (SitlConfig.cloud_url zenoh:KEY): each scan published whole, stamped with the
     system clock at its capture, as a ROS 2 driver stamps; `loss` drops whole scans (seeded)."""
 
     def __init__(self, config: SitlConfig):
-        from flight.cloud_zenoh import ZenohCloudPublisher, parse_zenoh_url
-
-        if config.cloud_faults.delay_s:
-            raise ValueError("--cloud-delay-ms is not simulated over zenoh (only --cloud-loss, of whole scans)")
-        if config.cloud_key is not None:
-            raise ValueError("--cloud-key-file: a PointCloud2 over zenoh carries no MAC (docs/companion.md)")
-        from flight.cloud_zenoh import zenoh_module
+        from flight.cloud_zenoh import ZenohCloudPublisher, parse_zenoh_url, zenoh_module
 
         try:
             self.publisher = ZenohCloudPublisher(
@@ -190,12 +223,17 @@ class _ZenohCloudLink:
         self._rng = np.random.default_rng(config.seed + 1)
         self.dropped = 0
 
-    def send_scan(self, cloud, lag_s: float) -> None:
-        """Publish `cloud`, taken `lag_s` seconds of simulation ago (the stamp is the wall clock then)."""
+    def encode(self, cloud) -> bytes:
+        from flight.cloud_ros import encode_pointcloud2
+
+        return encode_pointcloud2(cloud.points_sensor, 0.0)
+
+    def send_scan(self, cloud) -> None:
+        """Publish `cloud`, cast just now: stamped with the system clock now."""
         if self.loss and self._rng.random() < self.loss:
             self.dropped += 1
             return
-        self.publisher.publish(cloud, time.time() - lag_s)
+        self.publisher.publish(cloud, time.time())
 
     def poll(self) -> None:
         pass
@@ -254,10 +292,7 @@ class Simulator:
         )
         from flight.cloud_zenoh import is_zenoh_url
 
-        if is_zenoh_url(config.cloud_url):
-            self.cloud_link = _ZenohCloudLink(config)
-        else:
-            self.cloud_link = UdpEndpoint(parse_udp_url(config.cloud_url), config.cloud_faults, seed=config.seed + 1)
+        self.cloud_link = (_ZenohCloudLink if is_zenoh_url(config.cloud_url) else _UdpCloudLink)(config)
         self.garbage_datagrams = 0  # not MAVLink: wrong first byte, or nothing pymavlink could parse
         self.rejected_messages = 0
         self.unsigned_messages = 0  # with a key: messages without a signature, dropped
@@ -312,13 +347,7 @@ class Simulator:
         second. Returns the seconds it took."""
         begin = time.monotonic()
         s = self.px4.state
-        cloud = self.lidar.scan(s.position_ned, s.quaternion_wxyz, 0.0, 0)
-        if isinstance(self.cloud_link, _ZenohCloudLink):
-            from flight.cloud_ros import encode_pointcloud2
-
-            encode_pointcloud2(cloud.points_sensor, 0.0)
-        else:
-            encode_scan(cloud, key=self.config.cloud_key)
+        self.cloud_link.encode(self.lidar.scan(s.position_ned, s.quaternion_wxyz, 0.0, 0))
         self.world.clearance(s.position_ned, 0.0)
         return time.monotonic() - begin
 
@@ -424,11 +453,7 @@ class Simulator:
     def _scan(self) -> None:
         s = self.px4.state
         cloud = self.lidar.scan(s.position_ned, s.quaternion_wxyz, self.t_s, self._scan_id)
-        if isinstance(self.cloud_link, _ZenohCloudLink):
-            self.cloud_link.send_scan(cloud, 0.0)  # cast at its capture instant: stamped now
-        else:
-            for datagram in encode_scan(cloud, key=self.config.cloud_key):
-                self.cloud_link.send(datagram)
+        self.cloud_link.send_scan(cloud)
         self.scan_sent_monotonic_s.append(time.monotonic())
         self._scan_id += 1
 
@@ -477,7 +502,7 @@ class Simulator:
                 if steps == 50:  # more than 50 steps behind: drop the backlog rather than run ever later
                     start = time.monotonic() - self.t_s
                 self._transmit()
-                self.cloud_link.poll()  # flushes delayed cloud datagrams
+                self.cloud_link.poll()  # flushes delayed cloud datagrams (the UDP stream's)
                 wait = max(0.0, self.t_s + self.dt_s - (time.monotonic() - start))
                 # Wake for a datagram only while the tick's budget lasts; once spent, sleep to the next tick.
                 select.select([self.mav_link] if self._rx_open else [], [], [], min(wait, 0.01))
@@ -534,24 +559,10 @@ def config_from_args(args) -> SitlConfig:
     if len(wind) != 3 or not all(math.isfinite(w) for w in wind):
         raise ValueError(f"--wind-mps: expected N,E,D in m/s, got {args.wind_mps!r}")
     parse_udp_url(args.mavlink)
-    from flight.cloud_zenoh import is_zenoh_url, parse_zenoh_url
+    from flight.cloud_zenoh import is_zenoh_url
 
-    listen, connect = (
-        tuple(getattr(args, "zenoh_listen", None) or ()),
-        tuple(getattr(args, "zenoh_connect", None) or ()),
-    )
-    if is_zenoh_url(args.cloud):
-        parse_zenoh_url(args.cloud)  # ValueError, one line
-        if args.cloud_delay_ms:
-            raise ValueError("--cloud-delay-ms is not simulated over zenoh (only --cloud-loss, of whole scans)")
-        if not (listen or connect):
-            raise ValueError("--cloud zenoh:KEY needs --zenoh-listen or --zenoh-connect (e.g. tcp/127.0.0.1:7447)")
-        if getattr(args, "cloud_key_file", None):
-            raise ValueError("--cloud-key-file: a PointCloud2 over zenoh carries no MAC (docs/companion.md)")
-    else:
-        parse_udp_url(args.cloud)
-        if listen or connect:
-            raise ValueError("--zenoh-listen and --zenoh-connect go with --cloud zenoh:KEY only")
+    if not is_zenoh_url(args.cloud):
+        parse_udp_url(args.cloud)  # a zenoh:KEY is checked with the rest of its transport (SitlConfig)
     tlog = getattr(args, "tlog", None)
     if tlog and (Path(tlog).exists() or Path(tlog).is_symlink() or not Path(tlog).parent.is_dir()):
         raise ValueError(f"--tlog {tlog}: must name a new file in an existing folder")
@@ -568,7 +579,7 @@ def config_from_args(args) -> SitlConfig:
         gusts=args.gusts,
         seed=args.seed,
         mavlink_key=mavlink_key,
-        zenoh_listen=listen,
-        zenoh_connect=connect,
+        zenoh_listen=tuple(getattr(args, "zenoh_listen", None) or ()),
+        zenoh_connect=tuple(getattr(args, "zenoh_connect", None) or ()),
         tlog_path=str(Path(args.tlog)) if getattr(args, "tlog", None) else None,
     )

@@ -16,11 +16,12 @@ import time
 import numpy as np
 import pytest
 
+from flight.cli.fly import _free_tcp_port as free_tcp_port
 from flight.cloud_ros import MAX_PAYLOAD_BYTES, PointCloud2Error, decode_pointcloud2, encode_pointcloud2
 from flight.cloud_zenoh import MAX_RATE_HZ, ZenohCloudSource, parse_zenoh_url
 from perception.cloud import SensorMount
 from tests.conftest import DUALTRACK, MISSIONS_DIR, REPO
-from tests.zenoh_support import cdr_pointcloud2, free_tcp_port, zenoh_session
+from tests.zenoh_support import cdr_pointcloud2, zenoh_session
 
 FLU = np.array([[1.0, 2.0, 3.0], [4.0, -5.0, -6.0], [0.5, 0.25, -0.125], [7.0, 8.0, 9.0]])
 FRD = FLU * np.array([1.0, -1.0, -1.0])

@@ -22,7 +22,6 @@ and its elements.
 from __future__ import annotations
 
 import json
-import socket
 import struct
 
 import numpy as np
@@ -106,12 +105,6 @@ def cdr_pointcloud2(
     cdr.raw(data)
     cdr.put("?", bool(np.isfinite(points).all()))
     return cdr.bytes()
-
-
-def free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def zenoh_session(listen: list[str] | None = None, connect: list[str] | None = None):

@@ -115,6 +115,8 @@ def _sitl_fault_args(args: argparse.Namespace) -> list[str]:
 
     probe = argparse.Namespace(**vars(args))
     probe.mavlink, probe.cloud, probe.log = "udpout://127.0.0.1:14540", "udpout://127.0.0.1:15000", None
+    if getattr(args, "cloud_transport", "udp") == "zenoh":  # as FlightRun.fly gives it: the transport's own checks
+        probe.cloud, probe.zenoh_listen = f"zenoh:{ZENOH_KEY}", ["tcp/127.0.0.1:7447"]
     try:
         config_from_args(probe)
     except ValueError as exc:
@@ -537,8 +539,6 @@ def fly_command(args: argparse.Namespace) -> int:
     mission = with_sensor(load_mission(args.mission), args.sensor)  # MissionError: exit 2 in flight.cli.main.main
     try:
         sitl_args = _sitl_fault_args(args)
-        if args.cloud_transport == "zenoh" and args.cloud_delay_ms:
-            raise BadInput("--cloud-delay-ms is not simulated over zenoh (only --cloud-loss, of whole scans)")
         _check_models(mission, args.models)
         out = _out_dir(args, mission)
         out.mkdir(parents=True, exist_ok=True)

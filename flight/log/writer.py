@@ -73,6 +73,9 @@ WARNING_EVENTS = frozenset({"watchdog", "failsafe", "statustext", "cloud_sender_
 ERROR_EVENTS = frozenset({"error", "stalled"})
 
 
+MAX_CLOUD_AGE_S = 10.0  # capture_ns: a cloud's stamp at most this much before the tick that logs it
+
+
 def capture_ns(cloud: Cloud, obs: Observation, ns: int) -> int:
     """A cloud's capture time on the log's clock (Unix ns): `ns`, the tick's log time, less the cloud's age at
     the tick on the vehicle's clock (obs.t_s - capture_time_s); `ns` itself when either is not finite, and
@@ -81,9 +84,6 @@ def capture_ns(cloud: Cloud, obs: Observation, ns: int) -> int:
     if not math.isfinite(age_s):
         return ns
     return ns - int(round(min(max(age_s, 0.0), MAX_CLOUD_AGE_S) * 1e9))
-
-
-MAX_CLOUD_AGE_S = 10.0
 
 
 def event_level(name: str, fields: dict) -> int:
@@ -334,9 +334,10 @@ class FlightLog:
                     )
                     self._last_mount = m
                 self._add(T_TF, {"transforms": transforms}, ns)
-            if self._moving and abs(state["t_s"] - self._moving_at_s) >= MOVING_PERIOD_S:  # False for a NaN time
-                self._add(T_TF, {"transforms": self._moving_transforms(ns, state["t_s"])}, ns)
-                self._moving_at_s = state["t_s"]
+            t_s = state["t_s"]
+            if self._moving and math.isfinite(t_s) and abs(t_s - self._moving_at_s) >= MOVING_PERIOD_S:
+                self._add(T_TF, {"transforms": self._moving_transforms(ns, t_s)}, ns)
+                self._moving_at_s = t_s
             self._add(
                 T_TELEMETRY,
                 {"tick": tick, **state, "cloud": summary, **fields, "command": command},
@@ -344,7 +345,7 @@ class FlightLog:
             )
             self._add(T_TIMING, {"tick": tick, **(timing_dict or {})}, ns)
             if cloud is not None and cloud is not self._last_points_cloud:
-                self._add(T_POINTS, self._point_cloud(cloud, obs, bool(pose_ok), ns), ns)
+                self._add(T_POINTS, self._point_cloud(cloud, obs, ns), ns)
                 self._last_points_cloud = cloud
             if decision is not None:
                 reset_before = str(fields.get("brain") or "").startswith("reset+")
@@ -409,16 +410,14 @@ class FlightLog:
         return np.ascontiguousarray(cloud.points_sensor, dtype=POINT_DTYPE).reshape(-1, 3)
 
     def _moving_transforms(self, ns: int, t_s: float) -> list[dict]:
-        """ned -> obstacle_i for each moving obstacle: moved by its velocity x t_s (none while t_s is not finite)."""
-        if not math.isfinite(t_s):
-            return []
+        """ned -> obstacle_i for each moving obstacle: moved by its velocity x t_s."""
         identity = (1.0, 0.0, 0.0, 0.0)
         return [
             foxglove_transform(ns, NED_FRAME, moving_frame(i), [v * t_s for v in velocity], identity)
             for i, velocity in self._moving
         ]
 
-    def _point_cloud(self, cloud: Cloud, obs: Observation, pose_ok: bool, ns: int) -> dict:
+    def _point_cloud(self, cloud: Cloud, obs: Observation, ns: int) -> dict:
         """foxglove.PointCloud: the raw points in the "lidar" frame, stamped at the scan's capture (on the
         log's clock: `capture_ns`), so that Foxglove places them with /tf's ned -> base_link -> lidar
         transforms of that instant, where the vehicle was when the sensor took them."""
