@@ -17,7 +17,7 @@ system-deps:
 # Re-installs only when the project's dependencies change.
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/python -m pip install --quiet -e '.[sim,train,dev,cluster,ros]'
+	$(BIN)/python -m pip install --quiet -e '.[sim,train,dev,cluster,ros,ouster]'
 	touch $(STAMP)
 
 # The layers (docs/DESIGN.md, "Layers") are checked before any test runs: lint-imports reads pyproject.toml.

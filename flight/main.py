@@ -125,6 +125,9 @@ class _ConfigFile(BaseModel):
     zenoh_connect: list[str] | None = None  # with cloud: zenoh:KEY, the endpoints to connect to
     zenoh_listen: list[str] | None = None
     cloud_mount: str | None = None  # "X,Y,Z,ROLL,PITCH,YAW" (m, deg), for sources that do not carry it
+    ouster_metadata: str | None = None  # with cloud: ouster:HOST, the sensor's metadata JSON
+    ouster_lidar_port: Annotated[int, Field(ge=1, le=65535)] | None = None
+    ouster_imu_port: Annotated[int, Field(ge=1, le=65535)] | None = None
     limits: _LimitsFile = Field(default_factory=_LimitsFile)
 
 
@@ -156,6 +159,18 @@ class FlightSettings:
     zenoh_connect: tuple[str, ...] = ()
     zenoh_listen: tuple[str, ...] = ()
     cloud_mount: tuple[float, ...] | None = None
+    # --cloud ouster:HOST (flight/cloud_ouster.py): the sensor's metadata file (None: fetched from HOST) and
+    # the ports its packets come to
+    ouster_metadata: Path | None = None
+    ouster_lidar_port: int = 7502
+    ouster_imu_port: int = 7503
+
+    @property
+    def ouster_host(self) -> str | None:
+        """The sensor of an `ouster:HOST` cloud source, else None."""
+        from flight.cloud_ouster import is_ouster_url, parse_ouster_url
+
+        return parse_ouster_url(self.cloud) if is_ouster_url(self.cloud) else None
 
     @property
     def zenoh_key(self) -> str | None:
@@ -175,7 +190,26 @@ def build_parser() -> argparse.ArgumentParser:
         "--cloud",
         metavar="URL",
         help=f"where the LiDAR's clouds come from: udpin://HOST:PORT, the cloud stream (default {DEFAULT_CLOUD}), "
-        "or zenoh:KEY, a ROS 2 PointCloud2 topic over zenoh (zenoh-bridge-ros2dds; flight/cloud_zenoh.py)",
+        "zenoh:KEY, a ROS 2 PointCloud2 topic over zenoh (zenoh-bridge-ros2dds; flight/cloud_zenoh.py), or "
+        "ouster:HOST, an Ouster sensor's lidar packets (the Ouster SDK; flight/cloud_ouster.py)",
+    )
+    p.add_argument(
+        "--ouster-metadata",
+        metavar="FILE",
+        help="with --cloud ouster:HOST: the sensor's metadata JSON (ouster-cli source HOST save FILE.json); "
+        "default: fetched from HOST's HTTP API at start",
+    )
+    p.add_argument(
+        "--ouster-lidar-port",
+        type=int,
+        metavar="PORT",
+        help="with --cloud ouster:HOST: the UDP port the sensor sends its lidar packets to (default 7502)",
+    )
+    p.add_argument(
+        "--ouster-imu-port",
+        type=int,
+        metavar="PORT",
+        help="with --cloud ouster:HOST: the UDP port of its IMU packets, listened on and not read (default 7503)",
     )
     p.add_argument(
         "--zenoh-connect",
@@ -193,8 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--cloud-mount",
         metavar="X,Y,Z,R,P,Y",
-        help="with --cloud zenoh:KEY: the LiDAR's origin on the body (FRD, m) and its sensor-to-body roll, pitch, "
-        "yaw (deg), which a PointCloud2 does not carry (default the mission's sensor.mount); write "
+        help="with --cloud zenoh:KEY or ouster:HOST: the LiDAR's origin on the body (FRD, m) and its sensor-to-body "
+        "roll, pitch, yaw (deg), which neither carries (default the mission's sensor.mount); write "
         "--cloud-mount=-0.05,0,0,0,0,0 when the first number is negative",
     )
     p.add_argument(
@@ -271,10 +305,11 @@ def resolve_settings(args: argparse.Namespace) -> FlightSettings:
     mavlink = args.mavlink or cfg.mavlink or DEFAULT_MAVLINK
     cloud = args.cloud or cfg.cloud or DEFAULT_CLOUD
     check_mavlink_url(mavlink)
-    zenoh = _zenoh_settings(args, cfg, cloud)
-    if zenoh is None and not parse_udp_url(cloud).listens:
+    source = _source_settings(args, cfg, cloud, from_file)
+    if source is None and not parse_udp_url(cloud).listens:
         raise UrlError(
-            f"--cloud {cloud!r}: the flight process listens for the cloud; expected udpin://HOST:PORT or zenoh:KEY"
+            f"--cloud {cloud!r}: the flight process listens for the cloud; expected udpin://HOST:PORT, zenoh:KEY "
+            "or ouster:HOST"
         )
     log_dir = expand_log_dir(Path(args.log) if args.log else from_file(cfg.log) or default_log_dir())
     models = Path(args.models) if args.models else from_file(cfg.models)
@@ -300,33 +335,91 @@ def resolve_settings(args: argparse.Namespace) -> FlightSettings:
         if args.max_start_distance is not None
         else cfg.max_start_distance_m,
         mavlink_key=_mavlink_key(args, cfg, mavlink, from_file),
-        cloud_key=_cloud_key(args, cfg, from_file, zenoh=zenoh is not None),
+        cloud_key=_cloud_key(args, cfg, from_file, unsigned_source=source is not None and cloud),
         insecure_cloud=bool(args.insecure_cloud),
         autopilot_system_id=cfg.autopilot_system_id,
         autopilot_component_id=cfg.autopilot_component_id,
         autopilot_endpoint=_endpoint(cfg.autopilot_endpoint, mavlink),
         cloud_sender=_cloud_sender(cfg.cloud_sender),
-        **(zenoh or {}),
+        **(source or {}),
     )
 
 
-def _zenoh_settings(args: argparse.Namespace, cfg: _ConfigFile, cloud: str) -> dict | None:
-    """The zenoh source's settings (FlightSettings' zenoh_* and cloud_mount) for --cloud zenoh:KEY; None for
-    the UDP stream, where the zenoh options are refused. Raises ConfigError."""
-    from flight.cloud_zenoh import DEFAULT_CONNECT, is_zenoh_url, parse_zenoh_url
+def _source_settings(args: argparse.Namespace, cfg: _ConfigFile, cloud: str, from_file) -> dict | None:
+    """The settings of a zenoh:KEY or ouster:HOST source (FlightSettings' zenoh_*, ouster_* and cloud_mount);
+    None for the UDP stream, where their options are refused. Raises ConfigError."""
+    from flight.cloud_ouster import is_ouster_url, parse_ouster_url
+    from flight.cloud_zenoh import is_zenoh_url
 
-    connect = args.zenoh_connect or cfg.zenoh_connect
-    listen = args.zenoh_listen or cfg.zenoh_listen
-    mount = args.cloud_mount or cfg.cloud_mount
-    if not is_zenoh_url(cloud):
+    ouster = {
+        "--ouster-metadata": args.ouster_metadata or cfg.ouster_metadata,
+        "--ouster-lidar-port": args.ouster_lidar_port or cfg.ouster_lidar_port,
+        "--ouster-imu-port": args.ouster_imu_port or cfg.ouster_imu_port,
+    }
+    if not is_ouster_url(cloud):
+        given = [name for name, v in ouster.items() if v]
+        if given:
+            raise ConfigError(f"{', '.join(given)}: only with --cloud ouster:HOST")
+    if not (is_ouster_url(cloud) or is_zenoh_url(cloud)):
         given = [
             name
-            for name, v in (("--zenoh-connect", connect), ("--zenoh-listen", listen), ("--cloud-mount", mount))
+            for name, v in (
+                ("--zenoh-connect", args.zenoh_connect or cfg.zenoh_connect),
+                ("--zenoh-listen", args.zenoh_listen or cfg.zenoh_listen),
+                ("--cloud-mount", args.cloud_mount or cfg.cloud_mount),
+            )
             if v
         ]
         if given:
             raise ConfigError(f"{', '.join(given)}: only with --cloud zenoh:KEY (the cloud stream carries its mount)")
         return None
+    if is_zenoh_url(cloud):
+        return _zenoh_settings(args, cfg, cloud)
+    try:
+        parse_ouster_url(cloud)
+    except ValueError as exc:
+        raise ConfigError(f"--cloud {exc}") from None
+    if args.zenoh_connect or cfg.zenoh_connect or args.zenoh_listen or cfg.zenoh_listen:
+        raise ConfigError("--zenoh-connect, --zenoh-listen: only with --cloud zenoh:KEY")
+    ports = {}
+    for name, v, default in (
+        ("--ouster-lidar-port", ouster["--ouster-lidar-port"], 7502),
+        ("--ouster-imu-port", ouster["--ouster-imu-port"], 7503),
+    ):
+        if v is not None and not 1 <= int(v) <= 65535:
+            raise ConfigError(f"{name} {v}: expected a UDP port, 1-65535")
+        ports[name] = int(v) if v else default
+    if ports["--ouster-lidar-port"] == ports["--ouster-imu-port"]:
+        raise ConfigError("--ouster-lidar-port and --ouster-imu-port: two ports, not one")
+    metadata = Path(args.ouster_metadata) if args.ouster_metadata else from_file(cfg.ouster_metadata)
+    return {
+        "ouster_metadata": metadata,
+        "ouster_lidar_port": ports["--ouster-lidar-port"],
+        "ouster_imu_port": ports["--ouster-imu-port"],
+        "cloud_mount": _cloud_mount(args.cloud_mount or cfg.cloud_mount),
+    }
+
+
+def _cloud_mount(mount: str | None) -> tuple[float, ...] | None:
+    """--cloud-mount X,Y,Z,ROLL,PITCH,YAW, checked (None when not given). Raises ConfigError."""
+    numbers = None
+    if mount:
+        try:
+            numbers = tuple(float(v) for v in mount.split(","))
+        except ValueError:
+            numbers = ()
+        if len(numbers) != 6 or not all(math.isfinite(v) for v in numbers) or max(map(abs, numbers[:3])) > 10.0:
+            raise ConfigError(f"--cloud-mount {mount[:80]!r}: expected X,Y,Z,ROLL,PITCH,YAW (m within +-10, degrees)")
+    return numbers
+
+
+def _zenoh_settings(args: argparse.Namespace, cfg: _ConfigFile, cloud: str) -> dict:
+    """The zenoh source's settings (FlightSettings' zenoh_* and cloud_mount) for --cloud zenoh:KEY. Raises
+    ConfigError."""
+    from flight.cloud_zenoh import DEFAULT_CONNECT, parse_zenoh_url
+
+    connect = args.zenoh_connect or cfg.zenoh_connect
+    listen = args.zenoh_listen or cfg.zenoh_listen
     try:
         parse_zenoh_url(cloud)
     except ValueError as exc:
@@ -336,18 +429,10 @@ def _zenoh_settings(args: argparse.Namespace, cfg: _ConfigFile, cloud: str) -> d
             raise ConfigError(
                 f"zenoh endpoint {str(endpoint)[:80]!r}: expected PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447"
             )
-    numbers = None
-    if mount:
-        try:
-            numbers = tuple(float(v) for v in mount.split(","))
-        except ValueError:
-            numbers = ()
-        if len(numbers) != 6 or not all(math.isfinite(v) for v in numbers) or max(map(abs, numbers[:3])) > 10.0:
-            raise ConfigError(f"--cloud-mount {mount[:80]!r}: expected X,Y,Z,ROLL,PITCH,YAW (m within +-10, degrees)")
     return {
         "zenoh_connect": tuple(connect) if connect else (() if listen else DEFAULT_CONNECT),
         "zenoh_listen": tuple(listen or ()),
-        "cloud_mount": numbers,
+        "cloud_mount": _cloud_mount(args.cloud_mount or cfg.cloud_mount),
     }
 
 
@@ -415,16 +500,23 @@ def _mavlink_key(args: argparse.Namespace, cfg: _ConfigFile, mavlink: str, from_
     return key
 
 
-def _cloud_key(args: argparse.Namespace, cfg: _ConfigFile, from_file, zenoh: bool = False) -> bytes | None:
+def _cloud_key(
+    args: argparse.Namespace, cfg: _ConfigFile, from_file, unsigned_source: str | None = None
+) -> bytes | None:
     """The cloud stream's key (--cloud-key-file, `cloud_key_file:` or `cloud_key:`); None only with
-    --insecure-cloud. A zenoh source has no MAC to check: it needs --insecure-cloud, and no key. Raises
-    KeyFileError or ConfigError."""
+    --insecure-cloud. A zenoh or Ouster source (`unsigned_source`, its URL) has no MAC to check: it needs
+    --insecure-cloud, and no key. Raises KeyFileError or ConfigError."""
     key = _key(args.cloud_key_file, cfg.cloud_key, from_file(cfg.cloud_key_file), "cloud_key", args.config)
-    if zenoh:
+    if unsigned_source:
         if key is not None or not args.insecure_cloud:
+            what, secure = (
+                ("an Ouster's lidar packets carry", "keep the sensor on its own link to this computer")
+                if unsigned_source.startswith("ouster:")
+                else ("a ROS 2 PointCloud2 carries", "secure the zenoh session")
+            )
             raise ConfigError(
-                "--cloud zenoh:KEY: a ROS 2 PointCloud2 carries no MAC, so dualtrack cannot tell who sent it: run "
-                "with --insecure-cloud and no cloud key, and secure the zenoh session (docs/companion.md)"
+                f"--cloud {unsigned_source.split(':')[0]}: {what} no MAC, so dualtrack cannot tell who sent it: run "
+                f"with --insecure-cloud and no cloud key, and {secure} (docs/companion.md)"
             )
         return None
     if key is not None and args.insecure_cloud:
@@ -634,6 +726,8 @@ class Flight:
         s = self.settings
         if s.zenoh_key is not None:
             return await self._subscribe_to_zenoh()
+        if s.ouster_host is not None:
+            return await self._listen_to_ouster()
         try:
             self.clouds = await CloudReceiver.open(
                 s.cloud,
@@ -663,18 +757,63 @@ class Flight:
             )
         return True
 
-    async def _subscribe_to_zenoh(self) -> bool:
-        """--cloud zenoh:KEY: subscribe to the PointCloud2 topic (flight/cloud_zenoh.py); False, said, when no
-        zenoh session can be opened."""
-        from flight.cloud_zenoh import ZenohCloudSource, ZenohUnavailable
+    def _source_mount(self):
+        """The sensor's mounting for a source that does not carry it: --cloud-mount, else the mission's."""
         from perception.cloud import SensorMount
 
         s = self.settings
         if s.cloud_mount is not None:
-            mount = SensorMount.from_rpy_deg(s.cloud_mount[:3], s.cloud_mount[3:])
-        else:
-            m = self.mission.sensor.mount
-            mount = SensorMount.from_rpy_deg(m.translation_m, m.rpy_deg)
+            return SensorMount.from_rpy_deg(s.cloud_mount[:3], s.cloud_mount[3:])
+        m = self.mission.sensor.mount
+        return SensorMount.from_rpy_deg(m.translation_m, m.rpy_deg)
+
+    async def _listen_to_ouster(self) -> bool:
+        """--cloud ouster:HOST: listen for the sensor's lidar packets (flight/cloud_ouster.py); False, said, when
+        the SDK is missing, the metadata is bad or the ports cannot be opened."""
+        from flight.cloud_ouster import OusterCloudSource, OusterMetadataError, OusterUnavailable
+
+        s = self.settings
+        mount = self._source_mount()
+        try:
+            self.clouds = await OusterCloudSource.open(
+                s.ouster_host,
+                vehicle_clock=self.link.clock.now,
+                metadata=s.ouster_metadata,
+                lidar_port=s.ouster_lidar_port,
+                imu_port=s.ouster_imu_port,
+                mount=mount,
+                max_age_s=self.brain.config.stale_cloud_s,
+                future_tolerance_s=CLOUD_FUTURE_TOLERANCE_S,
+                on_event=self.log.log_event,
+            )
+        except (OSError, OusterMetadataError, OusterUnavailable) as exc:
+            self.warn(f"error: cannot listen for the cloud from {s.cloud}: {exc}")
+            return False
+        info = self.clouds.info
+        self.log.log_event(
+            "cloud_listening",
+            url=s.cloud,
+            metadata=str(s.ouster_metadata) if s.ouster_metadata else "fetched from the sensor",
+            product=str(info.prod_line),
+            serial=str(info.sn),
+            mode=f"{info.format.columns_per_frame}x{info.format.fps}",
+            lidar_port=s.ouster_lidar_port,
+            mount={"translation_m": list(mount.translation_m), "quaternion_wxyz": list(mount.quaternion_wxyz)},
+            insecure=True,
+        )
+        self.warn(
+            f"WARNING: --insecure-cloud: an Ouster's lidar packets on port {s.ouster_lidar_port} are believed "
+            "unauthenticated: whoever can reach that port can feed the vehicle obstacles, or none"
+        )
+        return True
+
+    async def _subscribe_to_zenoh(self) -> bool:
+        """--cloud zenoh:KEY: subscribe to the PointCloud2 topic (flight/cloud_zenoh.py); False, said, when no
+        zenoh session can be opened."""
+        from flight.cloud_zenoh import ZenohCloudSource, ZenohUnavailable
+
+        s = self.settings
+        mount = self._source_mount()
         try:
             self.clouds = await ZenohCloudSource.open(
                 s.zenoh_key,
@@ -782,6 +921,16 @@ class Flight:
         from flight.keys import describe
 
         s, cs = self.settings, self.clouds.stats
+        if s.ouster_host is not None:
+            from flight.cloud_ouster import ouster_stream_summary
+
+            if cs.packets:
+                last = f" (the last error: {self.clouds.last_error})" if self.clouds.last_error else ""
+                raise FlightFailure(
+                    f"{exc}: {ouster_stream_summary(cs)}{last}; check that the metadata is this sensor's, in its "
+                    "current mode (docs/companion.md)"
+                ) from None
+            return
         if s.zenoh_key is not None:
             from flight.cloud_zenoh import zenoh_stream_summary
 
@@ -1042,9 +1191,12 @@ def mavlink_gate_summary(stats) -> str:
 
 
 def cloud_summary(stats) -> str:
-    """One line for the pilot on the cloud source: the UDP stream's (below) or zenoh's."""
+    """One line for the pilot on the cloud source: the UDP stream's (below), zenoh's or an Ouster's."""
+    from flight.cloud_ouster import OusterStats, ouster_stream_summary
     from flight.cloud_zenoh import ZenohStats, zenoh_stream_summary
 
+    if isinstance(stats, OusterStats):
+        return ouster_stream_summary(stats)
     return zenoh_stream_summary(stats) if isinstance(stats, ZenohStats) else cloud_stream_summary(stats)
 
 

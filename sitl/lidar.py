@@ -135,17 +135,30 @@ class LidarSimulator:
     world: the mission's world. config: the scan pattern and measurement model. mount: where the sensor
     sits on the body (FRD translation, sensor-to-body rotation). seed: seeds the numpy Generator that
     draws range noise and dropout; two simulators with the same seed, world and poses give the same scans.
+    directions_sensor: unit ray directions (n, 3), FRD, instead of the config's pattern (an emulated
+    sensor's own beams, sitl/ouster_link.py); the config's range limits, noise and dropout still apply.
     """
 
     def __init__(
-        self, world: World, config: LidarConfig | None = None, mount: SensorMount | None = None, seed: int = 0
+        self,
+        world: World,
+        config: LidarConfig | None = None,
+        mount: SensorMount | None = None,
+        seed: int = 0,
+        directions_sensor: np.ndarray | None = None,
     ):
         self.world = world
         self.config = config if config is not None else LidarConfig()
         self.mount = mount if mount is not None else SensorMount()
         self._rng = np.random.default_rng(seed)
         # Computed once: the scan pattern never changes, only the pose that turns it into NED.
-        self._directions_sensor = self.config.ray_directions_sensor()
+        if directions_sensor is None:
+            self._directions_sensor = self.config.ray_directions_sensor()
+        else:
+            d = np.asarray(directions_sensor, dtype=float)
+            if d.ndim != 2 or d.shape[1] != 3 or not np.all(np.isfinite(d)):
+                raise ValueError("directions_sensor must be finite (n, 3) unit vectors")
+            self._directions_sensor = d / np.linalg.norm(d, axis=1, keepdims=True)
         self._mount_translation_body = np.asarray(self.mount.translation_m, dtype=float).reshape(3)
         q = np.asarray(self.mount.quaternion_wxyz, dtype=float).reshape(4)
         # A unit quaternion, as the cloud stream (flight/cloud_wire.py) requires of the mount it sends on.

@@ -127,6 +127,9 @@ class SitlConfig:
     # listening on / connecting to these endpoints (a LiDAR's ROS 2 driver behind zenoh-bridge-ros2dds)
     zenoh_listen: tuple[str, ...] = ()
     zenoh_connect: tuple[str, ...] = ()
+    # cloud_url ouster:HOST:PORT (sitl/ouster_link.py): the scans as an emulated Ouster's lidar packets, its
+    # metadata JSON written to this new file (the flight process's --ouster-metadata)
+    ouster_metadata_path: str | None = None
     # A MAVLink telemetry log (QGroundControl's and MAVProxy's .tlog): every message sent and every one
     # accepted, each after its 8-byte big-endian time in microseconds since the Unix epoch.
     tlog_path: str | None = None
@@ -135,10 +138,20 @@ class SitlConfig:
         """The cloud's transport checked here, once, for the command line and for a config built in code:
         ValueError, one line."""
         from flight.cloud_zenoh import is_zenoh_url, parse_zenoh_url
+        from sitl.ouster_link import is_ouster_destination, parse_ouster_destination
 
+        if not is_zenoh_url(self.cloud_url) and (self.zenoh_listen or self.zenoh_connect):
+            raise ValueError("--zenoh-listen and --zenoh-connect go with --cloud zenoh:KEY only")
+        if is_ouster_destination(self.cloud_url):
+            parse_ouster_destination(self.cloud_url)
+            if self.cloud_key is not None:
+                raise ValueError("--cloud-key-file: an Ouster's lidar packets carry no MAC (docs/companion.md)")
+            if self.ouster_metadata_path is None:
+                raise ValueError("--cloud ouster:HOST:PORT needs --ouster-metadata FILE (the emulated sensor's, new)")
+            return
+        if self.ouster_metadata_path is not None:
+            raise ValueError("--ouster-metadata goes with --cloud ouster:HOST:PORT only")
         if not is_zenoh_url(self.cloud_url):
-            if self.zenoh_listen or self.zenoh_connect:
-                raise ValueError("--zenoh-listen and --zenoh-connect go with --cloud zenoh:KEY only")
             return
         parse_zenoh_url(self.cloud_url)
         if self.cloud_faults.delay_s:
@@ -192,11 +205,13 @@ class _UdpCloudLink:
         self.key = config.cloud_key
         self.endpoint = UdpEndpoint(parse_udp_url(config.cloud_url), config.cloud_faults, seed=config.seed + 1)
 
-    def encode(self, cloud) -> list[bytes]:
-        return encode_scan(cloud, key=self.key)
+    directions_sensor = None  # the mission's scan pattern
 
-    def send_scan(self, cloud) -> None:
-        for datagram in self.encode(cloud):
+    def warm_up(self, lidar, position_ned, quaternion_wxyz) -> None:
+        encode_scan(lidar.scan(position_ned, quaternion_wxyz, 0.0, 0), key=self.key)
+
+    def send_scan(self, lidar, position_ned, quaternion_wxyz, t_s: float, scan_id: int) -> None:
+        for datagram in encode_scan(lidar.scan(position_ned, quaternion_wxyz, t_s, scan_id), key=self.key):
             self.endpoint.send(datagram)
 
     def poll(self) -> None:
@@ -223,13 +238,16 @@ class _ZenohCloudLink:
         self._rng = np.random.default_rng(config.seed + 1)
         self.dropped = 0
 
-    def encode(self, cloud) -> bytes:
+    directions_sensor = None  # the mission's scan pattern
+
+    def warm_up(self, lidar, position_ned, quaternion_wxyz) -> None:
         from flight.cloud_ros import encode_pointcloud2
 
-        return encode_pointcloud2(cloud.points_sensor, 0.0)
+        encode_pointcloud2(lidar.scan(position_ned, quaternion_wxyz, 0.0, 0).points_sensor, 0.0)
 
-    def send_scan(self, cloud) -> None:
-        """Publish `cloud`, cast just now: stamped with the system clock now."""
+    def send_scan(self, lidar, position_ned, quaternion_wxyz, t_s: float, scan_id: int) -> None:
+        """Publish the scan cast just now: stamped with the system clock now."""
+        cloud = lidar.scan(position_ned, quaternion_wxyz, t_s, scan_id)
         if self.loss and self._rng.random() < self.loss:
             self.dropped += 1
             return
@@ -240,6 +258,49 @@ class _ZenohCloudLink:
 
     def close(self) -> None:
         self.publisher.close()
+
+
+class _OusterCloudLink:
+    """The cloud as an emulated Ouster's lidar packets (SitlConfig.cloud_url ouster:HOST:PORT,
+    sitl/ouster_link.py): each scan cast along the sensor's own beams; `loss` drops single packets, `delay`
+    holds each one back."""
+
+    def __init__(self, config: SitlConfig, lidar_config):
+        from sitl.ouster_link import OusterCloudLink
+
+        self.link = OusterCloudLink(
+            config.cloud_url,
+            lidar_config,
+            config.ouster_metadata_path,
+            loss=config.cloud_faults.loss,
+            delay_s=config.cloud_faults.delay_s,
+            seed=config.seed,
+        )
+        self.directions_sensor = self.link.directions_sensor
+
+    def warm_up(self, lidar, position_ned, quaternion_wxyz) -> None:
+        self.link.warm_up(lidar.measure_ranges(position_ned, quaternion_wxyz, 0.0))
+
+    def send_scan(self, lidar, position_ned, quaternion_wxyz, t_s: float, scan_id: int) -> None:
+        self.link.send_ranges(lidar.measure_ranges(position_ned, quaternion_wxyz, t_s), t_s)
+
+    def poll(self) -> None:
+        self.link.poll()
+
+    def close(self) -> None:
+        self.link.close()
+
+
+def make_cloud_link(config: SitlConfig, lidar_config):
+    """The link the scans leave by, from the cloud URL's scheme: udpout (the cloud stream), zenoh, ouster."""
+    from flight.cloud_zenoh import is_zenoh_url
+    from sitl.ouster_link import is_ouster_destination
+
+    if is_zenoh_url(config.cloud_url):
+        return _ZenohCloudLink(config)
+    if is_ouster_destination(config.cloud_url):
+        return _OusterCloudLink(config, lidar_config)
+    return _UdpCloudLink(config)
 
 
 def make_model(fdm: str) -> VehicleModel:
@@ -276,8 +337,14 @@ class Simulator:
         self.model.reset(home_ned, 0.0)
         self.model.set_wind(np.asarray(config.wind_ned_mps, dtype=float), config.gusts)
         self.px4 = Px4(self.model, self.world, Home(position_ned=home_ned))
+        lidar_config = LidarConfig.from_mission(mission)
+        self.cloud_link = make_cloud_link(config, lidar_config)
         self.lidar = LidarSimulator(
-            self.world, LidarConfig.from_mission(mission), mount_from_mission(mission), seed=config.seed
+            self.world,
+            lidar_config,
+            mount_from_mission(mission),
+            seed=config.seed,
+            directions_sensor=self.cloud_link.directions_sensor,
         )
         self.scan_period_s = 1.0 / mission.sensor.rate_hz
         self.dt_s = 1.0 / (config.physics_hz or (250.0 if config.fdm == "jsbsim" else 100.0))
@@ -290,9 +357,6 @@ class Simulator:
             peer_silence_s=PEER_SILENCE_S,
             auto_peers=False,  # admitted by _datagram, on a valid (signed) message
         )
-        from flight.cloud_zenoh import is_zenoh_url
-
-        self.cloud_link = (_ZenohCloudLink if is_zenoh_url(config.cloud_url) else _UdpCloudLink)(config)
         self.garbage_datagrams = 0  # not MAVLink: wrong first byte, or nothing pymavlink could parse
         self.rejected_messages = 0
         self.unsigned_messages = 0  # with a key: messages without a signature, dropped
@@ -347,7 +411,7 @@ class Simulator:
         second. Returns the seconds it took."""
         begin = time.monotonic()
         s = self.px4.state
-        self.cloud_link.encode(self.lidar.scan(s.position_ned, s.quaternion_wxyz, 0.0, 0))
+        self.cloud_link.warm_up(self.lidar, s.position_ned, s.quaternion_wxyz)
         self.world.clearance(s.position_ned, 0.0)
         return time.monotonic() - begin
 
@@ -452,8 +516,7 @@ class Simulator:
 
     def _scan(self) -> None:
         s = self.px4.state
-        cloud = self.lidar.scan(s.position_ned, s.quaternion_wxyz, self.t_s, self._scan_id)
-        self.cloud_link.send_scan(cloud)
+        self.cloud_link.send_scan(self.lidar, s.position_ned, s.quaternion_wxyz, self.t_s, self._scan_id)
         self.scan_sent_monotonic_s.append(time.monotonic())
         self._scan_id += 1
 
@@ -502,7 +565,7 @@ class Simulator:
                 if steps == 50:  # more than 50 steps behind: drop the backlog rather than run ever later
                     start = time.monotonic() - self.t_s
                 self._transmit()
-                self.cloud_link.poll()  # flushes delayed cloud datagrams (the UDP stream's)
+                self.cloud_link.poll()  # flushes delayed cloud datagrams (and an Ouster's paced packets)
                 wait = max(0.0, self.t_s + self.dt_s - (time.monotonic() - start))
                 # Wake for a datagram only while the tick's budget lasts; once spent, sleep to the next tick.
                 select.select([self.mav_link] if self._rx_open else [], [], [], min(wait, 0.01))
@@ -523,12 +586,14 @@ class Simulator:
 
 def run_sitl(mission: Mission, config: SitlConfig) -> int:
     """The `dualtrack sitl` command: run until SIGINT or SIGTERM, then stop cleanly. Exit 2 when the vehicle
-    cannot start (a zenoh session that cannot open: a port in use, zenoh not installed)."""
+    cannot start (a zenoh session that cannot open: a port in use, zenoh not installed; an Ouster emulated for a
+    sensor no Ouster has, or without the Ouster SDK; a metadata file that cannot be created)."""
+    from flight.cloud_ouster import OusterUnavailable
     from flight.cloud_zenoh import ZenohUnavailable
 
     try:
         sim = Simulator(mission, config)
-    except (OSError, ZenohUnavailable) as exc:
+    except (OSError, ValueError, ZenohUnavailable, OusterUnavailable) as exc:
         print(f"dualtrack sitl: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
 
@@ -560,9 +625,13 @@ def config_from_args(args) -> SitlConfig:
         raise ValueError(f"--wind-mps: expected N,E,D in m/s, got {args.wind_mps!r}")
     parse_udp_url(args.mavlink)
     from flight.cloud_zenoh import is_zenoh_url
+    from sitl.ouster_link import is_ouster_destination
 
-    if not is_zenoh_url(args.cloud):
-        parse_udp_url(args.cloud)  # a zenoh:KEY is checked with the rest of its transport (SitlConfig)
+    if not (is_zenoh_url(args.cloud) or is_ouster_destination(args.cloud)):
+        parse_udp_url(args.cloud)  # zenoh:KEY and ouster:HOST:PORT are checked with their transport (SitlConfig)
+    metadata = getattr(args, "ouster_metadata", None)
+    if metadata and (Path(metadata).exists() or Path(metadata).is_symlink() or not Path(metadata).parent.is_dir()):
+        raise ValueError(f"--ouster-metadata {metadata}: must name a new file in an existing folder")
     tlog = getattr(args, "tlog", None)
     if tlog and (Path(tlog).exists() or Path(tlog).is_symlink() or not Path(tlog).parent.is_dir()):
         raise ValueError(f"--tlog {tlog}: must name a new file in an existing folder")
@@ -582,4 +651,5 @@ def config_from_args(args) -> SitlConfig:
         zenoh_listen=tuple(getattr(args, "zenoh_listen", None) or ()),
         zenoh_connect=tuple(getattr(args, "zenoh_connect", None) or ()),
         tlog_path=str(Path(args.tlog)) if getattr(args, "tlog", None) else None,
+        ouster_metadata_path=str(Path(metadata)) if metadata else None,
     )

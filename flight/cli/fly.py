@@ -104,6 +104,7 @@ def _free_tcp_port() -> int:
 
 
 TLOG_FILE = "vehicle.tlog"  # the SITL's MAVLink telemetry log (QGroundControl, MAVExplorer)
+OUSTER_METADATA_FILE = "ouster-metadata.json"  # `--cloud-transport ouster`: the emulated sensor's metadata
 ZENOH_KEY = (
     "dualtrack/lidar/points"  # `--cloud-transport zenoh`'s topic, as zenoh-bridge-ros2dds names /dualtrack/lidar/points
 )
@@ -117,6 +118,9 @@ def _sitl_fault_args(args: argparse.Namespace) -> list[str]:
     probe.mavlink, probe.cloud, probe.log = "udpout://127.0.0.1:14540", "udpout://127.0.0.1:15000", None
     if getattr(args, "cloud_transport", "udp") == "zenoh":  # as FlightRun.fly gives it: the transport's own checks
         probe.cloud, probe.zenoh_listen = f"zenoh:{ZENOH_KEY}", ["tcp/127.0.0.1:7447"]
+    if getattr(args, "cloud_transport", "udp") == "ouster":
+        probe.cloud = "ouster:127.0.0.1:7502"
+        probe.ouster_metadata = str(Path(tempfile.gettempdir()) / f"dualtrack-probe-{os.getpid()}-absent.json")
     try:
         config_from_args(probe)
     except ValueError as exc:
@@ -238,7 +242,9 @@ class FlightRun:
     sitl_args: list[str]
     seed: int
     echo: bool = True
-    cloud_transport: str = "udp"  # or "zenoh": the SITL publishes PointCloud2 over zenoh, the flight subscribes
+    # or "zenoh": the SITL publishes PointCloud2 over zenoh, the flight subscribes; or "ouster": the SITL sends an
+    # emulated Ouster's lidar packets, the flight reads them through the Ouster SDK
+    cloud_transport: str = "udp"
     children: list[Child] = field(default_factory=list)
     flight_rc: int | None = None
     problems: list[str] = field(default_factory=list)
@@ -308,14 +314,24 @@ class FlightRun:
         keys = Path(tempfile.mkdtemp(prefix="dualtrack-keys-"))
         mavlink_key = str(write_key_file(keys / "mavlink.key", new_key()))
         cloud_key = str(write_key_file(keys / "cloud.key", new_key()))
-        if self.cloud_transport == "zenoh":
+        m = self.mission.sensor.mount
+        mount = ",".join(repr(float(v)) for v in (*m.translation_m, *m.rpy_deg))
+        if self.cloud_transport == "ouster":
+            # An Ouster's lidar packets: no MAC either (flight/cloud_ouster.py); the SITL emulates the sensor,
+            # sends to a free loopback port and writes its metadata, which the flight process reads.
+            lidar_port, imu_port = _free_udp_ports(2)
+            metadata = str((self.out / OUSTER_METADATA_FILE).resolve())
+            key_args = ["--mavlink-key-file", mavlink_key]
+            sitl_cloud = ["--cloud", f"ouster:127.0.0.1:{lidar_port}", "--ouster-metadata", metadata]
+            flight_cloud = ["--cloud", "ouster:127.0.0.1", "--ouster-metadata", metadata, "--insecure-cloud"]
+            flight_cloud += ["--ouster-lidar-port", str(lidar_port), "--ouster-imu-port", str(imu_port)]
+            flight_cloud.append(f"--cloud-mount={mount}")  # "=": a negative first number is not an option
+        elif self.cloud_transport == "zenoh":
             # A ROS 2 driver's PointCloud2 through zenoh: no MAC to sign it with (flight/cloud_zenoh.py); the
             # SITL listens on a free loopback TCP port, the flight process connects and reads it insecurely.
             endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
             key_args = ["--mavlink-key-file", mavlink_key]
             sitl_cloud = ["--cloud", f"zenoh:{ZENOH_KEY}", "--zenoh-listen", endpoint]
-            m = self.mission.sensor.mount
-            mount = ",".join(repr(float(v)) for v in (*m.translation_m, *m.rpy_deg))
             flight_cloud = ["--cloud", f"zenoh:{ZENOH_KEY}", "--zenoh-connect", endpoint, "--insecure-cloud"]
             flight_cloud.append(f"--cloud-mount={mount}")  # "=": a negative first number is not an option
         else:
@@ -533,12 +549,25 @@ def _m(value: float | None) -> str:
 # The command
 
 
+def _check_ouster_sensor(mission) -> None:
+    """`--cloud-transport ouster`: the mission's sensor must be one an Ouster can be (BadInput otherwise)."""
+    from sitl.lidar import LidarConfig
+    from sitl.ouster_link import emulated_metadata
+
+    try:
+        emulated_metadata(LidarConfig.from_mission(mission))
+    except ValueError as exc:
+        raise BadInput(str(exc)) from None
+
+
 def fly_command(args: argparse.Namespace) -> int:
     from flight.mission import load_mission, with_sensor
 
     mission = with_sensor(load_mission(args.mission), args.sensor)  # MissionError: exit 2 in flight.cli.main.main
     try:
         sitl_args = _sitl_fault_args(args)
+        if args.cloud_transport == "ouster":
+            _check_ouster_sensor(mission)
         _check_models(mission, args.models)
         out = _out_dir(args, mission)
         out.mkdir(parents=True, exist_ok=True)

@@ -205,8 +205,16 @@ def _add_sitl(sub: argparse._SubParsersAction) -> None:
     sitl.add_argument(
         "--cloud",
         default="udpout://127.0.0.1:15000",
-        help="where the LiDAR's scans go: udpout://HOST:PORT, the cloud stream (default %(default)s), or zenoh:KEY, "
-        "a ROS 2 PointCloud2 topic over zenoh as a LiDAR's ROS 2 driver behind zenoh-bridge-ros2dds publishes it",
+        help="where the LiDAR's scans go: udpout://HOST:PORT, the cloud stream (default %(default)s); zenoh:KEY, "
+        "a ROS 2 PointCloud2 topic over zenoh as a LiDAR's ROS 2 driver behind zenoh-bridge-ros2dds publishes it; "
+        "or ouster:IPV4[:PORT], an emulated Ouster's lidar packets to that address (port 7502 by default; the "
+        "mission's sensor must be an Ouster's, and --ouster-metadata is required)",
+    )
+    sitl.add_argument(
+        "--ouster-metadata",
+        metavar="FILE",
+        help="with --cloud ouster:IPV4[:PORT]: write the emulated sensor's metadata JSON to FILE, a new file (the "
+        "flight process's --ouster-metadata)",
     )
     sitl.add_argument(
         "--zenoh-listen",
@@ -260,10 +268,12 @@ def _add_fly(sub: argparse._SubParsersAction) -> None:
     fly.add_argument("--models", metavar="DIR", help="folder of trt.onnx and cva.onnx (default the shipped ones)")
     fly.add_argument(
         "--cloud-transport",
-        choices=("udp", "zenoh"),
+        choices=("udp", "zenoh", "ouster"),
         default="udp",
-        help="how the SITL's scans reach the flight process: udp, the signed cloud stream (default), or zenoh, a "
-        "ROS 2 PointCloud2 topic over zenoh, as a ROS 2 LiDAR driver behind zenoh-bridge-ros2dds (unauthenticated)",
+        help="how the SITL's scans reach the flight process: udp, the signed cloud stream (default); zenoh, a "
+        "ROS 2 PointCloud2 topic over zenoh, as a ROS 2 LiDAR driver behind zenoh-bridge-ros2dds; or ouster, an "
+        "emulated Ouster's lidar packets read through the Ouster SDK (needs an Ouster --sensor, e.g. "
+        "ouster-os0-64); zenoh and ouster are unauthenticated",
     )
     _add_sensor(fly)
     _add_sitl_faults(fly)
