@@ -82,8 +82,11 @@ def _check_counts(head: bytes) -> None:
     height, uint32 width, uint32 len(fields)."""
     import struct
 
-    if len(head) < 16 or head[0] != 0 or head[1] not in (0, 1):
-        return  # not CDR as ROS 2 writes it: rosbags says so
+    if len(head) < 4 or head[0] != 0 or head[1] not in (0, 1):
+        # the encapsulation header: CDR big- or little-endian (0x0000, 0x0001); rosbags 0.9 reads past it
+        raise PointCloud2Error("undecodable", f"not a CDR {PC2_TYPE}: encapsulation {bytes(head[:2]).hex() or 'none'}")
+    if len(head) < 16:
+        return  # too short for the counts: rosbags says so
     order = "<" if head[1] == 1 else ">"
     (length,) = struct.unpack_from(order + "I", head, 12)
     at = 16 + length
