@@ -6,7 +6,7 @@ from its metadata), and handed to the flight loop as the newest `Cloud`.
 A real setup (docs/companion.md, "Ouster, direct"): the sensor sends its lidar packets to the companion
 computer's port 7502 (the sensor's `udp_dest` and `udp_port_lidar`); the flight process runs with
 `--cloud ouster:HOST --ouster-metadata FILE --insecure-cloud`, FILE being the sensor's metadata JSON (saved
-once with `ouster-cli source HOST save FILE.json`, or fetched from HOST over the sensor's HTTP API when no
+once with `ouster-cli source HOST metadata > FILE.json`, or fetched from HOST over the sensor's HTTP API when no
 file is given). The SITL emulates such a sensor (sitl/ouster_link.py; `dualtrack fly --cloud-transport ouster`).
 
 What it judges, in its own thread (the SDK's socket, polled every 0.1 s so that `close()` is prompt):

@@ -196,7 +196,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--ouster-metadata",
         metavar="FILE",
-        help="with --cloud ouster:HOST: the sensor's metadata JSON (ouster-cli source HOST save FILE.json); "
+        help="with --cloud ouster:HOST: the sensor's metadata JSON (ouster-cli source HOST metadata > FILE.json); "
         "default: fetched from HOST's HTTP API at start",
     )
     p.add_argument(
