@@ -113,14 +113,19 @@ class RoundTrip:
         self._samples: deque[float] = deque(maxlen=window)
         self.replies = 0
         self.ignored = 0
+        # the two-way clock offset (the autopilot's boot clock less this computer's monotonic clock, s) of the
+        # answer with the shortest round trip so far: within half that round trip of the truth
+        self.best_offset_s = math.nan
+        self.best_rtt_s = math.inf
 
     def sent(self, ts1_ns: int) -> None:
         self._pending.append(ts1_ns)
         while len(self._pending) > self.max_pending:
             self._pending.popleft()
 
-    def reply(self, ts1_ns: int, now_ns: int) -> float | None:
-        """The round trip (s) of an answer to one of our requests, or None (not ours, or too old)."""
+    def reply(self, ts1_ns: int, now_ns: int, tc1_ns: int = 0) -> float | None:
+        """The round trip (s) of an answer to one of our requests, or None (not ours, or too old). `tc1_ns`,
+        the autopilot's clock when it answered (PX4: its boot clock, ns), gives the two-way clock offset."""
         if ts1_ns not in self._pending or not 0 <= now_ns - ts1_ns <= 5_000_000_000:
             self.ignored += 1
             return None
@@ -128,6 +133,9 @@ class RoundTrip:
         rtt_s = (now_ns - ts1_ns) / 1e9
         self._samples.append(rtt_s)
         self.replies += 1
+        if tc1_ns > 0 and rtt_s < self.best_rtt_s:
+            self.best_rtt_s = rtt_s
+            self.best_offset_s = tc1_ns / 1e9 - (ts1_ns + now_ns) / 2e9
         return rtt_s
 
     @property
@@ -152,6 +160,9 @@ class Telemetry:
     connected: bool = False
     received_at_s: float = -math.inf  # the last message of any stream
     round_trip_s: float = math.nan  # the link's round trip (RoundTrip.estimate_s); nan until measured
+    attitude_px4_s: float = math.nan  # the attitude sample's own stamp, on PX4's boot clock
+    # PX4's SYSTEM_TIME: its Unix time (GPS or RTC) less its boot clock, s; nan until it says (0: unknown)
+    px4_unix_minus_boot_s: float = math.nan
 
     def position_age_s(self, now_s: float) -> float:
         return now_s - self.position_at_s
@@ -272,6 +283,7 @@ class Link:
             t.quaternion_wxyz = np.array([q.w, q.x, q.y, q.z], dtype=float)
             t.attitude_at_s = now
             if q.timestamp_us:
+                t.attitude_px4_s = q.timestamp_us / 1e6
                 self.clock.observe(q.timestamp_us / 1e6, now)
 
         def flight_mode(mode) -> None:
@@ -309,6 +321,21 @@ class Link:
         self._tasks.append(asyncio.create_task(self._connection(system), name="telemetry:connection"))
         self._tasks.append(asyncio.create_task(self._round_trips(system), name="telemetry:timesync"))
 
+    def clock_report(self) -> dict[str, float]:
+        """The clocks, for the log's `clocks` metadata: the vehicle's boot clock against this computer's
+        monotonic clock by two means (the stamps' least latency, VehicleClock; TIMESYNC's shortest round trip,
+        RoundTrip), this computer's Unix time against its monotonic clock now, and PX4's own Unix time against
+        its boot clock (SYSTEM_TIME; nan when it has none)."""
+        now = time.monotonic()
+        stamps = self.clock.now(now) - now
+        return {
+            "vehicle_boot_minus_monotonic_stamps_s": stamps,
+            "vehicle_boot_minus_monotonic_timesync_s": self.round_trip.best_offset_s,
+            "timesync_best_round_trip_s": self.round_trip.best_rtt_s if self.round_trip.replies else math.nan,
+            "unix_minus_monotonic_s": time.time() - now,
+            "px4_unix_minus_boot_s": self.telemetry.px4_unix_minus_boot_s,
+        }
+
     async def _round_trips(self, system, period_s: float = 0.5) -> None:
         """Measure the link's round trip with TIMESYNC every period_s (RoundTrip), into telemetry.round_trip_s.
         The brake guard adds it to the vehicle's dead time: a state that arrives late and a command that
@@ -325,14 +352,27 @@ class Link:
                 now_ns = time.monotonic_ns()
                 try:
                     fields = json.loads(message.fields_json)
-                    if int(fields.get("tc1", 0)) == 0:
+                    tc1 = int(fields.get("tc1", 0))
+                    if tc1 == 0:
                         continue  # a request (the autopilot syncing to us), not an answer
-                    if trips.reply(int(fields["ts1"]), now_ns) is not None:
+                    if trips.reply(int(fields["ts1"]), now_ns, tc1) is not None:
                         self.telemetry.round_trip_s = trips.estimate_s
                 except (ValueError, KeyError, TypeError):
                     trips.ignored += 1
 
+        async def system_time() -> None:
+            """PX4's SYSTEM_TIME (1 Hz): its Unix time and its boot clock together, for the log's clocks."""
+            async for message in direct.subscribe_message("SYSTEM_TIME"):
+                try:
+                    fields = json.loads(message.fields_json)
+                    unix_us, boot_ms = int(fields["time_unix_usec"]), int(fields["time_boot_ms"])
+                except (ValueError, KeyError, TypeError):
+                    continue
+                if unix_us > 1_000_000_000_000_000 and boot_ms >= 0:  # after 2001: a real time, not 0
+                    self.telemetry.px4_unix_minus_boot_s = unix_us / 1e6 - boot_ms / 1e3
+
         listener = asyncio.create_task(listen(), name="telemetry:timesync-listen")
+        self._tasks.append(asyncio.create_task(system_time(), name="telemetry:system-time"))
         try:
             while True:
                 ts1 = time.monotonic_ns()

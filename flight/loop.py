@@ -655,11 +655,15 @@ class FlightLoop:
 
     def _log(self, timing: TickTiming, obs: Observation, decision, command: dict, brain: str | None, **fields) -> None:
         done = TickTiming(**{**asdict(timing), "work_s": time.monotonic() - timing.start_s})
+        tel = self.link.telemetry
         self.log.log_tick(
             obs,
             decision,
             done,
             command=command,
+            # when PX4 measured what the tick used, on its boot clock: the attitude by its own stamp, the
+            # position (MAVSDK keeps no stamp of it) by its arrival through the vehicle's clock
+            px4_time_s={"position": self.link.clock.now(tel.position_at_s), "attitude": tel.attitude_px4_s},
             phase=self.phase,
             brain=brain,
             telemetry_stale=self._telemetry_stale,

@@ -682,6 +682,7 @@ class Flight:
             code = EXIT_FAILED
         finally:
             stats = self.clouds.stats if self.clouds is not None else None
+            self.log.note_clocks(self.link.clock_report())
             self.log.log_event(
                 "exit",
                 code=code,

@@ -611,7 +611,9 @@ def test_the_log_follows_the_vehicle_stamps_clouds_at_capture_and_shows_events_i
     cloud = Cloud(np.ones((4, 3), np.float32), capture_time_s=99.9, scan_id=3, mount=mount)
     for k in range(5):
         obs = Observation(100.0 + 0.04 * k, 0.04 * k, np.array([k, 0.0, -2.0]), np.zeros(3), np.eye(4)[0], cloud)
-        log.log_tick(obs, Decision(np.zeros(3), 0.0, "trt", 0.5), {"index": k}, brain="step")
+        px4 = {"position": obs.t_s - 0.03, "attitude": obs.t_s - 0.01}  # measured 30 ms before the tick
+        log.log_tick(obs, Decision(np.zeros(3), 0.0, "trt", 0.5), {"index": k}, brain="step", px4_time_s=px4)
+    log.note_clocks({"unix_minus_monotonic_s": 1000.0, "vehicle_boot_minus_monotonic_timesync_s": -5.0})
     log.log_event("watchdog", check="stall", age_ms=250.0)
     log.log_event("message", text="armed")
     log.close()
@@ -631,3 +633,8 @@ def test_the_log_follows_the_vehicle_stamps_clouds_at_capture_and_shows_events_i
     ]
     offset = float(whole.metadata["clocks"]["unix_minus_vehicle_boot_s"])
     assert abs(offset - (first_tick.log_time_ns * 1e-9 - 100.0)) < 1.0
+    assert float(whole.metadata["clocks"]["unix_minus_vehicle_boot_timesync_s"]) == 1005.0
+    # the pose and the vehicle's transform at PX4's measurement, 30 ms before the tick
+    for pose, tick, t in zip(whole.messages["/vehicle/pose"], whole.messages["/telemetry"], body, strict=True):
+        stamp = pose.data["timestamp"]["sec"] * 10**9 + pose.data["timestamp"]["nsec"]
+        assert abs((tick.log_time_ns - stamp) * 1e-9 - 0.03) < 1e-6 and t["timestamp"] == pose.data["timestamp"]

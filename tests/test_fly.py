@@ -114,6 +114,22 @@ def test_fly_flies_the_mission_and_writes_log_plot_and_metrics(flown):
     assert processes_mentioning(str(out)) == []  # both children ended
 
 
+def test_its_log_records_the_vehicles_clock_three_ways_and_they_agree(flown):
+    """Unix time less PX4's boot clock, for laying a ULog beside the log: from the ticks (the stamps' least
+    latency), from TIMESYNC's two-way offset, and from PX4's own SYSTEM_TIME: within a few milliseconds; and
+    the vehicle's pose stamped when PX4 measured it, a little before the tick that logged it."""
+    _, out = flown
+    log = read_log(out / "flight.mcap")
+    clocks = {k: float(v) for k, v in log.metadata["clocks"].items()}
+    ticks = clocks["unix_minus_vehicle_boot_s"]
+    assert abs(clocks["unix_minus_vehicle_boot_timesync_s"] - ticks) < 0.01
+    assert abs(clocks["px4_unix_minus_boot_s"] - ticks) < 0.02  # SYSTEM_TIME's boot clock is in whole ms
+    assert 0.0 < clocks["timesync_best_round_trip_s"] < 0.05
+    poses = log.messages["/vehicle/pose"]
+    ages = [(m.log_time_ns - (m.data["timestamp"]["sec"] * 10**9 + m.data["timestamp"]["nsec"])) * 1e-9 for m in poses]
+    assert min(ages) >= 0.0 and float(np.median(ages)) < 0.05 and max(ages) > 0.0
+
+
 def test_its_log_replays_exactly(flown):
     _, out = flown
     result = dualtrack("replay", str(out / "flight.mcap"))

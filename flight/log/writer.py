@@ -80,7 +80,17 @@ def capture_ns(cloud: Cloud, obs: Observation, ns: int) -> int:
     """A cloud's capture time on the log's clock (Unix ns): `ns`, the tick's log time, less the cloud's age at
     the tick on the vehicle's clock (obs.t_s - capture_time_s); `ns` itself when either is not finite, and
     never later than `ns` nor more than MAX_CLOUD_AGE_S earlier."""
-    age_s = float(obs.t_s) - float(cloud.capture_time_s)
+    return source_ns(cloud.capture_time_s, obs.t_s, ns)
+
+
+def source_ns(source_s: Any, tick_s: float, ns: int) -> int:
+    """A time on the vehicle's clock (a capture, a telemetry sample) on the log's clock (Unix ns): `ns`, the
+    tick's log time, less its age at the tick (tick_s - source_s); `ns` itself when either is not a finite
+    number, and never later than `ns` nor more than MAX_CLOUD_AGE_S earlier."""
+    try:
+        age_s = float(tick_s) - float(source_s)
+    except (TypeError, ValueError):
+        return ns
     if not math.isfinite(age_s):
         return ns
     return ns - int(round(min(max(age_s, 0.0), MAX_CLOUD_AGE_S) * 1e9))
@@ -183,6 +193,7 @@ class FlightLog:
         self._last_mount = None  # the last base_link -> lidar transform written to /tf
         # log time (Unix s) less the vehicle's boot clock (s), per tick: the "clocks" metadata at close
         self._clock_offsets: collections.deque[float] = collections.deque(maxlen=CLOCK_OFFSETS_KEPT)
+        self._clocks_report: dict[str, float] = {}
         self.ticks = 0
         self.closed = False
         self._write_provenance(meta, mission, models)
@@ -320,12 +331,17 @@ class FlightLog:
             if math.isfinite(state["t_s"]):
                 self._clock_offsets.append(ns * 1e-9 - state["t_s"])
             if pose_ok:
+                # stamped when PX4 measured the position (fields["px4_time_s"], its boot clock), on the log's
+                # clock through the tick's offset, as a cloud is at its capture; the tick's time without it
+                sample_ns = source_ns((fields.get("px4_time_s") or {}).get("position"), obs.t_s, ns)
                 pose = foxglove_pose(state["position_ned"], state["quaternion_wxyz"])
-                self._add(T_POSE, {"timestamp": foxglove_time(ns), "frame_id": NED_FRAME, "pose": pose}, ns)
+                self._add(T_POSE, {"timestamp": foxglove_time(sample_ns), "frame_id": NED_FRAME, "pose": pose}, ns)
                 # the vehicle in the world every tick, so that Foxglove can follow it and place each cloud
                 # where the vehicle was when it was captured
                 q = np.asarray(state["quaternion_wxyz"], dtype=float)
-                body = foxglove_transform(ns, NED_FRAME, BODY_FRAME, state["position_ned"], q / np.linalg.norm(q))
+                body = foxglove_transform(
+                    sample_ns, NED_FRAME, BODY_FRAME, state["position_ned"], q / np.linalg.norm(q)
+                )
                 transforms = [body]
                 if cloud is not None and cloud.mount != self._last_mount:
                     m = cloud.mount
@@ -356,6 +372,12 @@ class FlightLog:
             self.ticks += 1
             if time.monotonic() - self._last_flush >= FLUSH_INTERVAL_S:
                 self._flush()
+
+    def note_clocks(self, report: dict[str, float]) -> None:
+        """The link's clock report (flight.link.Link.clock_report), written in the `clocks` metadata at
+        close."""
+        with self._lock:
+            self._clocks_report = {k: float(v) for k, v in report.items()}
 
     def log_event(self, name: str, /, **fields: Any) -> None:
         """One event: `name` and its fields, stamped with seconds since the log was opened (monotonic), on
@@ -390,16 +412,21 @@ class FlightLog:
             self.closed = True
             if self._clock_offsets:
                 offsets = np.asarray(self._clock_offsets)
-                self._writer.add_metadata(
-                    CLOCKS_METADATA,
-                    {
-                        # Unix time = vehicle boot clock + this (the median over the last ticks): a PX4 ULog's
-                        # boot-clock timestamps shifted by it overlay this log's (docs/companion.md)
-                        "unix_minus_vehicle_boot_s": repr(float(np.median(offsets))),
-                        "spread_s": repr(float(np.percentile(offsets, 95) - np.percentile(offsets, 5))),
-                        "ticks": str(len(offsets)),
-                    },
-                )
+                record = {
+                    # Unix time = vehicle boot clock + this (the median over the last ticks): a PX4 ULog's
+                    # boot-clock timestamps shifted by it overlay this log's (docs/companion.md)
+                    "unix_minus_vehicle_boot_s": repr(float(np.median(offsets))),
+                    "spread_s": repr(float(np.percentile(offsets, 95) - np.percentile(offsets, 5))),
+                    "ticks": str(len(offsets)),
+                }
+                # the link's own measures (flight.link.Link.clock_report): TIMESYNC's two-way offset
+                # and PX4's SYSTEM_TIME, with this same difference computed from each
+                report = self._clocks_report
+                if report:
+                    record.update({k: repr(float(v)) for k, v in report.items()})
+                    timesync = report["unix_minus_monotonic_s"] - report["vehicle_boot_minus_monotonic_timesync_s"]
+                    record["unix_minus_vehicle_boot_timesync_s"] = repr(float(timesync))
+                self._writer.add_metadata(CLOCKS_METADATA, record)
             self._writer.finish()
             self._file.close()
 

@@ -4,6 +4,7 @@ state: an ideal estimator)."""
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -233,7 +234,8 @@ def vfr_hud(mav: mavlink.MAVLink, s: Snapshot) -> mavlink.MAVLink_message:
 
 
 def system_time(mav: mavlink.MAVLink, s: Snapshot) -> mavlink.MAVLink_message:
-    return mav.system_time_encode(0, s.time_boot_ms())  # no GPS time in the simulation
+    # PX4 SITL's real-time clock is the host's: its Unix time now, beside its boot clock (as PX4 sends it)
+    return mav.system_time_encode(time.time_ns() // 1000, s.time_boot_ms())
 
 
 def autopilot_version(mav: mavlink.MAVLink, s: Snapshot) -> mavlink.MAVLink_message:
