@@ -130,6 +130,47 @@ def test_its_log_records_the_vehicles_clock_three_ways_and_they_agree(flown):
     assert min(ages) >= 0.0 and float(np.median(ages)) < 0.05 and max(ages) > 0.0
 
 
+def test_the_shipped_foxglove_layout_shows_what_the_log_holds(flown):
+    """Every topic and message path of docs/foxglove/dualtrack-flight.json is in a flight's log (a path
+    /topic.field[i] resolves to a number, a string or a bool in its messages)."""
+    import re
+
+    _, out = flown
+    log = read_log(out / "flight.mcap")
+    layout = json.loads((REPO / "docs" / "foxglove" / "dualtrack-flight.json").read_text())
+    topics, paths = set(), []
+
+    def walk(node):
+        if isinstance(node, dict):
+            for key, value in node.items():
+                if key == "topics" and isinstance(value, dict):
+                    topics.update(value)
+                elif key == "topicToRender":
+                    topics.add(value)
+                elif key == "value" and isinstance(value, str) and value.startswith("/"):
+                    paths.append(value)
+                walk(value)
+        elif isinstance(node, list):
+            for item in node:
+                walk(item)
+
+    walk(layout)
+    assert {"/scene", "/lidar/points", "/vehicle/pose", "/log"} <= topics and len(paths) >= 10
+    for topic in topics:
+        assert log.messages.get(topic), f"{topic}: not in the log"
+    for path in paths:
+        topic, _, rest = path.partition(".")
+        values = []
+        for message in log.messages[topic]:
+            value = message.data
+            for name, index in re.findall(r"([A-Za-z_]\w*)(?:\[(\d+)\])?", rest):
+                value = value[name] if isinstance(value, dict) and name in value else None
+                if index and value is not None:
+                    value = value[int(index)]
+            values.append(value)
+        assert all(isinstance(v, (int, float, str, bool)) for v in values), f"{path}: {values[:3]}"
+
+
 def test_its_log_replays_exactly(flown):
     _, out = flown
     result = dualtrack("replay", str(out / "flight.mcap"))

@@ -205,7 +205,11 @@ def foxglove_schemas() -> dict[str, dict]:
     log = _obj(
         "foxglove.Log", timestamp=_TIME, level=log_level, message=_STRING, name=_STRING, file=_STRING, line=_INTEGER
     )
-    deletion = _obj("foxglove.SceneEntityDeletion", timestamp=_TIME, type=_INTEGER, id=_STRING)
+    deletion_type = {
+        "title": "foxglove.SceneEntityDeletionType",
+        "oneOf": [{"title": "MATCHING_ID", "const": 0}, {"title": "ALL", "const": 1}],
+    }
+    deletion = _obj("foxglove.SceneEntityDeletion", timestamp=_TIME, type=deletion_type, id=_STRING)
     scene = _obj("foxglove.SceneUpdate", deletions=_array(deletion), entities=_array(_scene_entity()))
     return {
         "foxglove.PointCloud": point_cloud,
