@@ -1102,14 +1102,13 @@ class Flight:
 
 def prepare(args: argparse.Namespace):
     """Validate every input; (settings, mission, brain, meta) or raise the error that means status 2."""
-    from flight.mission import load_mission
-    from policies.brain import BrainConfig
+    from flight.mission import brain_config, load_mission
     from policies.reference import Reference
 
     settings = resolve_settings(args)
     mission = load_mission(settings.mission)
     reference = Reference.from_mission(mission)
-    config = dataclasses.replace(BrainConfig(), max_speed_mps=mission.vehicle.max_speed_mps)
+    config = brain_config(mission)
     # Warming, before anything is opened, let alone armed.
     brain, warm = warmed_agent(reference, settings.models_dir, config)
     meta = {

@@ -476,6 +476,24 @@ def with_sensor(mission: Mission, option: str | None) -> Mission:
     return mission.model_copy(update={"sensor": sensor})
 
 
+def brain_config(mission: Mission, base=None):
+    """The decision core's configuration for a mission (policies.brain.BrainConfig): `base` (default
+    BrainConfig()) under the mission's speed limit, with the near field's memory for its sensor
+    (perception.near_field: on for a sensor blinder near than the level frame's crop). The one place the
+    flight process, `dualtrack fly`'s checks, replay and the bench make it: they decide alike."""
+    import dataclasses
+
+    from perception.near_field import near_field_for
+    from policies.brain import BrainConfig
+
+    base = base or BrainConfig()
+    return dataclasses.replace(
+        base,
+        max_speed_mps=mission.vehicle.max_speed_mps,
+        near_field=near_field_for(mission.sensor.min_range_m, base.level.min_range_m),
+    )
+
+
 def check_mesh_file(path: Path, max_bytes: int = MAX_MESH_FILE_BYTES) -> tuple[int, int]:
     """Read a mesh with Open3D; return (vertices, triangles). Raises ValueError if it is not a usable mesh:
     not a regular file, larger than max_bytes, a header that announces more than the file holds (checked

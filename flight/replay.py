@@ -148,8 +148,8 @@ def _fmt(v: np.ndarray) -> str:
 def brain_from_log(log: McapLog, models_dir: str | Path | None = None):
     """(Brain, mission, where the models came from) rebuilt from the log's metadata: the mission's text and
     the policies (the log's attachments, or `models_dir`). Raises ReplayError."""
-    from flight.mission import MissionError, parse_mission
-    from policies.brain import BrainConfig, load_agent
+    from flight.mission import MissionError, brain_config, parse_mission
+    from policies.brain import load_agent
     from policies.reference import Reference
     from policies.runtime import PolicyLoadError
 
@@ -163,7 +163,7 @@ def brain_from_log(log: McapLog, models_dir: str | Path | None = None):
         mission = parse_mission(text, source=f"{log.path} (mission {mission_file or '?'})", base_dir=base_dir)
     except MissionError as exc:
         raise ReplayError(f"the logged mission cannot be loaded: {exc}") from exc
-    config = dataclasses.replace(BrainConfig(), max_speed_mps=mission.vehicle.max_speed_mps)
+    config = brain_config(mission)
     logged_config = log.meta.get("brain_config")
     if logged_config is not None and clean(dataclasses.asdict(config)) != logged_config:
         print("replay: warning: the code's BrainConfig differs from the one logged; replaying with the code's")

@@ -38,6 +38,7 @@ from perception.frames import euler_to_quat_wxyz
 from perception.heuristic import FORMS, HeuristicConfig, blocked_along, collision_heuristic
 from perception.jit import jit
 from perception.level import LevelCloud, LevelConfig, preprocess
+from perception.near_field import NearFieldConfig, NearFieldMemory
 from perception.sectors import SectorConfig, SectorMemory
 from policies.governor import GovernorConfig, GovernorMemory, govern
 from policies.guard import GuardConfig, GuardMemory, guard_command
@@ -262,6 +263,9 @@ class BrainConfig:
     configuration shipped before it, the ablation.
     sectors: the memory of the scan's sectors that did not arrive (perception.sectors): how old a
     remembered sector may be, and the guard's virtual wall across one that is older.
+    near_field: the memory of what a sensor with a minimum range can no longer see (perception.near_field):
+    off by default; `config_for` in flight/mission.py turns it on for a mission whose sensor is blinder near
+    than the level frame's crop (an Ouster OS0/OS1, a VLP-16).
     heuristic: the switch's collision heuristic, SWITCH_HEURISTIC: Algorithm 1 with a collision cone of
     SWITCH_RADIUS_M, the 0.25 m collision distance plus a margin (see there). pi_cva's reward keeps the
     plain 0.25 m cone (policies.training.envs).
@@ -280,6 +284,7 @@ class BrainConfig:
     guard: GuardConfig | None = field(default_factory=GuardConfig)
     governor: GovernorConfig | None = field(default_factory=GovernorConfig)
     sectors: SectorConfig = field(default_factory=SectorConfig)
+    near_field: NearFieldConfig = field(default_factory=NearFieldConfig)
 
 
 def with_governor(config: BrainConfig, governor: GovernorConfig | None = None) -> BrainConfig:
@@ -550,6 +555,7 @@ class Brain:
         self._last: Acting = "hold"
         self._guard_memory = new_guard_memory(self.config)
         self._sectors = SectorMemory(self.config.sectors)
+        self._near = NearFieldMemory(self.config.near_field)
         self._governor_memory = GovernorMemory(self.config.governor) if self.config.governor is not None else None
 
     @property
@@ -574,7 +580,7 @@ class Brain:
         if level is None:
             return self._hold(reason, start, age_s, obs.t_s)
         filled = self._sectors.fill(obs.cloud, level, obs.position_ned)
-        points = filled.points
+        points, _ = self._near.fill(obs.cloud, level, filled.points, obs.position_ned)
         position = np.asarray(obs.position_ned, dtype=float)
         velocity = np.asarray(obs.velocity_ned, dtype=float)
         heuristic = collision_heuristic(points, velocity, cfg.heuristic)

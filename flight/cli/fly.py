@@ -140,13 +140,12 @@ def _sitl_fault_args(args: argparse.Namespace) -> list[str]:
 
 
 def _check_models(mission, models_dir: str | None) -> None:
-    import dataclasses
-
-    from policies.brain import BrainConfig, load_agent
+    from flight.mission import brain_config
+    from policies.brain import load_agent
     from policies.reference import Reference
     from policies.runtime import PolicyLoadError
 
-    config = dataclasses.replace(BrainConfig(), max_speed_mps=mission.vehicle.max_speed_mps)
+    config = brain_config(mission)
     try:
         load_agent("dual", Reference.from_mission(mission), models_dir, config)
     except PolicyLoadError as exc:

@@ -60,7 +60,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flight.mission import Mission, MissionError, Problem, load_mission
+from flight.mission import Mission, MissionError, Problem, brain_config, load_mission
 from policies.baselines import make_baseline
 from policies.brain import MODELS_DIR, Brain, BrainConfig, SingleAgent, is_learned_only, load_agent
 from policies.reference import Reference
@@ -312,8 +312,8 @@ def collect_missions(paths: Sequence[str], specs: Sequence[str]) -> list[BenchMi
 
 def config_for(mission: Mission, base: BrainConfig | None = None) -> BrainConfig:
     """The decision core's configuration for a mission: `base` (default BrainConfig()) under the
-    mission's speed limit."""
-    return dataclasses.replace(base or BrainConfig(), max_speed_mps=mission.vehicle.max_speed_mps)
+    mission's speed limit, with its sensor's near-field memory (flight.mission.brain_config)."""
+    return brain_config(mission, base)
 
 
 class AgentMaker:
