@@ -3,7 +3,10 @@ what happened around it, in one MCAP file (`DIR/flight.mcap`), written as it hap
 killed mid-flight leaves a readable log behind.
 
 The file (mcap 1.6.0's writer; chunked, zstd; JSON message encoding with JSON Schemas, so that Foxglove
-reads it as it is, without protobuf):
+reads it as it is, without protobuf). The foxglove.* schemas are written out in flight/log/schemas.py and
+checked field for field against foxglove-sdk's own message definitions (tests/test_foxglove.py); the SDK's
+writer is not used: it writes protobuf and reads nothing back, while replay and the plots read this file,
+and its wheel is not for a companion's flight install. A layout for it: docs/foxglove/dualtrack-flight.json.
 
 - `/tf` (foxglove.FrameTransforms): once at the start, "enu" -> "ned", so that Foxglove shows NED upright;
   then every control tick, "ned" -> "base_link", the vehicle's estimate (position, body FRD attitude), so
@@ -12,13 +15,17 @@ reads it as it is, without protobuf):
   (boxes as cubes, cylinders, spheres; hoops as thick line loops, meshes as triangle lists), the start
   and the goal; a moving obstacle in a frame of its own ("obstacle_i"), which /tf moves every tick;
 - `/vehicle/pose` (foxglove.PoseInFrame), every control tick: the vehicle's estimate, position NED and
-  body (FRD) to NED attitude;
+  body (FRD) to NED attitude, its `timestamp` (and that of the tick's "ned" -> "base_link") when PX4
+  measured the position (`px4_time_s.position` of /telemetry, below), on the log's clock;
 - `/lidar/points` (foxglove.PointCloud), each new cloud once: the raw cloud in the "lidar" frame (float32
   x, y, z, base64 `data`), its `timestamp` the scan's capture time on the log's clock (the tick's log time
   less the cloud's age on the vehicle's clock), so that Foxglove places it with the transforms of the
   instant it was captured (the message's log time is when it was written);
 - `/telemetry` (dualtrack.Telemetry), every tick: the observation's summary, phase, how the Brain was
-  used ("step", "reset+step", "transit", "reset+transit" or null), the watchdog flags and the command sent;
+  used ("step", "reset+step", "transit", "reset+transit" or null), the watchdog flags, the command sent,
+  and `px4_time_s`: when PX4 measured what the tick used, on its boot clock (`attitude`, the
+  ATTITUDE_QUATERNION's own stamp; `position`, the position's arrival through the vehicle's clock, as
+  MAVSDK keeps no stamp of it);
 - `/loop/timing` (dualtrack.LoopTiming), every tick: deadline, lateness, period, skipped ticks, work time;
 - `/brain/input` (dualtrack.BrainInput), every Brain step: exactly what Brain.step got (below), and for
   a step on the way to the mission's start, `transit`: the point and the ground's z that `Brain.transit`
@@ -33,7 +40,10 @@ Clocks: every message's log time is the companion computer's clock (Unix ns); ev
 also has `t_s`, the vehicle's boot clock (MAVLink time_boot_ms, the clock of PX4's ULog). The metadata
 record "clocks", written at close, holds `unix_minus_vehicle_boot_s`, the median of (log time - t_s) over
 the last minute of ticks, and its spread: a ULog's timestamps plus that offset overlay this log in
-Foxglove or PlotJuggler.
+Foxglove or PlotJuggler. Beside it, the link's own measures (flight.link.Link.clock_report): the vehicle's
+boot clock against the companion's monotonic clock from the stamps and from TIMESYNC's two-way offset
+(`unix_minus_vehicle_boot_timesync_s`, with its best round trip), and PX4's SYSTEM_TIME
+(`px4_unix_minus_boot_s`, its GPS or real-time clock's Unix time less its boot clock; absent without one).
 
 Frames: "ned" is PX4's local NED frame (x north, y east, z down, metres), the frame of every position in
 this file; it is a right-handed frame like any other to Foxglove, and /tf places it under "enu" (x east,
