@@ -12,8 +12,8 @@ What it shows (docs/companion.md, "After a flight"):
 - command and velocity per axis, the collision heuristic and the cloud's age, the tick's work and lateness
   (plots; the deviation from the reference is in `dualtrack fly`'s timeseries.png, from the ground truth);
 - the Log panel on /log: every event, with its level.
-Every topic and message path in it is one the flight log writes (tests/test_foxglove.py checks them against a
-flight's log).
+Every topic and message path in it is one the flight log writes (tests/test_fly.py checks them against a
+flight's log; tests/test_foxglove.py that the file is what this builds).
 """
 
 from __future__ import annotations

@@ -57,6 +57,11 @@ MAX_METADATA_BYTES = 1 << 20  # a sensor's metadata JSON is about 20-60 kB
 POLL_S = 0.1  # the SDK's socket is polled this long at a time, so that close() is prompt
 CLOCK_WINDOW_S = 5.0  # the sensor clock's offset is the least of this many seconds' frames
 MAX_HOST_CHARS = 253
+# the SDK's column header fields (PacketFormat.packet_header; its ColHeader enum is not exposed): checked
+# against a packet the SDK itself encodes when a source opens (check_header_codes)
+COL_TIMESTAMP, COL_MEASUREMENT_ID, COL_STATUS = 0, 2, 3
+MAX_OFFSET_M = 0.2  # a beam's origin from the sensor frame's (an OS0's is about 4 cm)
+MIN_VALID_COLUMNS = 0.5  # a frame with fewer valid columns is not a scan (garbage, or most packets lost)
 
 
 _LOGGER_SET = False
@@ -133,33 +138,92 @@ def check_metadata(info, name: str) -> None:
     angles = np.asarray(info.beam_altitude_angles, dtype=float)
     if len(angles) != h or not np.all(np.isfinite(angles)) or np.any(np.abs(angles) > 90.0):
         raise OusterMetadataError(f"{name[:120]}: the beam altitude angles do not match its {h} beams")
+    azimuths = np.asarray(info.beam_azimuth_angles, dtype=float)
+    if len(azimuths) != h or not np.all(np.isfinite(azimuths)) or np.any(np.abs(azimuths) > 45.0):
+        raise OusterMetadataError(f"{name[:120]}: the beam azimuth angles do not match its {h} beams")
+    if fmt.fps not in (5, 10, 20):
+        raise OusterMetadataError(f"{name[:120]}: {fmt.fps} frames a second: an Ouster scans at 5, 10 or 20")
     if "RANGE" not in list(ouster_client().LidarFrame(info).fields):
         raise OusterMetadataError(
             f"{name[:120]}: no lidar packet profile the SDK can read (its firmware version or udp_profile_lidar)"
         )
+    # What the lookup table makes of it: a point is direction * range + offset, with unit directions and an
+    # offset of a few centimetres (the beam and sensor origins). A scaled or sheared transform would put
+    # every return elsewhere: the vehicle would see free space where a wall stands.
+    directions, offsets = lut_frd(info)
+    norms = np.linalg.norm(directions, axis=-1)
+    if not (np.all(np.isfinite(directions)) and np.all(np.isfinite(offsets))) or np.any(np.abs(norms - 1.0) > 1e-3):
+        raise OusterMetadataError(f"{name[:120]}: its beam and lidar-to-sensor transforms do not keep distances")
+    if np.any(np.linalg.norm(offsets, axis=-1) > MAX_OFFSET_M):
+        raise OusterMetadataError(f"{name[:120]}: its beams start more than {MAX_OFFSET_M:g} m from the sensor")
 
 
-def packet_sectors(info, directions_frd: np.ndarray) -> list[tuple[int, ...]]:
+def check_header_codes(info, packet_format) -> None:
+    """The column header codes (COL_*) read back what the SDK itself encodes: OusterUnavailable for an SDK
+    whose codes differ (the [ouster] extra pins the one they are for)."""
+    client = ouster_client()
+    fmt = info.format
+    frame = client.LidarFrame(info)
+    frame.timestamp[:] = 10**9 + np.arange(fmt.columns_per_frame, dtype=np.uint64) * 1000
+    frame.measurement_id[:] = np.arange(fmt.columns_per_frame, dtype=np.uint16)
+    frame.status[:] = 0xFFFFFFFF
+    buf = client.frame_to_packets(frame, packet_format, info.init_id, info.sn)[1].buf
+    per = fmt.columns_per_packet
+    ok = (
+        list(packet_format.packet_header(COL_TIMESTAMP, buf)) == [10**9 + 1000 * c for c in range(per, 2 * per)]
+        and list(packet_format.packet_header(COL_MEASUREMENT_ID, buf)) == list(range(per, 2 * per))
+        and all(int(v) & 1 for v in packet_format.packet_header(COL_STATUS, buf))
+    )
+    if not ok:
+        raise OusterUnavailable(
+            "this Ouster SDK's column headers are not the ones dualtrack reads: install 'dualtrack[ouster]'"
+        )
+
+
+def lut_frd(info) -> tuple[np.ndarray, np.ndarray]:
+    """The SDK's lookup table (XYZLut) of every pixel as FRD unit direction and offset (h, w, 3) each: a
+    point is direction * range + offset, in the order of the frame's (staggered) RANGE field."""
+    client = ouster_client()
+    h, w = info.format.pixels_per_column, info.format.columns_per_frame
+    lut = client.XYZLut(info, use_extrinsics=False)
+    frame = client.LidarFrame(info)
+    rng = frame.field("RANGE")
+    rng[:] = 1000
+    with np.errstate(all="ignore"):
+        near = np.asarray(lut(frame), dtype=float)
+        rng[:] = 2000
+        far = np.asarray(lut(frame), dtype=float)
+        flip = np.array([1.0, -1.0, -1.0])  # FLU -> FRD
+        directions = (far - near) * flip  # near = d * 1 m + o, far = d * 2 m + o
+        offsets = (2.0 * near - far) * flip
+    return directions.reshape(h, w, 3), offsets.reshape(h, w, 3)
+
+
+def packet_sectors(info, directions_frd: np.ndarray, offsets_frd: np.ndarray | None = None) -> list[tuple[int, ...]]:
     """The Coverage sectors (perception.cloud.sector_of, n sectors for the n packets of a frame) that each
-    packet's pixels fall in: a packet spans about one sector, and with its beams' azimuth offsets and the
-    column grid's phase it touches two or three. A pixel on a sector's edge (an Ouster's columns fall on the
-    edges) counts in both, as its float32 point may land on either side. A lost packet makes every sector
-    it touches missing: a sector not named missing then arrived whole (perception.sectors remembers it)."""
+    packet's points can fall in: a packet spans about one sector, and with its beams' azimuth offsets, their
+    origins off the sensor's and the column grid's phase it touches two or three. The points are taken at
+    ranges from 0.2 m to 50 m (a beam's offset moves a near point's azimuth), and a point on a sector's edge
+    (an Ouster's columns fall on the edges) counts in both, as its float32 point may land on either side. A
+    lost packet makes every sector it touches missing: a sector not named missing then arrived whole
+    (perception.sectors remembers it)."""
     fmt = info.format
     n, per_packet = fmt.columns_per_frame // fmt.columns_per_packet, fmt.columns_per_packet
     h = directions_frd.shape[0]
     d = directions_frd.reshape(-1, 3)
-    azimuth = np.arctan2(d[:, 1], d[:, 0])
+    o = np.zeros_like(d) if offsets_frd is None else offsets_frd.reshape(-1, 3)
     width = 2.0 * math.pi / n
-    sides = [np.floor((azimuth + math.pi + e) / width).astype(np.int64) % n for e in (-1e-5, 0.0, 1e-5)]
-    sectors = [sector_of(d, n)] + sides
-    out = []
-    for k in range(n):
-        cells = set()
-        for s in sectors:
-            cells.update(s.reshape(h, n, per_packet)[:, k, :].ravel().tolist())
-        out.append(tuple(sorted(cells)))
-    return out
+    cells: list[set[int]] = [set() for _ in range(n)]
+    for r in (0.2, 1.0, 50.0):
+        p = d * r + o
+        azimuth = np.arctan2(p[:, 1], p[:, 0])
+        for s in [sector_of(p, n)] + [
+            np.floor((azimuth + math.pi + e) / width).astype(np.int64) % n for e in (-1e-5, 1e-5)
+        ]:
+            per = s.reshape(h, n, per_packet)
+            for k in range(n):
+                cells[k].update(np.unique(per[:, k, :]).tolist())
+    return [tuple(sorted(c)) for c in cells]
 
 
 @dataclass
@@ -167,9 +231,11 @@ class OusterStats:
     """What the Ouster source received and refused (every field a count)."""
 
     packets: int = 0  # lidar packets the SDK handed over
+    bad_packets: int = 0  # of those, packets no sensor sends (columns out of step): never batched
     sdk_errors: int = 0  # the SDK's error events (a socket or parse error it reports)
     dropped_packets: int = 0  # packets the SDK's batcher dropped (of another frame, out of order)
     frames: int = 0
+    implausible: int = 0  # too few valid columns, or stamps that do not step as the sensor's do
     empty: int = 0
     partial: int = 0  # delivered with sectors missing
     rate_limited: int = 0
@@ -214,9 +280,8 @@ class OusterCloudSource:
         self.packets_per_frame = fmt.columns_per_frame // fmt.columns_per_packet
         # unit directions and offsets of every pixel (staggered, as the frame's RANGE field), FRD: a point is
         # direction * range + offset (the SDK's XYZLut, evaluated at two ranges)
-        self._lut = client.XYZLut(info, use_extrinsics=False)
-        self._directions_frd, self._offsets_frd = self._lut_frd(client)
-        self._sectors = packet_sectors(info, self._directions_frd)
+        self._directions_frd, self._offsets_frd = lut_frd(info)
+        self._sectors = packet_sectors(info, self._directions_frd, self._offsets_frd)
         # the packets the sensor sends: those with a column in its column window (an azimuth window leaves
         # the others out, and their absence is no loss)
         start, end = (int(c) for c in fmt.column_window)
@@ -226,6 +291,8 @@ class OusterCloudSource:
         self._sensor_clock = VehicleClock(window_s=CLOCK_WINDOW_S)
         self._last_stamp_s: float | None = None
         self._client = client
+        self._packet_format = client.PacketFormat(info)
+        check_header_codes(info, self._packet_format)
         self._latest: Cloud | None = None
         self._lock = threading.Lock()
         self._mailbox: tuple | None = None  # (points, capture monotonic, coverage, arrival monotonic)
@@ -236,19 +303,6 @@ class OusterCloudSource:
         self._source = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
-
-    def _lut_frd(self, client) -> tuple[np.ndarray, np.ndarray]:
-        h, w = self.info.format.pixels_per_column, self.info.format.columns_per_frame
-        frame = client.LidarFrame(self.info)
-        rng = frame.field("RANGE")
-        rng[:] = 1000
-        near = np.asarray(self._lut(frame), dtype=float)
-        rng[:] = 2000
-        far = np.asarray(self._lut(frame), dtype=float)
-        flip = np.array([1.0, -1.0, -1.0])  # FLU -> FRD
-        directions = (far - near) * flip  # near = d * 1 m + o, far = d * 2 m + o
-        offsets = (2.0 * near - far) * flip
-        return directions.reshape(h, w, 3), offsets.reshape(h, w, 3)
 
     @classmethod
     async def open(
@@ -324,6 +378,10 @@ class OusterCloudSource:
             arrival = time.monotonic()
             with self._lock:
                 self.stats.packets += 1
+            if not self._packet_plausible(packet.buf):
+                with self._lock:
+                    self.stats.bad_packets += 1
+                continue  # never to the batcher: a stray frame id would have it drop the sensor's frames
             try:
                 done = batcher.batch(packet, frame)
             except Exception as exc:  # a packet the batcher refuses is the sensor's garbage, not a crash
@@ -344,12 +402,6 @@ class OusterCloudSource:
         """A complete (or given-up) frame: its points, capture time and coverage, into the mailbox."""
         with self._lock:
             self.stats.frames += 1
-            if arrival - self._window_start >= 1.0:
-                self._window_start, self._in_window = arrival, 0
-            if self._in_window >= MAX_RATE_HZ:
-                self.stats.rate_limited += 1
-                return
-            self._in_window += 1
         status = np.asarray(frame.status) & 1  # a column's valid bit
         stamps = np.asarray(frame.timestamp, dtype=np.uint64)
         valid_columns = np.flatnonzero(status)
@@ -357,8 +409,20 @@ class OusterCloudSource:
             with self._lock:
                 self.stats.empty += 1
             return
-        first_s = float(stamps[valid_columns[0]]) * 1e-9
-        last_s = float(stamps[valid_columns[-1]]) * 1e-9
+        if not self._plausible(valid_columns, stamps):
+            with self._lock:
+                self.stats.implausible += 1
+            return
+        with self._lock:
+            if arrival - self._window_start >= 1.0:
+                self._window_start, self._in_window = arrival, 0
+            if self._in_window >= MAX_RATE_HZ:
+                self.stats.rate_limited += 1
+                return
+            self._in_window += 1
+        order = (valid_columns - int(self.info.format.column_window[0])) % self.info.format.columns_per_frame
+        first_s = float(stamps[valid_columns[np.argmin(order)]]) * 1e-9  # in the order they were measured
+        last_s = float(stamps[valid_columns[np.argmax(order)]]) * 1e-9
         if self._last_stamp_s is not None and last_s < self._last_stamp_s - 0.5:
             with self._lock:
                 self.stats.clock_resets += 1  # VehicleClock restarts its estimate for the same jump
@@ -386,6 +450,45 @@ class OusterCloudSource:
             self._scheduled = True
         if schedule and self._loop is not None and not self._loop.is_closed():
             self._loop.call_soon_threadsafe(self._take)
+
+    def _packet_plausible(self, buf) -> bool:
+        """A packet a sensor could have sent: its valid columns' measurement ids consecutive from a packet's
+        first column, and their stamps one column period apart (within a third of it, plus 1 ms). LEGACY
+        packets carry no serial and no checksum, so a datagram of a packet's size parses as one; its columns
+        are noise, and this refuses it before the batcher sees its frame id."""
+        pf, fmt = self._packet_format, self.info.format
+        try:
+            stamps = np.asarray(pf.packet_header(COL_TIMESTAMP, buf), dtype=np.float64) * 1e-9
+            ids = np.asarray(pf.packet_header(COL_MEASUREMENT_ID, buf), dtype=np.int64)
+            valid = (np.asarray(pf.packet_header(COL_STATUS, buf)) & 1).astype(bool)
+        except Exception:  # the SDK refuses to read it: not a packet of this format
+            return False
+        if not valid.any():
+            return True  # a packet of columns outside the window: the batcher fills nothing from it
+        k = np.flatnonzero(valid)
+        first = int(ids[k[0]]) - int(k[0])
+        if first < 0 or first % self.columns_per_packet or first + self.columns_per_packet > fmt.columns_per_frame:
+            return False
+        if np.any(ids[k] != first + k):
+            return False
+        period = 1.0 / max(1, int(fmt.fps)) / fmt.columns_per_frame
+        return bool(np.all(np.abs(stamps[k] - stamps[k[0]] - (k - k[0]) * period) <= period / 3.0 + 1e-3))
+
+    def _plausible(self, valid_columns: np.ndarray, stamps: np.ndarray) -> bool:
+        """A frame a sensor could have sent: at least MIN_VALID_COLUMNS of its expected columns valid, and the
+        valid columns' stamps stepping with their column index at the sensor's column period (within a third
+        of it, plus 1 ms of jitter). LEGACY packets carry no serial and no checksum: a datagram of the right
+        size parses as a packet, but its columns' stamps are noise."""
+        if len(valid_columns) < MIN_VALID_COLUMNS * int(self._expected_packets.sum()) * self.columns_per_packet:
+            return False
+        fmt = self.info.format
+        # columns in the order the sensor measures them (a column window may wrap past column 0)
+        order = (valid_columns - int(fmt.column_window[0])) % fmt.columns_per_frame
+        t = stamps[valid_columns].astype(np.float64) * 1e-9
+        period = 1.0 / max(1, int(fmt.fps)) / fmt.columns_per_frame
+        first = int(np.argmin(order))
+        expected = t[first] + (order - order[first]) * period
+        return bool(np.all(np.abs(t - expected) <= period / 3.0 + 1e-3))
 
     # the event loop -----------------------------------------------------------------------------------
 
@@ -455,8 +558,10 @@ def ouster_stream_summary(stats: OusterStats) -> str:
     refused = [
         f"{n} {what}"
         for n, what in (
+            (stats.bad_packets, "packets no sensor sends"),
             (stats.sdk_errors, "errors the SDK reported"),
             (stats.dropped_packets, "packets the SDK dropped"),
+            (stats.implausible, "implausible frames (garbage, or most packets lost)"),
             (stats.empty, "frames without a valid column"),
             (stats.rate_limited, f"frames over {MAX_RATE_HZ:g} a second"),
             (stats.superseded, "superseded before use"),

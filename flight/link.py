@@ -117,6 +117,7 @@ class RoundTrip:
         # answer with the shortest round trip so far: within half that round trip of the truth
         self.best_offset_s = math.nan
         self.best_rtt_s = math.inf
+        self._last_tc1_ns = 0
 
     def sent(self, ts1_ns: int) -> None:
         self._pending.append(ts1_ns)
@@ -133,6 +134,9 @@ class RoundTrip:
         rtt_s = (now_ns - ts1_ns) / 1e9
         self._samples.append(rtt_s)
         self.replies += 1
+        if tc1_ns > 0 and tc1_ns < self._last_tc1_ns - 500_000_000:  # the autopilot rebooted: its clock restarted
+            self.best_offset_s, self.best_rtt_s = math.nan, math.inf
+        self._last_tc1_ns = max(tc1_ns, 0)
         if tc1_ns > 0 and rtt_s < self.best_rtt_s:
             self.best_rtt_s = rtt_s
             self.best_offset_s = tc1_ns / 1e9 - (ts1_ns + now_ns) / 2e9

@@ -185,6 +185,13 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m flight", description="The dualtrack flight process: fly a mission over PX4 offboard."
     )
     p.add_argument("--mission", metavar="M", help="mission file (YAML)")
+    p.add_argument(
+        "--sensor",
+        metavar="SENSOR",
+        help="the LiDAR, over the mission's sensor: section, as `dualtrack sitl --sensor` takes it (a preset such "
+        "as ouster-os1-64, key=value items, or both); the decision core's near-field memory follows its minimum "
+        "range, and the log records it for replay",
+    )
     p.add_argument("--mavlink", metavar="URL", help=f"MAVLink address (default {DEFAULT_MAVLINK})")
     p.add_argument(
         "--cloud",
@@ -353,11 +360,11 @@ def _source_settings(args: argparse.Namespace, cfg: _ConfigFile, cloud: str, fro
 
     ouster = {
         "--ouster-metadata": args.ouster_metadata or cfg.ouster_metadata,
-        "--ouster-lidar-port": args.ouster_lidar_port or cfg.ouster_lidar_port,
-        "--ouster-imu-port": args.ouster_imu_port or cfg.ouster_imu_port,
+        "--ouster-lidar-port": args.ouster_lidar_port if args.ouster_lidar_port is not None else cfg.ouster_lidar_port,
+        "--ouster-imu-port": args.ouster_imu_port if args.ouster_imu_port is not None else cfg.ouster_imu_port,
     }
     if not is_ouster_url(cloud):
-        given = [name for name, v in ouster.items() if v]
+        given = [name for name, v in ouster.items() if v is not None]
         if given:
             raise ConfigError(f"{', '.join(given)}: only with --cloud ouster:HOST")
     if not (is_ouster_url(cloud) or is_zenoh_url(cloud)):
@@ -388,7 +395,7 @@ def _source_settings(args: argparse.Namespace, cfg: _ConfigFile, cloud: str, fro
     ):
         if v is not None and not 1 <= int(v) <= 65535:
             raise ConfigError(f"{name} {v}: expected a UDP port, 1-65535")
-        ports[name] = int(v) if v else default
+        ports[name] = int(v) if v is not None else default
     if ports["--ouster-lidar-port"] == ports["--ouster-imu-port"]:
         raise ConfigError("--ouster-lidar-port and --ouster-imu-port: two ports, not one")
     metadata = Path(args.ouster_metadata) if args.ouster_metadata else from_file(cfg.ouster_metadata)
@@ -682,7 +689,10 @@ class Flight:
             code = EXIT_FAILED
         finally:
             stats = self.clouds.stats if self.clouds is not None else None
-            self.log.note_clocks(self.link.clock_report())
+            try:
+                self.log.note_clocks(self.link.clock_report())
+            except Exception as exc:  # the clocks are for the log: never in the way of closing the link
+                self.warn(f"warning: the clocks were not recorded: {exc!r}")
             self.log.log_event(
                 "exit",
                 code=code,
@@ -1101,12 +1111,15 @@ class Flight:
 
 
 def prepare(args: argparse.Namespace):
-    """Validate every input; (settings, mission, brain, meta) or raise the error that means status 2."""
-    from flight.mission import brain_config, load_mission
+    """Validate every input; (settings, mission, brain, meta, the mission as its file says it) or raise the
+    error that means status 2. The mission flown has --sensor applied; the log keeps the file's text as it
+    was validated, and the option in meta, which replay applies again."""
+    from flight.mission import brain_config, load_mission, with_sensor
     from policies.reference import Reference
 
     settings = resolve_settings(args)
-    mission = load_mission(settings.mission)
+    as_written = load_mission(settings.mission)
+    mission = with_sensor(as_written, getattr(args, "sensor", None))
     reference = Reference.from_mission(mission)
     config = brain_config(mission)
     # Warming, before anything is opened, let alone armed.
@@ -1115,6 +1128,7 @@ def prepare(args: argparse.Namespace):
         "argv": sys.argv,
         "mission": mission.name,
         "mission_file": str(Path(settings.mission).resolve()),
+        "sensor": getattr(args, "sensor", None) or None,  # --sensor over the mission's section (replay redoes it)
         "models": {"trt": str(brain.trt.path), "cva": str(brain.cva.path)},
         "settings": loggable_settings(settings),
         "brain_config": dataclasses.asdict(config),
@@ -1123,7 +1137,7 @@ def prepare(args: argparse.Namespace):
         "started": datetime.now().isoformat(timespec="seconds"),
         "warm_up": warm,
     }
-    return settings, mission, brain, meta
+    return settings, mission, brain, meta, as_written
 
 
 def loggable_settings(settings: FlightSettings) -> dict:
@@ -1255,7 +1269,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.warm_up:
         return warm_up_only(args)
     try:
-        settings, mission, brain, meta = prepare(args)
+        settings, mission, brain, meta, as_written = prepare(args)
     except KeyboardInterrupt:
         print("flight: interrupted before anything started", file=sys.stderr)
         return EXIT_FAILED
@@ -1269,7 +1283,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"flight: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
-        log = FlightLog.open(settings.log_dir, meta, mission, brain=brain)
+        log = FlightLog.open(settings.log_dir, meta, as_written, brain=brain)
     except OSError as exc:
         print(f"flight: error: cannot write the log to {settings.log_dir}: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -148,7 +148,7 @@ def _fmt(v: np.ndarray) -> str:
 def brain_from_log(log: McapLog, models_dir: str | Path | None = None):
     """(Brain, mission, where the models came from) rebuilt from the log's metadata: the mission's text and
     the policies (the log's attachments, or `models_dir`). Raises ReplayError."""
-    from flight.mission import MissionError, brain_config, parse_mission
+    from flight.mission import MissionError, brain_config, parse_mission, with_sensor
     from policies.brain import load_agent
     from policies.reference import Reference
     from policies.runtime import PolicyLoadError
@@ -159,8 +159,10 @@ def brain_from_log(log: McapLog, models_dir: str | Path | None = None):
         raise ReplayError(f"{log.path}: the log holds no mission file text")
     mission_file = record.get("mission_file") or ""
     base_dir = Path(mission_file).parent if mission_file else Path(".")
+    sensor = log.meta.get("sensor")  # the flight process's --sensor, over the mission's section
     try:
         mission = parse_mission(text, source=f"{log.path} (mission {mission_file or '?'})", base_dir=base_dir)
+        mission = with_sensor(mission, sensor if isinstance(sensor, str) else None)
     except MissionError as exc:
         raise ReplayError(f"the logged mission cannot be loaded: {exc}") from exc
     config = brain_config(mission)

@@ -127,6 +127,7 @@ import numpy as np
 
 from perception.heuristic import collision_heuristic
 from perception.level import voxel_downsample
+from perception.near_field import NearFieldMemory
 from perception.sectors import SectorMemory
 from policies.brain import BrainConfig, Decision, Observation, StepTimings, apply_guard, refuse_or_perceive
 from policies.guard import GuardMemory
@@ -286,6 +287,7 @@ class _Baseline:
         """Forget the last command, the scan's sectors and the guard's memory (a new flight)."""
         self._command = np.zeros(3)
         self._sectors = SectorMemory(self.config.sectors)
+        self._near = NearFieldMemory(self.config.near_field)
         self._guard_memory = GuardMemory(self.config.guard) if self.envelope else None
 
     @property
@@ -302,7 +304,8 @@ class _Baseline:
         velocity = np.asarray(obs.velocity_ned, dtype=float).reshape(3)
         # the sectors of a stream's scan that did not arrive, from memory, as the dual agent sees them
         filled = self._sectors.fill(obs.cloud, level, obs.position_ned)
-        points = filled.points
+        # and the near field a sensor's minimum range hides (perception.near_field), as the dual agent's
+        points, _ = self._near.fill(obs.cloud, level, filled.points, obs.position_ned)
         heuristic = collision_heuristic(points, velocity, cfg.heuristic)
         perceived = self._timer()
         desired = self._plan(float(obs.reference_time_s), position, velocity, points)

@@ -264,7 +264,7 @@ class BrainConfig:
     sectors: the memory of the scan's sectors that did not arrive (perception.sectors): how old a
     remembered sector may be, and the guard's virtual wall across one that is older.
     near_field: the memory of what a sensor with a minimum range can no longer see (perception.near_field):
-    off by default; `config_for` in flight/mission.py turns it on for a mission whose sensor is blinder near
+    off by default; `brain_config` in flight/mission.py turns it on for a mission whose sensor is blinder near
     than the level frame's crop (an Ouster OS0/OS1, a VLP-16).
     heuristic: the switch's collision heuristic, SWITCH_HEURISTIC: Algorithm 1 with a collision cone of
     SWITCH_RADIUS_M, the 0.25 m collision distance plus a margin (see there). pi_cva's reward keeps the
@@ -673,7 +673,7 @@ class Brain:
         oc = cfg.observation
         command = self._command + clip_norm(wanted - self._command, oc.max_accel_mps2 * oc.period_s)
         filled = self._sectors.fill(obs.cloud, level, obs.position_ned)
-        points = filled.points
+        points, _ = self._near.fill(obs.cloud, level, filled.points, obs.position_ned)
         if ground_z_ned is not None and math.isfinite(ground_z_ned):
             # Level frame z = the point's z - the vehicle's (NED: down is positive).
             points = points[points[:, 2] < float(ground_z_ned) - position[2] - TRANSIT_GROUND_BAND_M]
@@ -776,6 +776,7 @@ class SingleAgent:
         self._command = np.zeros(3)
         self._guard_memory = new_guard_memory(self.config)
         self._sectors = SectorMemory(self.config.sectors)
+        self._near = NearFieldMemory(self.config.near_field)
 
     def step(self, obs: Observation) -> Decision:
         start = self._timer()
@@ -786,8 +787,9 @@ class SingleAgent:
         position = np.asarray(obs.position_ned, dtype=float)
         velocity = np.asarray(obs.velocity_ned, dtype=float)
         filled = self._sectors.fill(obs.cloud, level, obs.position_ned)
-        heuristic = collision_heuristic(filled.points, velocity, cfg.heuristic)
-        encoding = encode(filled.points, cfg.observation.encoding)
+        points, _ = self._near.fill(obs.cloud, level, filled.points, obs.position_ned)
+        heuristic = collision_heuristic(points, velocity, cfg.heuristic)
+        encoding = encode(points, cfg.observation.encoding)
         perceived = self._timer()
         x = single_observation(
             encoding, self.reference, obs.reference_time_s, position, velocity, self._command, cfg.observation
@@ -795,7 +797,7 @@ class SingleAgent:
         action = self.policy.act(x)
         command = clip_norm(apply_action(self._command, action, cfg.observation), cfg.max_speed_mps)
         command, guarded = apply_guard(
-            self._guard_memory, obs, command, velocity, filled.points, cfg.max_speed_mps, filled.unknown_points
+            self._guard_memory, obs, command, velocity, points, cfg.max_speed_mps, filled.unknown_points
         )
         self._command = command
         end = self._timer()

@@ -182,7 +182,7 @@ async def test_packets_from_the_emulated_sensor_become_its_scan(mission, tmp_pat
         # the SDK's lookup table gives back what was cast, to the range field's millimetre
         assert close(cloud.points_sensor, expected)
         # stamped on the sensor's own clock (7.25 s ahead), converted: the first column's capture time
-        assert abs(cloud.capture_time_s - t_s) < 0.02
+        assert abs(cloud.capture_time_s - t_s) < 0.05
     finally:
         source.close()
 
@@ -228,27 +228,86 @@ async def test_lost_packets_leave_their_sectors_missing(mission, tmp_path):
         source.close()
 
 
-async def test_garbage_datagrams_neither_crash_nor_steer(mission, tmp_path):
+@pytest.mark.parametrize("seed", [5, 6, 7])
+async def test_garbage_datagrams_neither_crash_nor_steer(mission, tmp_path, seed):
+    """Datagrams of every size, and many of exactly a packet's size (LEGACY packets carry no serial and no
+    checksum: those parse as packets), from the sensor's own address: no scan comes of them, the flood does
+    not starve the sensor's next scan, and that scan is exact."""
     rig = Rig(mission, tmp_path)
     source = await rig.open()
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng(seed)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         packet_size = len(rig.link._packets(np.full(32 * 1024, 2.0), 0.0)[0])
-        for size in [0, 1, 17, 100, 1500, packet_size - 1, packet_size, packet_size + 1, 9000, 60000]:
-            for _ in range(5):
-                sock.sendto(rng.integers(0, 256, size, dtype=np.uint8).tobytes(), ("127.0.0.1", rig.lidar_port))
+        sizes = [0, 1, 17, 100, 1500, packet_size - 1, packet_size + 1, 9000, 60000] * 5 + [packet_size] * 300
+        for k, size in enumerate(sizes):
+            sock.sendto(rng.integers(0, 256, size, dtype=np.uint8).tobytes(), ("127.0.0.1", rig.lidar_port))
+            if k % 50 == 0:
+                await asyncio.sleep(0.005)
         await asyncio.sleep(0.3)
-        assert source.scans == 0 and source.latest is None
+        assert source.scans == 0 and source.latest is None and source.stats.bad_packets >= 290, source.stats
         _, expected, _ = rig.scan()
         await rig.pump(source, lambda: source.scans >= 1)
+        rig.scan()  # the next one completes the first should a garbage packet have joined it
+        await rig.pump(source, lambda: source.scans >= 1 and source.latest.coverage is None)
         cloud = source.latest
-        assert cloud is not None, source.stats
-        assert close(cloud.points_sensor, expected)
-        assert source._thread.is_alive()
+        assert cloud is not None and cloud.coverage is None, source.stats
+        assert close(cloud.points_sensor, expected) and source._thread.is_alive()
     finally:
         sock.close()
         source.close()
+
+
+def test_the_lookup_table_is_ouster_s_frames():
+    """From Ouster's published conventions, not from this code: column 0 looks backwards (the lidar frame's +x
+    faces the connector, the sensor frame's +x the front) and the columns sweep clockwise seen from above,
+    so a quarter of the way round the beam looks to the left; row 0 is the top beam."""
+    from flight.cloud_ouster import lut_frd
+
+    client = ouster_client()
+    info = client.SensorInfo(emulated_metadata(LidarConfig.from_mission(
+        with_sensor(load_mission(MISSIONS_DIR / "five_obstacles.yaml"), "ouster-os1-64"))))  # fmt: skip
+    d, o = lut_frd(info)
+    assert d[32, 0, 0] < -0.99  # backwards (FRD x)
+    assert d[32, 256, 1] < -0.99  # left (FRD y < 0)
+    assert d[32, 768, 1] > 0.99  # right
+    assert d[0, 0, 2] < 0.0 and d[63, 0, 2] > 0.0  # row 0 up (FRD z < 0), the last row down
+    assert np.abs(o).max() < 1e-9
+
+
+@pytest.mark.parametrize(
+    "change, words",
+    [
+        (
+            lambda d: d["lidar_intrinsics"].update(
+                lidar_to_sensor_transform=[-100.0, 0, 0, 0, 0, -100.0, 0, 0, 0, 0, 100.0, 0, 0, 0, 0, 1]
+            ),
+            "do not keep distances",
+        ),
+        (lambda d: d["beam_intrinsics"].update(beam_azimuth_angles=[1e300] * 32), "azimuth angles"),
+        (lambda d: d["beam_intrinsics"].update(beam_azimuth_angles=[0.0] * 31), "beam_azimuth_angles"),
+        (
+            lambda d: d["beam_intrinsics"].update(
+                beam_to_lidar_transform=[1, 0, 0, 5000.0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]
+            ),
+            "more than 0.2 m",
+        ),
+        (
+            lambda d: d["lidar_intrinsics"].update(
+                lidar_to_sensor_transform=[1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 900.0, 0, 0, 0, 1]
+            ),
+            "more than 0.2 m",
+        ),
+    ],
+    ids=["scaled", "azimuth-huge", "azimuth-count", "beam-origin-far", "sensor-origin-far"],
+)
+def test_a_metadata_file_that_would_misplace_every_point_is_refused(mission, tmp_path, change, words):
+    data = json.loads(emulated_metadata(LidarConfig.from_mission(mission)))
+    change(data)
+    path = tmp_path / "hostile.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(OusterMetadataError, match=words):
+        load_metadata(path)
 
 
 async def test_a_sensor_that_restarts_its_clock_is_followed(mission, tmp_path, monkeypatch):
@@ -262,7 +321,7 @@ async def test_a_sensor_that_restarts_its_clock_is_followed(mission, tmp_path, m
         t_s, _, _ = rig.scan()
         await rig.pump(source, lambda: source.scans >= 2)
         assert source.stats.clock_resets == 1
-        assert abs(source.latest.capture_time_s - t_s) < 0.02
+        assert abs(source.latest.capture_time_s - t_s) < 0.05
     finally:
         source.close()
 

@@ -330,6 +330,12 @@ def test_fly_flies_another_sensor_and_its_mount_reaches_the_flight_log(tmp_path,
     # every return is on one of the VLP-16's beams, 2 deg apart at odd degrees, and no nearer than 0.5 m
     assert np.allclose(elevation_deg, 2.0 * np.round((elevation_deg - 1.0) / 2.0) + 1.0, atol=0.01)
     assert np.linalg.norm(points, axis=1).min() >= 0.5 - 1e-3
+    # and to the flight process, whose decision core keeps the near field the VLP-16's 0.5 m hides; the log
+    # records the option, and replay (which rebuilds the decision core from the log) decides as it flew
+    log = read_log(out / "flight.mcap")
+    assert log.meta["sensor"] == sensor and log.meta["brain_config"]["near_field"]["blind_m"] == 0.5
+    replay = dualtrack("replay", str(out / "flight.mcap"), "--models", str(standins), timeout_s=150.0)
+    assert replay.returncode == 0 and "every step agrees" in replay.stdout and "differs" not in replay.stdout
 
 
 def test_a_bad_sensor_option_exits_2_before_anything_starts(tmp_path, standins):

@@ -161,7 +161,7 @@ def _out_dir(args: argparse.Namespace, mission) -> Path:
         out = Path("runs") / "fly" / f"{mission.name}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
     if out.exists() and not out.is_dir():
         raise BadInput(f"--out {out}: exists and is not a folder")
-    for name in (FLIGHT_FILE, "metrics.json", "sitl", TLOG_FILE):
+    for name in (FLIGHT_FILE, "metrics.json", "sitl", TLOG_FILE, OUSTER_METADATA_FILE):
         if (out / name).exists() or (out / name).is_symlink():
             raise BadInput(f"--out {out}: already holds a flight ({out / name}); give --out a new folder")
     return out
@@ -244,6 +244,7 @@ class FlightRun:
     # or "zenoh": the SITL publishes PointCloud2 over zenoh, the flight subscribes; or "ouster": the SITL sends an
     # emulated Ouster's lidar packets, the flight reads them through the Ouster SDK
     cloud_transport: str = "udp"
+    sensor: str | None = None  # --sensor: to both processes (the SITL's scan, the decision core's near field)
     children: list[Child] = field(default_factory=list)
     flight_rc: int | None = None
     problems: list[str] = field(default_factory=list)
@@ -368,6 +369,8 @@ class FlightRun:
         ]
         if self.models:
             flight_cmd += ["--models", str(Path(self.models).resolve())]
+        if self.sensor:
+            flight_cmd += ["--sensor", self.sensor]
         try:
             sitl_out = self.out / "sitl_output.txt"
             sitl = self._spawn("SITL", sitl_cmd, sitl_out, 10.0, echo=False)
@@ -586,6 +589,7 @@ def fly_command(args: argparse.Namespace) -> int:
         sitl_args,
         int(args.seed),
         cloud_transport=args.cloud_transport,
+        sensor=getattr(args, "sensor", None) or None,
     )
     print(f"fly: {mission.name}: output in {out}", flush=True)
     previous = {}

@@ -16,7 +16,7 @@ and its wheel is not for a companion's flight install. A layout for it: docs/fox
   and the goal; a moving obstacle in a frame of its own ("obstacle_i"), which /tf moves every tick;
 - `/vehicle/pose` (foxglove.PoseInFrame), every control tick: the vehicle's estimate, position NED and
   body (FRD) to NED attitude, its `timestamp` (and that of the tick's "ned" -> "base_link") when PX4
-  measured the position (`px4_time_s.position` of /telemetry, below), on the log's clock;
+  measured the position (as estimated: `px4_time_s.position` of /telemetry, below), on the log's clock;
 - `/lidar/points` (foxglove.PointCloud), each new cloud once: the raw cloud in the "lidar" frame (float32
   x, y, z, base64 `data`), its `timestamp` the scan's capture time on the log's clock (the tick's log time
   less the cloud's age on the vehicle's clock), so that Foxglove places it with the transforms of the

@@ -283,6 +283,7 @@ def own_schemas() -> dict[str, dict]:
             telemetry_stale=_BOOL,
             stream_cut=_BOOL,
             command={"type": ["object", "null"]},
+            px4_time_s={"type": ["object", "null"]},
         ),
         "dualtrack.LoopTiming": _obj("dualtrack.LoopTiming", tick=_INTEGER),
         "dualtrack.Event": _obj("dualtrack.Event", t_s=_REAL, event=_STRING),

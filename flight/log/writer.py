@@ -423,9 +423,13 @@ class FlightLog:
                 # and PX4's SYSTEM_TIME, with this same difference computed from each
                 report = self._clocks_report
                 if report:
-                    record.update({k: repr(float(v)) for k, v in report.items()})
-                    timesync = report["unix_minus_monotonic_s"] - report["vehicle_boot_minus_monotonic_timesync_s"]
-                    record["unix_minus_vehicle_boot_timesync_s"] = repr(float(timesync))
+                    # a measure the link could not make (no TIMESYNC answer, no SYSTEM_TIME) is left out
+                    record.update({k: repr(float(v)) for k, v in report.items() if math.isfinite(v)})
+                    timesync = report.get("unix_minus_monotonic_s", math.nan) - report.get(
+                        "vehicle_boot_minus_monotonic_timesync_s", math.nan
+                    )
+                    if math.isfinite(timesync):
+                        record["unix_minus_vehicle_boot_timesync_s"] = repr(float(timesync))
                 self._writer.add_metadata(CLOCKS_METADATA, record)
             self._writer.finish()
             self._file.close()
