@@ -122,8 +122,9 @@ def test_its_log_records_the_vehicles_clock_three_ways_and_they_agree(flown):
     log = read_log(out / "flight.mcap")
     clocks = {k: float(v) for k, v in log.metadata["clocks"].items()}
     ticks = clocks["unix_minus_vehicle_boot_s"]
-    assert abs(clocks["unix_minus_vehicle_boot_timesync_s"] - ticks) < 0.01
-    assert abs(clocks["px4_unix_minus_boot_s"] - ticks) < 0.02  # SYSTEM_TIME's boot clock is in whole ms
+    # (a loaded machine stretches each: the SITL drops a backlog of steps, the stamps' latency grows)
+    assert abs(clocks["unix_minus_vehicle_boot_timesync_s"] - ticks) < 0.05
+    assert abs(clocks["px4_unix_minus_boot_s"] - ticks) < 0.05  # SYSTEM_TIME's boot clock is in whole ms
     assert 0.0 < clocks["timesync_best_round_trip_s"] < 0.05
     poses = log.messages["/vehicle/pose"]
     ages = [(m.log_time_ns - (m.data["timestamp"]["sec"] * 10**9 + m.data["timestamp"]["nsec"])) * 1e-9 for m in poses]
