@@ -46,6 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
+from flight.cloud_source import NewestCloud
 from flight.link import VehicleClock
 from perception.cloud import Cloud, Coverage, SensorMount, sector_of
 
@@ -246,7 +247,7 @@ class OusterStats:
     scans_delivered: int = 0
 
 
-class OusterCloudSource:
+class OusterCloudSource(NewestCloud):
     """An Ouster's lidar packets in, the newest `Cloud` out. `await OusterCloudSource.open(host, ...)`; the
     interface of the UDP cloud stream's receiver (flight/cloud_rx.py): `latest`, `latest_received_s`,
     `scans`, `first_scan`, `stats`, `close()`."""
@@ -270,9 +271,7 @@ class OusterCloudSource:
         self.future_tolerance_s = future_tolerance_s
         self.on_event = on_event
         self.stats = OusterStats()
-        self.scans = 0
-        self.latest_received_s = -math.inf
-        self.first_scan = asyncio.Event()
+        self._init_newest()
         self.receive_buffer_bytes = 0  # as CloudReceiver's (the SDK sizes its own socket)
         self.last_error = ""
         fmt = info.format
@@ -293,7 +292,6 @@ class OusterCloudSource:
         self._client = client
         self._packet_format = client.PacketFormat(info)
         check_header_codes(info, self._packet_format)
-        self._latest: Cloud | None = None
         self._lock = threading.Lock()
         self._mailbox: tuple | None = None  # (points, capture monotonic, coverage, arrival monotonic)
         self._scheduled = False
@@ -515,30 +513,15 @@ class OusterCloudSource:
                 columns=int(fmt.columns_per_frame),
                 fps=int(fmt.fps),
             )
-        self._latest = Cloud(
-            points_sensor=points,
-            capture_time_s=capture_s,
-            scan_id=self.scans,
-            mount=self.mount,
-            coverage=coverage,
+        self._deliver(
+            Cloud(
+                points_sensor=points,
+                capture_time_s=capture_s,
+                scan_id=self.scans,
+                mount=self.mount,
+                coverage=coverage,
+            )
         )
-        self.scans += 1
-        self.stats.scans_delivered += 1
-        self.latest_received_s = time.monotonic()
-        self.first_scan.set()
-
-    @property
-    def latest(self) -> Cloud | None:
-        """The newest scan taken, or None (and None too once the vehicle's clock puts it in the future: the
-        vehicle rebooted)."""
-        cloud = self._latest
-        if cloud is None:
-            return None
-        now = self.vehicle_clock(time.monotonic())
-        if math.isfinite(now) and cloud.capture_time_s > now + self.future_tolerance_s:
-            self._latest = None
-            return None
-        return cloud
 
     def close(self) -> None:
         self._stop.set()

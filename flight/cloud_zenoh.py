@@ -39,6 +39,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from flight.cloud_ros import MAX_PAYLOAD_BYTES, PointCloud2Error, decode_pointcloud2, encode_pointcloud2, typestore
+from flight.cloud_source import NewestCloud
 from perception.cloud import Cloud, SensorMount
 
 SCHEME = "zenoh:"
@@ -112,7 +113,7 @@ class ZenohStats:
     scans_delivered: int = 0
 
 
-class ZenohCloudSource:
+class ZenohCloudSource(NewestCloud):
     """A PointCloud2 topic over zenoh in, the newest `Cloud` out. `await ZenohCloudSource.open(key, ...)`."""
 
     def __init__(
@@ -133,13 +134,10 @@ class ZenohCloudSource:
         self.on_event = on_event
         self.wall_clock = wall_clock
         self.stats = ZenohStats()
-        self.scans = 0
-        self.latest_received_s = -math.inf
-        self.first_scan = asyncio.Event()
+        self._init_newest()
         self.receive_buffer_bytes = 0  # as CloudReceiver's (zenoh buffers for itself)
         self.last_error = ""
         self.frame_id: str | None = None
-        self._latest: Cloud | None = None
         self._lock = threading.Lock()
         self._mailbox: tuple | None = None  # (DecodedCloud, arrival monotonic, arrival wall)
         self._scheduled = False
@@ -242,29 +240,14 @@ class ZenohCloudSource:
             self.frame_id = decoded.frame_id
             if self.on_event is not None:
                 self.on_event("cloud_source_first_scan", source=f"zenoh:{self.key}", frame_id=decoded.frame_id)
-        self._latest = Cloud(
-            points_sensor=decoded.points_frd,
-            capture_time_s=vehicle_now - max(0.0, age_s),
-            scan_id=self.scans,
-            mount=self.mount,
+        self._deliver(
+            Cloud(
+                points_sensor=decoded.points_frd,
+                capture_time_s=vehicle_now - max(0.0, age_s),
+                scan_id=self.scans,
+                mount=self.mount,
+            )
         )
-        self.scans += 1
-        self.stats.scans_delivered += 1
-        self.latest_received_s = time.monotonic()
-        self.first_scan.set()
-
-    @property
-    def latest(self) -> Cloud | None:
-        """The newest scan taken, or None (and None too once the vehicle's clock puts it in the future: the
-        vehicle rebooted)."""
-        cloud = self._latest
-        if cloud is None:
-            return None
-        now = self.vehicle_clock(time.monotonic())
-        if math.isfinite(now) and cloud.capture_time_s > now + self.future_tolerance_s:
-            self._latest = None
-            return None
-        return cloud
 
     def close(self) -> None:
         if self._subscriber is not None:

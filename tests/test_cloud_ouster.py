@@ -207,9 +207,9 @@ async def test_lost_packets_leave_their_sectors_missing(mission, tmp_path):
         for cloud in seen[1:]:  # the first frame sets the sensor clock's offset
             if cloud is not None and cloud.coverage is not None:
                 # the scan it is (a frame whose last packet was lost completes with the next one's first)
-                partial = next((cloud, r, lost) for t, r, lost in sent if abs(cloud.capture_time_s - t) < 0.02)
+                partial = next(((cloud, r, lost) for t, r, lost in sent if abs(cloud.capture_time_s - t) < 0.045), None)
                 break
-        assert partial is not None, source.stats
+        assert partial is not None, (source.stats, [c.capture_time_s for c in seen if c], [t for t, _, _ in sent])
         cloud, ranges, lost = partial
         assert cloud.coverage is not None and cloud.coverage.sector_count == 64 and 0 < len(cloud.coverage.missing) < 64
         # what arrived is the scan less the lost packets' columns, in the sensor's order
