@@ -245,6 +245,7 @@ class _Telemetry:
         self.quaternion_wxyz = np.array([1.0, 0.0, 0.0, 0.0])
         self.connected, self.armed, self.round_trip_s, self.age_s = True, True, float("nan"), 0.0
         self.flight_mode = FlightMode.OFFBOARD
+        self.position_at_s, self.attitude_px4_s = 0.0, float("nan")  # when PX4 measured them (flight.link)
 
     def silence_s(self, now):
         return 0.0
