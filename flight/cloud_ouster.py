@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flight.cloud_source import NewestCloud
+from flight.cloud_source import NewestCloud, with_refusals
 from flight.link import VehicleClock
 from perception.cloud import Cloud, Coverage, SensorMount, sector_of
 
@@ -287,6 +287,8 @@ class OusterCloudSource(NewestCloud):
         columns = np.arange(fmt.columns_per_frame)
         inside = (columns >= start) & (columns <= end) if start <= end else (columns >= start) | (columns <= end)
         self._expected_packets = inside.reshape(self.packets_per_frame, self.columns_per_packet).any(axis=1)
+        self._min_valid_columns = MIN_VALID_COLUMNS * int(self._expected_packets.sum()) * self.columns_per_packet
+        self._column_period_s = 1.0 / max(1, int(fmt.fps)) / fmt.columns_per_frame
         self._sensor_clock = VehicleClock(window_s=CLOCK_WINDOW_S)
         self._last_stamp_s: float | None = None
         self._client = client
@@ -407,9 +409,12 @@ class OusterCloudSource(NewestCloud):
             with self._lock:
                 self.stats.empty += 1
             return
-        if not self._plausible(valid_columns, stamps):
+        # columns in the order the sensor measures them (a column window may wrap past column 0)
+        order = (valid_columns - int(self.info.format.column_window[0])) % self.info.format.columns_per_frame
+        t = stamps[valid_columns].astype(np.float64) * 1e-9
+        if len(valid_columns) < self._min_valid_columns or not self._steps_like_columns(t, order):
             with self._lock:
-                self.stats.implausible += 1
+                self.stats.implausible += 1  # too few valid columns, or stamps that do not step as a sensor's
             return
         with self._lock:
             if arrival - self._window_start >= 1.0:
@@ -418,9 +423,7 @@ class OusterCloudSource(NewestCloud):
                 self.stats.rate_limited += 1
                 return
             self._in_window += 1
-        order = (valid_columns - int(self.info.format.column_window[0])) % self.info.format.columns_per_frame
-        first_s = float(stamps[valid_columns[np.argmin(order)]]) * 1e-9  # in the order they were measured
-        last_s = float(stamps[valid_columns[np.argmax(order)]]) * 1e-9
+        first_s, last_s = float(t[np.argmin(order)]), float(t[np.argmax(order)])  # in the order measured
         if self._last_stamp_s is not None and last_s < self._last_stamp_s - 0.5:
             with self._lock:
                 self.stats.clock_resets += 1  # VehicleClock restarts its estimate for the same jump
@@ -469,24 +472,15 @@ class OusterCloudSource(NewestCloud):
             return False
         if np.any(ids[k] != first + k):
             return False
-        period = 1.0 / max(1, int(fmt.fps)) / fmt.columns_per_frame
-        return bool(np.all(np.abs(stamps[k] - stamps[k[0]] - (k - k[0]) * period) <= period / 3.0 + 1e-3))
+        return self._steps_like_columns(stamps[k], k)
 
-    def _plausible(self, valid_columns: np.ndarray, stamps: np.ndarray) -> bool:
-        """A frame a sensor could have sent: at least MIN_VALID_COLUMNS of its expected columns valid, and the
-        valid columns' stamps stepping with their column index at the sensor's column period (within a third
-        of it, plus 1 ms of jitter). LEGACY packets carry no serial and no checksum: a datagram of the right
-        size parses as a packet, but its columns' stamps are noise."""
-        if len(valid_columns) < MIN_VALID_COLUMNS * int(self._expected_packets.sum()) * self.columns_per_packet:
-            return False
-        fmt = self.info.format
-        # columns in the order the sensor measures them (a column window may wrap past column 0)
-        order = (valid_columns - int(fmt.column_window[0])) % fmt.columns_per_frame
-        t = stamps[valid_columns].astype(np.float64) * 1e-9
-        period = 1.0 / max(1, int(fmt.fps)) / fmt.columns_per_frame
+    def _steps_like_columns(self, stamps_s: np.ndarray, order: np.ndarray) -> bool:
+        """Columns' stamps (s) stepping with their place in the sensor's sweep (`order`, column indices) at the
+        sensor's column period, within a third of it plus 1 ms of jitter: what a sensor sends, and not what a
+        datagram of noise that parses as a packet holds (LEGACY packets carry no serial and no checksum)."""
         first = int(np.argmin(order))
-        expected = t[first] + (order - order[first]) * period
-        return bool(np.all(np.abs(t - expected) <= period / 3.0 + 1e-3))
+        expected = stamps_s[first] + (order - order[first]) * self._column_period_s
+        return bool(np.all(np.abs(stamps_s - expected) <= self._column_period_s / 3.0 + 1e-3))
 
     # the event loop -----------------------------------------------------------------------------------
 
@@ -538,9 +532,9 @@ class OusterCloudSource(NewestCloud):
 
 def ouster_stream_summary(stats: OusterStats) -> str:
     """One line for the pilot: what the Ouster source delivered and refused."""
-    refused = [
-        f"{n} {what}"
-        for n, what in (
+    return with_refusals(
+        f"ouster clouds: {stats.scans_delivered} scans ({stats.partial} partial) of {stats.packets} packets",
+        (
             (stats.bad_packets, "packets no sensor sends"),
             (stats.sdk_errors, "errors the SDK reported"),
             (stats.dropped_packets, "packets the SDK dropped"),
@@ -550,8 +544,5 @@ def ouster_stream_summary(stats: OusterStats) -> str:
             (stats.superseded, "superseded before use"),
             (stats.too_old, "too old"),
             (stats.unsynced, "before the vehicle's clock was known"),
-        )
-        if n
-    ]
-    line = f"ouster clouds: {stats.scans_delivered} scans ({stats.partial} partial) of {stats.packets} packets"
-    return line + (f"; refused {', '.join(refused)}" if refused else "; nothing refused")
+        ),
+    )

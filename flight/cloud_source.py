@@ -12,6 +12,13 @@ from collections.abc import Callable
 from perception.cloud import Cloud
 
 
+def with_refusals(line: str, counts) -> str:
+    """A source's one-line summary: `line` and what it refused, each count that is not 0 with what it
+    counts (`counts`: (n, what) pairs), or "nothing refused"."""
+    refused = [f"{n} {what}" for n, what in counts if n]
+    return line + (f"; refused {', '.join(refused)}" if refused else "; nothing refused")
+
+
 class NewestCloud:
     """`latest`, `latest_received_s` (monotonic), `scans`, `first_scan`; a source calls `_deliver` on the
     event loop with each scan it takes."""

@@ -39,7 +39,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from flight.cloud_ros import MAX_PAYLOAD_BYTES, PointCloud2Error, decode_pointcloud2, encode_pointcloud2, typestore
-from flight.cloud_source import NewestCloud
+from flight.cloud_source import NewestCloud, with_refusals
 from perception.cloud import Cloud, SensorMount
 
 SCHEME = "zenoh:"
@@ -267,9 +267,9 @@ def _quietly(close: Callable[[], object]) -> None:
 
 def zenoh_stream_summary(stats: ZenohStats) -> str:
     """One line for the pilot: what the zenoh source delivered and refused."""
-    refused = [
-        f"{n} {what}"
-        for n, what in (
+    return with_refusals(
+        f"zenoh clouds: {stats.scans_delivered} scans of {stats.samples} samples",
+        (
             (stats.rate_limited, f"over {MAX_RATE_HZ:g} a second"),
             (stats.too_big, "too big"),
             (stats.undecodable, "not a PointCloud2"),
@@ -278,11 +278,8 @@ def zenoh_stream_summary(stats: ZenohStats) -> str:
             (stats.from_future, "stamped in the future"),
             (stats.too_old, "too old"),
             (stats.unsynced, "before the vehicle's clock was known"),
-        )
-        if n
-    ]
-    line = f"zenoh clouds: {stats.scans_delivered} scans of {stats.samples} samples"
-    return line + (f"; refused {', '.join(refused)}" if refused else "; nothing refused")
+        ),
+    )
 
 
 class ZenohCloudPublisher:

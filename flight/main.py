@@ -355,7 +355,7 @@ def resolve_settings(args: argparse.Namespace) -> FlightSettings:
 def _source_settings(args: argparse.Namespace, cfg: _ConfigFile, cloud: str, from_file) -> dict | None:
     """The settings of a zenoh:KEY or ouster:HOST source (FlightSettings' zenoh_*, ouster_* and cloud_mount);
     None for the UDP stream, where their options are refused. Raises ConfigError."""
-    from flight.cloud_ouster import is_ouster_url, parse_ouster_url
+    from flight.cloud_ouster import DEFAULT_IMU_PORT, DEFAULT_LIDAR_PORT, is_ouster_url, parse_ouster_url
     from flight.cloud_zenoh import is_zenoh_url
 
     ouster = {
@@ -390,8 +390,8 @@ def _source_settings(args: argparse.Namespace, cfg: _ConfigFile, cloud: str, fro
         raise ConfigError("--zenoh-connect, --zenoh-listen: only with --cloud zenoh:KEY")
     ports = {}
     for name, v, default in (
-        ("--ouster-lidar-port", ouster["--ouster-lidar-port"], 7502),
-        ("--ouster-imu-port", ouster["--ouster-imu-port"], 7503),
+        ("--ouster-lidar-port", ouster["--ouster-lidar-port"], DEFAULT_LIDAR_PORT),
+        ("--ouster-imu-port", ouster["--ouster-imu-port"], DEFAULT_IMU_PORT),
     ):
         if v is not None and not 1 <= int(v) <= 65535:
             raise ConfigError(f"{name} {v}: expected a UDP port, 1-65535")
@@ -932,25 +932,20 @@ class Flight:
         from flight.keys import describe
 
         s, cs = self.settings, self.clouds.stats
-        if s.ouster_host is not None:
-            from flight.cloud_ouster import ouster_stream_summary
-
-            if cs.packets:
-                last = f" (the last error: {self.clouds.last_error})" if self.clouds.last_error else ""
-                raise FlightFailure(
-                    f"{exc}: {ouster_stream_summary(cs)}{last}; check that the metadata is this sensor's, in its "
-                    "current mode (docs/companion.md)"
-                ) from None
-            return
-        if s.zenoh_key is not None:
-            from flight.cloud_zenoh import zenoh_stream_summary
-
-            if cs.samples:
-                last = f" (the last refused: {self.clouds.last_error})" if self.clouds.last_error else ""
-                raise FlightFailure(
-                    f"{exc}: {zenoh_stream_summary(cs)}{last}; a PointCloud2 must hold float x, y, z and be stamped "
-                    "with this computer's clock (ROS time, not use_sim_time) (docs/companion.md)"
-                ) from None
+        if s.ouster_host is not None or s.zenoh_key is not None:  # the sources without the stream's MAC
+            received, refused, hint = (
+                (cs.packets, "error", "check that the metadata is this sensor's, in its current mode")
+                if s.ouster_host is not None
+                else (
+                    cs.samples,
+                    "refused",
+                    "a PointCloud2 must hold float x, y, z and be stamped with this computer's clock (ROS time, "
+                    "not use_sim_time)",
+                )
+            )
+            if received:
+                last = f" (the last {refused}: {self.clouds.last_error})" if self.clouds.last_error else ""
+                raise FlightFailure(f"{exc}: {cloud_summary(cs)}{last}; {hint} (docs/companion.md)") from None
             return
         if cs.wrong_version:
             raise FlightFailure(

@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from flight.cloud_ouster import check_metadata, ouster_client
+from flight.cloud_ouster import DEFAULT_LIDAR_PORT, check_metadata, lut_frd, ouster_client
 from sitl.lidar import LidarConfig
 
 SCHEME = "ouster:"
@@ -44,7 +44,7 @@ def parse_ouster_destination(text: str) -> tuple[str, int]:
     rest = text[len(SCHEME) :]
     host, _, port = rest.partition(":")
     try:
-        port_n = int(port) if port else 7502
+        port_n = int(port) if port else DEFAULT_LIDAR_PORT
         socket.inet_aton(host)
     except (ValueError, OSError):
         raise ValueError(f"{text[:80]!r}: expected ouster:IPV4[:PORT], e.g. ouster:127.0.0.1:7502") from None
@@ -109,7 +109,9 @@ def emulated_metadata(lidar: LidarConfig, seed: int = 0) -> str:
 
 class OusterCloudLink:
     """The SITL's scans as an Ouster's lidar packets to HOST:PORT (SitlConfig.cloud_url ouster:HOST:PORT),
-    the metadata written to `metadata_path` (a new file) at start."""
+    the metadata written to `metadata_path` (a new file) at start. The SITL's cloud link (sitl/runner.py):
+    each scan cast along the sensor's own beams (`directions_sensor`); `loss` drops single packets, `delay_s`
+    holds each one back."""
 
     def __init__(
         self,
@@ -133,7 +135,9 @@ class OusterCloudLink:
         self.period_s = 1.0 / fmt.fps
         self._client = client
         self._format = client.PacketFormat(self.info)
-        self._lut = client.XYZLut(self.info, use_extrinsics=False)
+        # the emulated sensor's unit ray directions (h * w, 3), FRD, in the order of its RANGE field: the flight
+        # source's own lookup table (its beams start at the sensor's origin: no offsets)
+        self.directions_sensor = lut_frd(self.info)[0].reshape(-1, 3)
         self.loss = loss
         self.delay_s = delay_s
         self._rng = np.random.default_rng(seed + 1)
@@ -143,14 +147,6 @@ class OusterCloudLink:
         self.packets_sent = 0
         self.dropped = 0
         self.last_dropped: list[int] = []  # the packets of the last scan dropped by `loss`, by index
-
-    @property
-    def directions_sensor(self) -> np.ndarray:
-        """The emulated sensor's unit ray directions (h * w, 3), FRD, in the order of its RANGE field."""
-        frame = self._client.LidarFrame(self.info)
-        frame.field("RANGE")[:] = 1000
-        d = np.asarray(self._lut(frame), dtype=float).reshape(-1, 3)  # FLU, 1 m
-        return d * np.array([1.0, -1.0, -1.0])
 
     def _packets(self, ranges_m: np.ndarray, t_s: float) -> list[bytes]:
         frame = self._client.LidarFrame(self.info)
@@ -166,8 +162,12 @@ class OusterCloudLink:
         packets = self._client.frame_to_packets(frame, self._format, self.info.init_id, self.info.sn)
         return [p.buf.tobytes() for p in packets]
 
-    def warm_up(self, ranges_m: np.ndarray) -> None:
-        self._packets(ranges_m, 0.0)
+    def warm_up(self, lidar, position_ned, quaternion_wxyz) -> None:
+        self._packets(lidar.measure_ranges(position_ned, quaternion_wxyz, 0.0), 0.0)
+
+    def send_scan(self, lidar, position_ned, quaternion_wxyz, t_s: float, scan_id: int) -> None:
+        """The scan `lidar` (cast along `directions_sensor`) measures now, at vehicle time t_s."""
+        self.send_ranges(lidar.measure_ranges(position_ned, quaternion_wxyz, t_s), t_s)
 
     def send_ranges(self, ranges_m: np.ndarray, t_s: float) -> None:
         """One scan's ranges (h * w,), metres (inf: no return), captured now at vehicle time t_s: queued, packet

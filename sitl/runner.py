@@ -260,37 +260,6 @@ class _ZenohCloudLink:
         self.publisher.close()
 
 
-class _OusterCloudLink:
-    """The cloud as an emulated Ouster's lidar packets (SitlConfig.cloud_url ouster:HOST:PORT,
-    sitl/ouster_link.py): each scan cast along the sensor's own beams; `loss` drops single packets, `delay`
-    holds each one back."""
-
-    def __init__(self, config: SitlConfig, lidar_config):
-        from sitl.ouster_link import OusterCloudLink
-
-        self.link = OusterCloudLink(
-            config.cloud_url,
-            lidar_config,
-            config.ouster_metadata_path,
-            loss=config.cloud_faults.loss,
-            delay_s=config.cloud_faults.delay_s,
-            seed=config.seed,
-        )
-        self.directions_sensor = self.link.directions_sensor
-
-    def warm_up(self, lidar, position_ned, quaternion_wxyz) -> None:
-        self.link.warm_up(lidar.measure_ranges(position_ned, quaternion_wxyz, 0.0))
-
-    def send_scan(self, lidar, position_ned, quaternion_wxyz, t_s: float, scan_id: int) -> None:
-        self.link.send_ranges(lidar.measure_ranges(position_ned, quaternion_wxyz, t_s), t_s)
-
-    def poll(self) -> None:
-        self.link.poll()
-
-    def close(self) -> None:
-        self.link.close()
-
-
 def make_cloud_link(config: SitlConfig, lidar_config):
     """The link the scans leave by, from the cloud URL's scheme: udpout (the cloud stream), zenoh, ouster."""
     from flight.cloud_zenoh import is_zenoh_url
@@ -299,7 +268,16 @@ def make_cloud_link(config: SitlConfig, lidar_config):
     if is_zenoh_url(config.cloud_url):
         return _ZenohCloudLink(config)
     if is_ouster_destination(config.cloud_url):
-        return _OusterCloudLink(config, lidar_config)
+        from sitl.ouster_link import OusterCloudLink
+
+        return OusterCloudLink(
+            config.cloud_url,
+            lidar_config,
+            config.ouster_metadata_path,
+            loss=config.cloud_faults.loss,
+            delay_s=config.cloud_faults.delay_s,
+            seed=config.seed,
+        )
     return _UdpCloudLink(config)
 
 
