@@ -265,7 +265,12 @@ def test_the_receive_budget_bounds_one_tick():
             sock.sendto(b"\x00" * 30, ("127.0.0.1", sim.mav_link.local_address[1]))
         sock.close()
         client.pump(1.0)
-        assert sum(reads) >= 5 * RX_DATAGRAMS_PER_TICK and max(reads) <= RX_DATAGRAMS_PER_TICK
+        # The kernel's receive buffer (256 KiB asked) drops part of the burst, more so on a loaded machine,
+        # so what arrives varies: it must still be more than three ticks' budget, and no tick reads more
+        # than its budget, so the burst was read over at least four ticks, three of them full.
+        assert max(reads) <= RX_DATAGRAMS_PER_TICK
+        assert sum(reads) > 3 * RX_DATAGRAMS_PER_TICK
+        assert sum(1 for n in reads if n == RX_DATAGRAMS_PER_TICK) >= 3
         assert sim.saturated_ticks > 0
     finally:
         client.close()
