@@ -50,6 +50,12 @@ def test_the_bench_counts_the_steps_hand_written_layers_changed_and_learned_only
     for run in bare.runs:
         assert run.steps > 100
         assert run.guarded_steps == run.governed_steps == 0, run.metrics["agent"]
+    # who flew: every control step is counted under its acting policy, and the last one is named
+    dual_bare, single_bare = bare.runs
+    assert sum(n for _, n in dual_bare.acting_steps) == dual_bare.steps
+    assert {label for label, _ in dual_bare.acting_steps} <= {"trt", "cva", "hold"}
+    assert dict(dual_bare.acting_steps).get("trt", 0) > 0 and dual_bare.acting_at_end in ("trt", "cva", "hold")
+    assert sum(n for _, n in single_bare.acting_steps) == single_bare.steps
     # the layers' work shows in the flight: the same mission, another trajectory
     assert bare.runs[0].metrics["M_dev_m"] != shipped.metrics["M_dev_m"]
 
@@ -79,5 +85,6 @@ def test_the_command_line_flies_learned_only_and_says_so(tmp_path):
     assert proc.returncode == 0, proc.stderr
     (extra,) = json.loads(out.read_text())["extra"]
     assert extra["steps"] > 100 and extra["guarded_steps"] == extra["governed_steps"] == 0
+    assert sum(extra["acting_steps"].values()) == extra["steps"] and extra["acting_at_end"] in extra["acting_steps"]
     assert "guard 0% governor 0% of steps" in proc.stdout
     assert "**Learned only**" in (tmp_path / "report" / "results.md").read_text()

@@ -38,7 +38,8 @@ Output: `--json OUT` writes `{"runs": [run, ...], "extra": [info, ...]}`: each r
 DESIGN.md plus mission, agent and seed (`sitl.harness.metrics.RUN_KEYS`); `extra` is parallel to `runs` and
 holds what the contract does not (end_reason, the source, the vehicle model, wall seconds, simulated seconds
 and the realtime factor, and the control steps flown with those whose command the brake guard or the deviation
-governor changed: `steps`, `guarded_steps`, `governed_steps`). The same command gives the same file, byte for
+governor changed: `steps`, `guarded_steps`, `governed_steps`; the steps per acting policy, `acting_steps`,
+and the one acting at the last step, `acting_at_end`: who was flying when a run collided). The same command gives the same file, byte for
 byte, but for the timings: step_ms_p50/p99 in runs and wall_s/realtime_factor in extra. `--report DIR` writes
 `DIR/results.md` and a figure per mission (`sitl.harness.report`; with `--report-figures failures`, a
 generated world gets one only when the first agent listed failed it). stdout gets a line per mission and agent
@@ -119,6 +120,8 @@ class BenchRun:
     steps: int = 0  # control steps flown
     guarded_steps: int = 0  # of them, those whose command the brake guard lowered
     governed_steps: int = 0  # and those the deviation governor lowered
+    acting_steps: tuple[tuple[str, int], ...] = ()  # control steps per acting label, sorted by label
+    acting_at_end: str = ""  # the label acting at the last control step ("" when none was flown)
 
     def extra(self) -> dict:
         """The run's entry of the JSON's `extra` list."""
@@ -135,6 +138,8 @@ class BenchRun:
             "steps": self.steps,
             "guarded_steps": self.guarded_steps,
             "governed_steps": self.governed_steps,
+            "acting_steps": dict(self.acting_steps),
+            "acting_at_end": self.acting_at_end,
         }
 
 
@@ -493,6 +498,8 @@ def _outcome(flown: EpisodeResult, seed: int, source: str, fdm: str) -> RunOutco
         steps=len(flown.policy),
         guarded_steps=flown.guarded_steps,
         governed_steps=flown.governed_steps,
+        acting_steps=tuple(sorted(_counts(flown.policy).items())),
+        acting_at_end=flown.policy[-1] if flown.policy else "",
     )
     return RunOutcome(run, _track(flown) if seed == 0 else None)
 
