@@ -38,13 +38,13 @@ Output: `--json OUT` writes `{"runs": [run, ...], "extra": [info, ...]}`: each r
 DESIGN.md plus mission, agent and seed (`sitl.harness.metrics.RUN_KEYS`); `extra` is parallel to `runs` and
 holds what the contract does not (end_reason, the source, the vehicle model, wall seconds, simulated seconds
 and the realtime factor, and the control steps flown with those whose command the brake guard or the deviation
-governor changed: `steps`, `guarded_steps`, `governed_steps`; the steps per acting policy, `acting_steps`,
-and the one acting at the last step, `acting_at_end`: who was flying when a run collided). The same command gives the same file, byte for
-byte, but for the timings: step_ms_p50/p99 in runs and wall_s/realtime_factor in extra. `--report DIR` writes
-`DIR/results.md` and a figure per mission (`sitl.harness.report`; with `--report-figures failures`, a
-generated world gets one only when the first agent listed failed it). stdout gets a line per mission and agent
-and the bench's realtime factor (simulated seconds of all runs, climbs included, over the wall seconds of the
-flying, from the first World built to the last run's end)."""
+governor changed: `steps`, `guarded_steps`, `governed_steps`; the steps per acting policy, `acting_steps`, and
+the one acting at the last step, `acting_at_end`: who was flying when a run collided). The same command gives
+the same file, byte for byte, but for the timings: step_ms_p50/p99 in runs and wall_s/realtime_factor in
+extra. `--report DIR` writes `DIR/results.md` and a figure per mission (`sitl.harness.report`; with
+`--report-figures failures`, a generated world gets one only when the first agent listed failed it). stdout
+gets a line per mission and agent and the bench's realtime factor (simulated seconds of all runs, climbs
+included, over the wall seconds of the flying, from the first World built to the last run's end)."""
 
 from __future__ import annotations
 
