@@ -1109,12 +1109,20 @@ def prepare(args: argparse.Namespace):
     """Validate every input; (settings, mission, brain, meta, the mission as its file says it) or raise the
     error that means status 2. The mission flown has --sensor applied; the log keeps the file's text as it
     was validated, and the option in meta, which replay applies again."""
-    from flight.mission import brain_config, load_mission, with_sensor
+    from flight.mission import blind_rows, blind_rows_text, brain_config, load_mission, with_sensor
     from policies.reference import Reference
 
     settings = resolve_settings(args)
     as_written = load_mission(settings.mission)
     mission = with_sensor(as_written, getattr(args, "sensor", None))
+    blind = blind_rows(mission.sensor)
+    if blind:  # said before anything is armed, and kept in the log
+        print(
+            f"flight: warning: the sensor ({mission.sensor.vertical_min_deg:g} to {mission.sensor.vertical_max_deg:g} "
+            f"deg) leaves the policy {blind_rows_text(blind)} of elevation: an obstacle only there is not seen "
+            '(docs/companion.md, "Sensors")',
+            file=sys.stderr,
+        )
     reference = Reference.from_mission(mission)
     config = brain_config(mission)
     # Warming, before anything is opened, let alone armed.
@@ -1124,6 +1132,7 @@ def prepare(args: argparse.Namespace):
         "mission": mission.name,
         "mission_file": str(Path(settings.mission).resolve()),
         "sensor": getattr(args, "sensor", None) or None,  # --sensor over the mission's section (replay redoes it)
+        "sensor_blind_deg": [list(band) for band in blind],  # the policy's rows no beam reaches (blind_rows)
         "models": {"trt": str(brain.trt.path), "cva": str(brain.cva.path)},
         "settings": loggable_settings(settings),
         "brain_config": dataclasses.asdict(config),

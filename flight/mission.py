@@ -494,6 +494,47 @@ def brain_config(mission: Mission, base=None):
     )
 
 
+def blind_rows(sensor: SensorSpec) -> list[tuple[float, float]]:
+    """The elevation rows of the policy's range image (perception.encoding: 5 rows over [-30, +30] deg in
+    the level frame) that none of `sensor`'s beams reaches with the vehicle level, as (lowest, highest)
+    degrees, lowest first; [] when it sees every row. An obstacle only in those rows is not seen: the cells
+    read "nothing within range" (docs/companion.md, "Sensors"). The beams are `channels` elevations from
+    vertical_min_deg to vertical_max_deg at 360 azimuths (or `columns`, if fewer), turned by the mount."""
+    import math
+
+    import numpy as np
+
+    from perception.cloud import SensorMount
+    from perception.encoding import EncodingConfig, rows_seen
+    from perception.frames import quat_wxyz_to_matrix
+
+    elevations = np.deg2rad(np.linspace(sensor.vertical_min_deg, sensor.vertical_max_deg, sensor.channels))
+    azimuths = np.linspace(0.0, 2.0 * math.pi, min(sensor.columns, 360), endpoint=False)
+    el, az = np.meshgrid(elevations, azimuths, indexing="ij")
+    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), -np.sin(el)], axis=-1).reshape(-1, 3)
+    mount = SensorMount.from_rpy_deg(sensor.mount.translation_m, sensor.mount.rpy_deg)
+    d = d @ quat_wxyz_to_matrix(mount.quaternion_wxyz).T  # sensor FRD to body FRD = level, the vehicle level
+    config = EncodingConfig()
+    seen = rows_seen(np.arcsin(np.clip(-d[:, 2], -1.0, 1.0)), config)
+    lo, hi = math.degrees(config.elevation_min_rad), math.degrees(config.elevation_max_rad)
+    h = (hi - lo) / config.n_elevation_bins
+    bands: list[tuple[float, float]] = []
+    for i in np.flatnonzero(~seen):
+        low, high = lo + i * h, lo + (i + 1) * h
+        if bands and abs(bands[-1][1] - low) < 1e-9:  # adjacent blind rows make one band
+            bands[-1] = (bands[-1][0], high)
+        else:
+            bands.append((low, high))
+    return [(round(float(a), 6), round(float(b), 6)) for a, b in bands]
+
+
+def blind_rows_text(bands: list[tuple[float, float]]) -> str:
+    """`blind_rows` in words: "" when none, else "blind from -30 to -18 deg and from +18 to +30 deg"."""
+    if not bands:
+        return ""
+    return "blind " + " and ".join(f"from {a:+g} to {b:+g} deg" for a, b in bands)
+
+
 def check_mesh_file(path: Path, max_bytes: int = MAX_MESH_FILE_BYTES) -> tuple[int, int]:
     """Read a mesh with Open3D; return (vertices, triangles). Raises ValueError if it is not a usable mesh:
     not a regular file, larger than max_bytes, a header that announces more than the file holds (checked

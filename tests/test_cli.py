@@ -107,6 +107,20 @@ def test_check_reports_every_file_and_fails_if_any_is_bad(tmp_path):
     assert run("check", *map(str, good)).returncode == 0
 
 
+def test_check_warns_when_the_sensor_leaves_rows_of_the_policy_blind(tmp_path):
+    text = (REPO / "missions" / "five_obstacles.yaml").read_text()
+    vlp16 = tmp_path / "vlp16.yaml"
+    vlp16.write_text(re.sub(r"(?m)^sensor:.*\n", "", text) + "sensor: {preset: velodyne-vlp16, rate_hz: 10}\n")
+    result = run("check", str(vlp16), str(REPO / "missions" / "five_obstacles.yaml"))
+    assert result.returncode == 0, result.stderr
+    lines = result.stdout.splitlines()
+    assert lines[0].startswith("five_obstacles: ") and lines[2].startswith("five_obstacles: ") and len(lines) == 3
+    assert lines[1] == (
+        "  warning: velodyne-vlp16 (-15 to 15 deg) leaves the policy blind from -30 to -18 deg and from +18 to "
+        '+30 deg of elevation: an obstacle only there is not seen (docs/companion.md, "Sensors")'
+    )
+
+
 def _readme_block(after_heading: str, language: str) -> str:
     section = README.split(after_heading, 1)[1]
     return re.search(rf"```{language}\n(.*?)```", section, re.S).group(1)

@@ -335,6 +335,12 @@ def test_fly_flies_another_sensor_and_its_mount_reaches_the_flight_log(tmp_path,
     # records the option, and replay (which rebuilds the decision core from the log) decides as it flew
     log = read_log(out / "flight.mcap")
     assert log.meta["sensor"] == sensor and log.meta["brain_config"]["near_field"]["blind_m"] == 0.5
+    # its +-15 deg leave the policy's outer rows blind: said before the flight, and kept in the log
+    assert log.meta["sensor_blind_deg"] == [[-30.0, -18.0], [18.0, 30.0]]
+    assert (
+        "flight: warning: the sensor (-15 to 15 deg) leaves the policy blind from -30 to -18 deg and from +18"
+        in (out / "flight_output.txt").read_text()
+    )
     replay = dualtrack("replay", str(out / "flight.mcap"), "--models", str(standins), timeout_s=150.0)
     assert replay.returncode == 0 and "every step agrees" in replay.stdout and "differs" not in replay.stdout
 

@@ -9,7 +9,7 @@ import re
 import numpy as np
 import pytest
 
-from flight.mission import MissionError, load_mission, parse_mission, with_sensor
+from flight.mission import MissionError, blind_rows, blind_rows_text, load_mission, parse_mission, with_sensor
 from flight.sensors import PRESETS, merged_sensor, parse_sensor_option
 from perception.encoding import rows_seen
 from perception.frames import quat_wxyz_to_matrix
@@ -169,6 +169,19 @@ def _level_elevations(mission) -> np.ndarray:
 )
 def test_which_rows_of_the_policys_range_image_a_sensor_reaches(section, seen):
     assert rows_seen(_level_elevations(mission_with(section))).tolist() == seen
+    # the flight side's account, from the section alone (no simulator), agrees with the simulator's beams
+    edges = [(-30.0, -18.0), (-18.0, -6.0), (-6.0, 6.0), (6.0, 18.0), (18.0, 30.0)]
+    blind = [edge for edge, reached in zip(edges, seen, strict=True) if not reached]  # no two are neighbours here
+    assert blind_rows(mission_with(section).sensor) == blind
+
+
+def test_blind_rows_merge_neighbours_and_read_in_words():
+    narrow = mission_with("{channels: 4, vertical_min_deg: -3, vertical_max_deg: 3}").sensor  # the middle row only
+    assert blind_rows(narrow) == [(-30.0, -6.0), (6.0, 30.0)]
+    assert blind_rows_text(blind_rows(narrow)) == "blind from -30 to -6 deg and from +6 to +30 deg"
+    assert blind_rows_text([]) == ""
+    # pitched 20 deg up, a VLP-16 reaches the top row ahead and the bottom row behind: no row is blind
+    assert blind_rows(mission_with("{preset: velodyne-vlp16, mount: {rpy_deg: [0, 20, 0]}}").sensor) == []
 
 
 @pytest.mark.parametrize(

@@ -138,10 +138,26 @@ def _summary(mission, world, reference) -> str:
     line = reference.sample(step_m=0.05)
     clear = world.clearance(line, np.linspace(0.0, reference.duration_s, len(line))) if world.has_obstacles else None
     blocked = "" if clear is None else f", reference blocked over {np.mean(clear < 0.25) * 100:.0f}% of its length"
-    return (
+    text = (
         f"{mission.name}: {len(mission.obstacles)} obstacles ({moving} moving), {mission.reference.kind} "
         f"reference {reference.length_m:.2f} m at {mission.reference.speed_mps} m/s = {reference.duration_s:.1f} s "
         f"(timeout {mission.timeout_s:g} s){blocked}"
+    )
+    return text + _sensor_warning(mission)
+
+
+def _sensor_warning(mission) -> str:
+    """A second line when the mission's sensor leaves rows of the policy's view blind, else ""."""
+    from flight.mission import blind_rows, blind_rows_text
+
+    bands = blind_rows(mission.sensor)
+    if not bands:
+        return ""
+    name = mission.sensor.preset or "the sensor"
+    return (
+        f"\n  warning: {name} ({mission.sensor.vertical_min_deg:g} to {mission.sensor.vertical_max_deg:g} deg) leaves "
+        f"the policy {blind_rows_text(bands)} of elevation: an obstacle only there is not seen "
+        '(docs/companion.md, "Sensors")'
     )
 
 
