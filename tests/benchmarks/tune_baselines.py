@@ -1,8 +1,8 @@
 """Tune a baseline's gains on a validation set (issue 20, "fair baselines"): every combination of a grid of
 `ApfConfig` or `MpcConfig` values is flown on every world of the set, as `dualtrack bench --set SET
---agents NAME` flies it (seed 0, no start jitter, the mission's decision-core configuration), and the
-combinations are ranked: most goals, then fewest collisions, then the lowest mean M_dev of the runs that
-reached the goal. Only a validation set is accepted: the test sets choose nothing.
+--agents NAME --fdm FDM` flies it (seed 0, no start jitter, the mission's decision-core configuration),
+and the combinations are ranked: most goals, then fewest collisions, then the lowest mean M_dev of the
+runs that reached the goal. Only a validation set is accepted: the test sets choose nothing.
 
     OMP_NUM_THREADS=1 .venv/bin/python tests/benchmarks/tune_baselines.py apf \
         --grid slow_margin_m=0.5,1.0,1.5 --grid k_rep=0.03,0.06,0.12 --set validation-clutter --jobs 2
@@ -59,13 +59,13 @@ def _init(specs: tuple[str, ...]) -> None:
     _MISSIONS.extend(m.mission for spec in specs for m in generated_missions(spec))
 
 
-def _fly(job: tuple[str, dict, int]) -> dict:
-    name, values, index = job
+def _fly(job: tuple[str, dict, int, str]) -> dict:
+    name, values, index, fdm = job
     agent_type, config_type, keyword = AGENTS[name]
     mission = _MISSIONS[index]
     reference = Reference.from_mission(mission)
     agent = agent_type(reference, brain_config(mission), **{keyword: config_type(**values)})
-    flown = fly(mission, agent, "simple", 0, agent_name=name)
+    flown = fly(mission, agent, fdm, 0, agent_name=name)
     m = flown.metrics
     return {"world": mission.name, "end": flown.end_reason, "M_dev_m": m.M_dev_m, "success": bool(m.success)}
 
@@ -75,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("agent", choices=sorted(AGENTS))
     parser.add_argument("--grid", action="append", default=[], help="KEY=V1,V2,...: a field and its values")
     parser.add_argument("--set", default="validation-clutter", help="a validation set (sitl/harness/sets.py)")
+    parser.add_argument("--fdm", choices=("simple", "jsbsim"), default="simple", help="the vehicle model flown")
     parser.add_argument("--jobs", type=int, default=2)
     parser.add_argument("--json", type=Path, help="write every combination's runs here")
     parser.add_argument("--limit", type=int, help="only the set's first N worlds (a smoke run, not a tuning)")
@@ -94,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     with mp.get_context("spawn").Pool(args.jobs, initializer=_init, initargs=(chosen.specs,)) as pool:
         for values in combos:
             begin = time.perf_counter()
-            runs = pool.map(_fly, [(args.agent, values, i) for i in range(count)], chunksize=4)
+            runs = pool.map(_fly, [(args.agent, values, i, args.fdm) for i in range(count)], chunksize=4)
             ends = [r["end"] for r in runs]
             mdev = [r["M_dev_m"] for r in runs if r["success"] and math.isfinite(r["M_dev_m"])]
             row = {
@@ -110,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             record.append({**row, "runs": runs})
             print(json.dumps(row), flush=True)
     rows.sort(key=lambda r: (-r["goals"], r["collisions"], r["mean_M_dev_m"] or math.inf))
-    print(f"\n{args.agent} on {args.set} ({count} worlds, the `simple` vehicle), best first:\n")
+    print(f"\n{args.agent} on {args.set} ({count} worlds, the `{args.fdm}` vehicle), best first:\n")
     print("| " + " | ".join(keys) + " | goals | collisions | timeouts | mean M_dev (goal) |")
     print("| " + " | ".join("---:" for _ in keys) + " | ---: | ---: | ---: | ---: |")
     for r in rows:
@@ -119,8 +120,9 @@ def main(argv: list[str] | None = None) -> int:
         mdev = f"{r['mean_M_dev_m']:.2f} m" if r["mean_M_dev_m"] is not None else "-"
         print(f"| {' | '.join(cells)}{mark} | {r['goals']} | {r['collisions']} | {r['timeouts']} | {mdev} |")
     if args.json:
-        args.json.write_text(json.dumps({"agent": args.agent, "set": args.set, "defaults": dataclasses.asdict(defaults),
-                                         "combinations": record}, indent=1))  # fmt: skip
+        args.json.write_text(json.dumps({"agent": args.agent, "set": args.set, "fdm": args.fdm,
+                                         "defaults": dataclasses.asdict(defaults), "combinations": record},
+                                        indent=1))  # fmt: skip
     return 0
 
 
