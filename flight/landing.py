@@ -13,6 +13,14 @@ the world frame, and `choose` answers where to land:
 - nowhere, when no such spot exists: the flight process then holds rather than descend onto the
   obstacle, and leaves the vehicle to the pilot.
 
+A voxel above the ground counts as an obstacle under a spot only once `min_hits` scans have put a point
+in it: one scan placed with a wrong attitude (a rotating sensor's sweep, a late scan on a loaded
+computer) tilts the ground by a few degrees, which 3 m out lifts it 0.2-0.5 m, above the ground band,
+and would refuse a clear goal; anything really there is seen by many of the scans of the approach
+(10 a second, for the seconds the goal's column is in view). Obstacles at the flying altitude, which
+rule out the move to a spot beside the goal, count from the first scan. `PoseHistory` gives the caller
+the vehicle's pose at a scan's capture time, so that a scan is placed where it was taken.
+
 Pure: numpy only, no clock or I/O. Frames: PX4 local NED, metres (the ground is the arming point's z).
 """
 
@@ -41,6 +49,11 @@ class LandingConfig:
     rings_m: tuple[float, ...] = (0.75, 1.25, 1.75, 2.5)
     headings: int = 16
     min_ground_voxels: int = 3
+    min_hits: int = 2
+
+    def __post_init__(self) -> None:
+        if self.min_hits < 1 or self.min_ground_voxels < 0:
+            raise ValueError("LandingConfig: min_hits must be >= 1 and min_ground_voxels >= 0")
 
 
 @dataclass(frozen=True)
@@ -62,6 +75,7 @@ class LandingMap:
         self.ground_z_m = float(ground_z_m)
         self.config = config or LandingConfig()
         self._keys = np.zeros(0, dtype=np.int64)  # voxel indices packed by pack_indices, sorted, unique
+        self._hits = np.zeros(0, dtype=np.int64)  # per voxel: the scans that put a point in it
         self.clouds_added = 0
 
     def near_enough(self, position_ned: np.ndarray, sensor_range_m: float = 4.0) -> bool:
@@ -77,7 +91,11 @@ class LandingMap:
         offset = world[:, :2] - self.goal_ned[:2]
         world = world[np.einsum("ij,ij->i", offset, offset) <= self.config.memory_radius_m**2]
         if world.shape[0]:
-            self._keys = np.union1d(self._keys, pack_indices(np.floor(world / self.config.voxel_m).astype(np.int64)))
+            new = np.unique(pack_indices(np.floor(world / self.config.voxel_m).astype(np.int64)))
+            keys, inverse = np.unique(np.concatenate([self._keys, new]), return_inverse=True)
+            self._hits = np.bincount(inverse, weights=np.concatenate([self._hits, np.ones(new.shape[0])]))
+            self._hits = self._hits.astype(np.int64)
+            self._keys = keys
         self.clouds_added += 1
 
     @property
@@ -94,6 +112,7 @@ class LandingMap:
         ground = np.abs(centres[:, 2] - self.ground_z_m) <= cfg.ground_band_m
         # Obstacles: above the ground band and below the vehicle (what a descent would meet).
         obstacle = (centres[:, 2] < self.ground_z_m - cfg.ground_band_m) & (centres[:, 2] > altitude_z_m)
+        obstacle &= self._hits >= cfg.min_hits
         obstacles, ground_points = centres[obstacle], centres[ground]
         blocking = _in_column(obstacles, self.goal_ned, cfg.clear_radius_m)
         if blocking == 0:
@@ -151,3 +170,40 @@ def _near_segment(points: np.ndarray, a_ned: np.ndarray, b_ned: np.ndarray, radi
     closest = a + s[:, None] * ab
     d = points[:, :2] - closest
     return bool(np.any(np.einsum("ij,ij->i", d, d) < radius_m * radius_m))
+
+
+class PoseHistory:
+    """The vehicle's recent poses on its clock, for placing a scan where it was taken: `at(t)` is the
+    pose at t, interpolated between the two samples around it (position linearly, attitude by a
+    normalised linear blend of the quaternions, which for samples 40 ms apart is within 0.01 deg of a
+    slerp), or None when t lies outside the samples kept (then the caller uses its latest pose)."""
+
+    def __init__(self, keep_s: float = 2.0):
+        self.keep_s = float(keep_s)
+        self._samples: list[tuple[float, np.ndarray, np.ndarray]] = []
+
+    def add(self, t_s: float, quaternion_wxyz: np.ndarray, position_ned: np.ndarray) -> None:
+        """A sample at t_s (seconds, increasing); earlier or non-finite samples are ignored."""
+        q, p = np.asarray(quaternion_wxyz, dtype=float), np.asarray(position_ned, dtype=float)
+        if not (math.isfinite(t_s) and np.all(np.isfinite(q)) and np.all(np.isfinite(p))) or np.linalg.norm(q) < 1e-9:
+            return
+        if self._samples and t_s <= self._samples[-1][0]:
+            return
+        self._samples.append((float(t_s), q / np.linalg.norm(q), p.copy()))
+        while self._samples[0][0] < t_s - self.keep_s:
+            self._samples.pop(0)
+
+    def at(self, t_s: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(quaternion_wxyz, position_ned) at t_s, or None outside the samples kept."""
+        samples = self._samples
+        if not samples or not samples[0][0] <= t_s <= samples[-1][0]:
+            return None
+        times = [s[0] for s in samples]
+        i = max(1, int(np.searchsorted(times, t_s)))
+        if len(samples) == 1:
+            return samples[0][1].copy(), samples[0][2].copy()
+        (t0, q0, p0), (t1, q1, p1) = samples[i - 1], samples[i]
+        a = (t_s - t0) / (t1 - t0)
+        q1 = q1 if float(np.dot(q0, q1)) >= 0.0 else -q1  # the same rotation on the near hemisphere
+        q = (1.0 - a) * q0 + a * q1
+        return q / np.linalg.norm(q), (1.0 - a) * p0 + a * p1

@@ -63,7 +63,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 from mavsdk.plugins.telemetry import FlightMode
 
-from flight.landing import LandingMap
+from flight.landing import LandingMap, PoseHistory
 from flight.mission import Mission
 from flight.phases import VERTICAL_FIRST_M, MissionPhases
 from perception import jit as kernels
@@ -335,6 +335,7 @@ class FlightLoop:
         # What the LiDAR saw around the goal, for the landing check (the ground: the arming point's z).
         self.landing = LandingMap(self.goal_ned, float(self._arm_position[2]))
         self._landing_scan_id: int | None = None
+        self._poses = PoseHistory()  # where each remembered scan was taken (its capture time)
         # Kernels compiled after warming (perception.jit): each is a step that waited for numba.
         self._signatures = kernels.signature_count()
         self._signature_names = kernels.signatures()
@@ -598,16 +599,25 @@ class FlightLoop:
         return f"reset+{kind}"
 
     def _remember(self, obs: Observation) -> None:
-        """Add a new cloud to the landing map once the goal is within the sensor's reach."""
+        """Add a new cloud to the landing map once the goal is within the sensor's reach, placed with the
+        vehicle's pose at the cloud's capture time (the tick's pose, moved by the velocity over the cloud's
+        age, when the history does not reach back that far)."""
+        self._poses.add(obs.t_s, obs.quaternion_wxyz, obs.position_ned)
         cloud = obs.cloud
         if cloud is None or cloud.scan_id == self._landing_scan_id or not self.landing.near_enough(obs.position_ned):
             return
         self._landing_scan_id = cloud.scan_id
+        taken = self._poses.at(cloud.capture_time_s)
         try:
-            level = preprocess(cloud, obs.quaternion_wxyz, obs.velocity_ned, obs.t_s, self.brain.config.level)
+            if taken is None:
+                level = preprocess(cloud, obs.quaternion_wxyz, obs.velocity_ned, obs.t_s, self.brain.config.level)
+                position = obs.position_ned
+            else:
+                quaternion, position = taken
+                level = preprocess(cloud, quaternion, np.zeros(3), cloud.capture_time_s, self.brain.config.level)
         except ValueError:  # a malformed cloud or state: the Brain holds on it; nothing to remember
             return
-        self.landing.add(level.points, obs.position_ned)
+        self.landing.add(level.points, position)
 
     def _choose_landing(self, timing: TickTiming, now: float, obs: Observation, stale: bool) -> Outcome | None:
         """At the end of the goal hold: land on the goal, move beside it, or refuse to land."""

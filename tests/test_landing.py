@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from flight.landing import LandingConfig, LandingMap
+from flight.landing import LandingConfig, LandingMap, PoseHistory
 from flight.log.reader import read_events
 from policies.observations import ObservationConfig
 from tests.conftest import DUALTRACK, REPO
@@ -47,6 +47,12 @@ def seen_from(world_points: np.ndarray, position: np.ndarray) -> np.ndarray:
     return world_points - position
 
 
+def add_scans(m: LandingMap, world_points: np.ndarray, position: np.ndarray, scans: int = 2) -> None:
+    """The world seen by `scans` scans from position (an obstacle counts once min_hits scans saw it)."""
+    for _ in range(scans):
+        m.add(seen_from(world_points, position), position)
+
+
 def ground_around(exclude_box=None):
     g = grid(GOAL[0] - 3.5, GOAL[0] + 3.5, GOAL[1] - 3.5, GOAL[1] + 3.5, 0.0)
     if exclude_box is not None:
@@ -67,7 +73,7 @@ def test_a_box_under_the_goal_moves_the_landing_to_seen_clear_ground_beside_it()
     m = LandingMap(GOAL, ground_z_m=0.0)
     vehicle = np.array([7.0, 0.0, -2.0])
     world = np.vstack([ground_around(exclude_box=(GOAL[0], GOAL[1], 0.5)), box(GOAL[0], GOAL[1], 0.5, -1.0)])
-    m.add(seen_from(world, vehicle), vehicle)
+    add_scans(m, world, vehicle)
     choice = m.choose(GOAL[2])
     assert choice.blocking_voxels > 0 and choice.spot_ned is not None
     spot = choice.spot_ned
@@ -82,7 +88,7 @@ def test_ground_never_seen_is_not_taken_for_clear_ground():
     # Only the box was seen (e.g. the ground beyond the sensor's reach): nowhere to land.
     m = LandingMap(GOAL, ground_z_m=0.0)
     vehicle = np.array([9.0, 0.0, -2.0])
-    m.add(seen_from(box(GOAL[0], GOAL[1], 0.5, -1.0), vehicle), vehicle)
+    add_scans(m, box(GOAL[0], GOAL[1], 0.5, -1.0), vehicle)
     choice = m.choose(GOAL[2])
     assert choice.spot_ned is None and choice.blocking_voxels > 0
     assert "no clear, seen spot" in choice.reason
@@ -95,9 +101,44 @@ def test_a_wall_at_the_flying_altitude_rules_out_spots_behind_it():
     vehicle = np.array([7.0, 0.0, -2.0])
     wall = np.vstack([grid(GOAL[0] - 0.9, GOAL[0] - 0.8, -3.0, 3.0, z) for z in np.arange(-2.5, 0.0, 0.1)])
     world = np.vstack([ground_around(exclude_box=(GOAL[0], GOAL[1], 0.5)), box(GOAL[0], GOAL[1], 0.5, -1.0), wall])
-    m.add(seen_from(world, vehicle), vehicle)
+    add_scans(m, world, vehicle)
     spot = m.choose(GOAL[2]).spot_ned
     assert spot is not None and spot[0] > GOAL[0]
+
+
+def test_one_scan_with_a_tilted_ground_does_not_refuse_a_clear_goal():
+    # A scan placed with an attitude 8 deg off (seen in a loaded CI run over Ouster packets): its ground,
+    # 3 m out, stands 0.3-0.5 m high in the goal's column. Alone it blocks nothing; a second such scan,
+    # like any obstacle seen twice, does.
+    m = LandingMap(GOAL, ground_z_m=0.0)
+    vehicle = np.array([7.0, 0.0, -2.0])
+    add_scans(m, ground_around(), vehicle, scans=5)
+    ground = ground_around()
+    tilted = ground.copy()
+    tilted[:, 2] -= np.tan(np.radians(8.0)) * (ground[:, 0] - vehicle[0]).clip(0.0)  # rises away from the vehicle
+    assert np.any((np.abs(tilted[:, 0] - GOAL[0]) < 0.3) & (tilted[:, 2] < -LandingConfig().ground_band_m))
+    m.add(seen_from(tilted, vehicle), vehicle)
+    choice = m.choose(GOAL[2])
+    assert choice.blocking_voxels == 0 and np.array_equal(choice.spot_ned, GOAL)
+    m.add(seen_from(tilted, vehicle), vehicle)
+    assert m.choose(GOAL[2]).blocking_voxels > 0
+
+
+def test_the_pose_history_interpolates_between_samples_and_refuses_outside_them():
+    history = PoseHistory(keep_s=1.0)
+    yaw = np.radians(40.0)
+    q0, q1 = np.array([1.0, 0.0, 0.0, 0.0]), np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    history.add(10.0, q0, np.array([0.0, 0.0, -2.0]))
+    history.add(10.04, -q1, np.array([0.04, 0.0, -2.0]))  # the same attitude as q1, the other hemisphere
+    history.add(10.02, q0, np.array([9.0, 9.0, 9.0]))  # out of order: ignored
+    history.add(10.05, np.array([np.nan, 0.0, 0.0, 1.0]), np.zeros(3))  # not finite: ignored
+    q, p = history.at(10.01)
+    assert np.allclose(p, [0.01, 0.0, -2.0])
+    angle = 2.0 * np.degrees(np.arctan2(abs(q[3]), abs(q[0])))
+    assert abs(angle - 10.0) < 0.1 and q[0] > 0.0  # a quarter of the 40 deg, not through the far side
+    assert history.at(9.99) is None and history.at(10.041) is None
+    history.add(11.5, q0, np.zeros(3))  # the first two samples fall out of the kept second
+    assert history.at(10.02) is None and np.allclose(history.at(11.5)[1], 0.0)
 
 
 def test_points_far_from_the_goal_and_nan_rows_are_not_kept():
