@@ -55,10 +55,13 @@ negative gradient of a potential, read as a velocity (Khatib 1986, in velocity f
   unless the attraction leans to the other side with |sin| > side_switch (0.5), so the vehicle does not
   dither in front of an obstacle.
 - speed: the field brakes no harder than it pushes, which at 1.5 m/s is too late; so the command's
-  norm is capped at max_speed * margin / slow_margin_m (full speed from 1 m of margin), and at no less
+  norm is capped at max_speed * margin / slow_margin_m (full speed from 3 m of margin), and at no less
   than slow_min_mps (0.3 m/s, so that the vortex can still carry it round). Without the cap it crashed
   in generated worlds (forest and mixed, seeds 1000-1004, default densities) and passed another within
-  centimetres of a crash; with it, none (docs/BENCHMARKS.md, "Baselines").
+  centimetres of a crash (docs/BENCHMARKS.md, "Baselines"). slow_margin_m was 1 m, set on those retired
+  seeds on the `simple` vehicle; 3 m was chosen on the validation-clutter set over both vehicles
+  (tests/benchmarks/tune_baselines.py; docs/RESULTS.md, "Fair baselines"): on the JSBSim vehicle, whose
+  velocity answers with dead time and a 0.5 s lag, it turns 123 collisions in 200 worlds into 54.
 
 Cost: one pass over the near points, a fraction of a millisecond beyond the perception. Known limits,
 which make it the floor of the comparison: it sees one instant and predicts nothing; a concave
@@ -177,7 +180,7 @@ class ApfConfig:
     sector_deg: float = 10.0
     vortex_gain: float = 0.8
     side_switch: float = 0.5
-    slow_margin_m: float = 1.0
+    slow_margin_m: float = 3.0  # chosen on validation-clutter, both vehicles (the module docstring)
     slow_min_mps: float = 0.3
     band_m: float = 0.5
 
